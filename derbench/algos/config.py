@@ -1,0 +1,438 @@
+"""Typed training configs: one dataclass per algorithm, every field documented where it is declared.
+
+* :class:`ARSConfig` (``algo = "ars"``) and :class:`AdamARSConfig` (``algo = "adam-ars"``) and
+  :class:`PPOConfig` (``algo = "ppo"``) share :class:`TrainConfig`'s fields.
+* :func:`paper_config` gives the paper's values for an algorithm and a task (Tables 1 and 2 of
+  the appendix); ``recipes/configs/<task>.toml`` hold the same values (a test checks it).
+* :func:`apply_overrides` takes ``field=value`` strings (the CLI's ``--set``), :func:`from_dict`
+  takes TOML tables; both type-check every value and reject unknown fields with a suggestion.
+* :func:`to_toml` / :func:`load_toml` write and read a config file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+__all__ = [
+    "ALGOS",
+    "TASKS",
+    "ARSConfig",
+    "AdamARSConfig",
+    "PPOConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "config_class",
+    "from_dict",
+    "load_toml",
+    "paper_config",
+    "to_dict",
+    "to_toml",
+]
+
+TASKS = ("oscillation", "imbalance")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Fields shared by every algorithm."""
+
+    algo: ClassVar[str] = ""
+
+    task: Literal["oscillation", "imbalance"] = "oscillation"
+    """attack to defend against: 'oscillation' (VO) or 'imbalance' (VI)"""
+    feeder: str = "ieee37"
+    """feeder name passed to derbench.make_env"""
+    epochs: int = 100
+    """training epochs (ARS: one iteration of 2N rollouts; PPO: one collector batch)"""
+    seed: int = 0
+    """seeds the algorithm's generators, the torch RNG and the training env"""
+    attack_share: float | None = None
+    """fixed compromised share in [0, 1]; None draws it per scenario (10..50 %)"""
+    episode_steps: int = 24
+    """env steps per episode (700 s / 30 s per agent action); rollout horizon"""
+    eval_every: int = 5
+    """evaluate the deterministic policy every this many epochs (and after the last one); 0: never"""
+    eval_episodes: int = 8
+    """episodes per evaluation (the fixed evaluation scenarios 0..eval_episodes-1)"""
+    checkpoint_every: int = 1
+    """write checkpoint.pt and policy.pt every this many epochs (and after the last one)"""
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}: expected one of {TASKS}")
+        _positive(self, "epochs", "episode_steps", "eval_episodes")
+        _non_negative(self, "eval_every", "checkpoint_every")
+        if self.attack_share is not None and not 0.0 <= self.attack_share <= 1.0:
+            raise ValueError(f"attack_share must be in [0, 1], got {self.attack_share}")
+
+
+@dataclass(frozen=True)
+class ARSConfig(TrainConfig):
+    """Augmented Random Search (Mania et al. 2018): plain ascent on the ARS gradient estimate."""
+
+    algo: ClassVar[str] = "ars"
+
+    policy: Literal["linear", "mlp"] = "linear"
+    """policy network: 'linear' (a = M x, no bias) or 'mlp' (zero-initialised)"""
+    hidden: tuple[int, ...] = (16, 16)
+    """hidden layer sizes of the MLP policy"""
+    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    """activation of the MLP policy's hidden layers"""
+    squash: Literal["tanh", "clip"] = "clip"
+    """map the network output into the action bounds: 'clip' or 'tanh' (tanh * high)"""
+    step_size: float = 3e-3
+    """alpha: the step size (ARS) or Adam's learning rate (Adam-ARS)"""
+    noise: float = 1e-2
+    """nu: standard deviation of the parameter perturbations"""
+    directions: int = 8
+    """N: directions per iteration; the training env has 2 N S rows"""
+    top_directions: int | None = None
+    """b: best directions used in the update (1..N); None uses all N"""
+    scenarios_per_direction: int = 1
+    """S: scenarios each +/- pair is evaluated on (its reward is their mean)"""
+    normalize_states: bool = True
+    """ARS-V2 running mean/std state normalisation (False: V1, no normalisation)"""
+    std_floor: float = 1e-7
+    """state features whose std is below this are zeroed by the normaliser"""
+    reward_shift: float = 0.0
+    """subtracted from every training step's reward (the reference code's --shift)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _positive(self, "step_size", "noise", "directions", "scenarios_per_direction")
+        if self.top_directions is not None and not 1 <= self.top_directions <= self.directions:
+            raise ValueError(
+                f"top_directions must be in 1..directions={self.directions}, got {self.top_directions}"
+            )
+        if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
+            raise ValueError(f"hidden must be a list of positive sizes, got {self.hidden}")
+        if self.std_floor < 0:
+            raise ValueError(f"std_floor must be >= 0, got {self.std_floor}")
+
+    @property
+    def optimizer(self) -> str:
+        return "sgd"
+
+
+@dataclass(frozen=True)
+class AdamARSConfig(ARSConfig):
+    """Adam-ARS (the paper's Algorithm 2): the ARS gradient estimate fed to torch.optim.Adam."""
+
+    algo: ClassVar[str] = "adam-ars"
+
+    adam_beta1: float = 0.9
+    """Adam's first-moment decay (beta_0 in the paper's tables)"""
+    adam_beta2: float = 0.999
+    """Adam's second-moment decay (beta_1 in the paper's tables)"""
+    adam_eps: float = 1e-8
+    """Adam's epsilon (lambda_ADAM)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("adam_beta1", "adam_beta2"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        _positive(self, "adam_eps")
+
+    @property
+    def optimizer(self) -> str:
+        return "adam"
+
+
+@dataclass(frozen=True)
+class PPOConfig(TrainConfig):
+    """PPO (clipped objective) with TorchRL's Collector, GAE and ClipPPOLoss."""
+
+    algo: ClassVar[str] = "ppo"
+
+    hidden: tuple[int, ...] = (16, 16)
+    """hidden layer sizes of the actor and the critic"""
+    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    """activation of the hidden layers"""
+    lr: float = 1e-3
+    """Adam learning rate of actor and critic"""
+    gamma: float = 0.5
+    """discount factor"""
+    lmbda: float = 0.95
+    """GAE lambda"""
+    clip_epsilon: float = 0.1
+    """PPO clip range"""
+    episodes_per_epoch: int = 8
+    """episodes collected per epoch (the env batch size; one episode per row)"""
+    update_epochs: int = 10
+    """passes over each epoch's data"""
+    minibatch_size: int = 48
+    """transitions per gradient step"""
+    entropy_coeff: float = 1e-3
+    """weight of the entropy bonus"""
+    critic_coeff: float = 1.0
+    """weight of the value loss"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip (0 disables)"""
+    init_log_std: float = 0.0
+    """initial log std of the (pre-tanh) Gaussian"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _positive(self, "lr", "episodes_per_epoch", "update_epochs", "minibatch_size", "clip_epsilon")
+        for name in ("gamma", "lmbda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        _non_negative(self, "entropy_coeff", "critic_coeff", "max_grad_norm")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden must be a list of positive sizes, got {self.hidden}")
+
+
+ALGOS: dict[str, type[TrainConfig]] = {"adam-ars": AdamARSConfig, "ars": ARSConfig, "ppo": PPOConfig}
+
+# The paper's appendix: Table 2 (oscillation) and Table 1 (imbalance). ``top_directions`` is not
+# stated in the paper; it uses the "-t" variant (b < N), and we keep the better half (b = N / 2).
+_PAPER: dict[tuple[str, str], dict[str, Any]] = {
+    ("adam-ars", "oscillation"): dict(policy="linear", step_size=3e-3, noise=1e-2, directions=8, top_directions=4),
+    ("ars", "oscillation"): dict(policy="linear", step_size=3e-3, noise=1e-2, directions=8, top_directions=4),
+    ("adam-ars", "imbalance"): dict(
+        policy="mlp", hidden=(16, 16), activation="tanh", step_size=5e-2, noise=3e-2, directions=16, top_directions=8
+    ),
+    ("ars", "imbalance"): dict(
+        policy="mlp", hidden=(16, 16), activation="tanh", step_size=1e-2, noise=3e-2, directions=16, top_directions=8
+    ),
+    ("ppo", "oscillation"): dict(hidden=(16, 16), lr=1e-3, gamma=0.5, lmbda=0.95, clip_epsilon=0.1, episodes_per_epoch=8),
+    ("ppo", "imbalance"): dict(hidden=(16, 16), lr=1e-3, gamma=0.5, lmbda=0.95, clip_epsilon=0.1, episodes_per_epoch=8),
+}
+
+
+def config_class(algo: str) -> type[TrainConfig]:
+    """The config dataclass of ``algo`` ('adam-ars', 'ars' or 'ppo')."""
+    try:
+        return ALGOS[algo]
+    except KeyError:
+        raise ValueError(f"unknown algorithm {algo!r}: expected one of {sorted(ALGOS)}") from None
+
+
+def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
+    """The paper's hyperparameters for ``algo`` on ``task``, with keyword overrides."""
+    cls = config_class(algo)
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}: expected one of {TASKS}")
+    return from_dict(cls, {"task": task, **_PAPER[(algo, task)], **overrides})
+
+
+# ------------------------------------------------------------------------- conversion
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """``{"algo": ..., field: value}`` with tuples as lists (JSON/TOML friendly)."""
+    out: dict[str, Any] = {"algo": cfg.algo}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def from_dict(cls: type[TrainConfig] | None, data: dict[str, Any]) -> TrainConfig:
+    """Build a config from plain data, checking names and types.
+
+    ``cls=None`` picks the class from ``data["algo"]``. An ``"algo"`` entry must match ``cls``.
+    """
+    data = dict(data)
+    algo = data.pop("algo", None)
+    if cls is None:
+        if algo is None:
+            raise ValueError("the config does not say which algorithm it is for (no 'algo' field)")
+        cls = config_class(str(algo))
+    elif algo is not None and algo != cls.algo:
+        raise ValueError(f"config is for algorithm {algo!r}, expected {cls.algo!r}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ValueError(_unknown_field(cls, key))
+    hints = typing.get_type_hints(cls)
+    kwargs = {key: _coerce_value(key, value, hints[key]) for key, value in data.items()}
+    return cls(**kwargs)
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> TrainConfig:
+    """A copy of ``cfg`` with ``["field=value", ...]`` (strings, parsed by type) or a dict applied."""
+    if isinstance(overrides, dict):
+        items = dict(overrides)
+    else:
+        items = {}
+        hints = typing.get_type_hints(type(cfg))
+        for text in overrides:
+            key, sep, raw = text.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ValueError(f"override {text!r} is not of the form field=value")
+            if key not in hints or key == "algo":
+                raise ValueError(_unknown_field(type(cfg), key))
+            items[key] = _parse_string(key, raw.strip(), hints[key])
+    base = to_dict(cfg)
+    base.update(items)
+    return from_dict(type(cfg), base)
+
+
+def to_toml(cfg: TrainConfig) -> str:
+    """The config as a TOML document (``None`` fields are left out: they are the defaults)."""
+    lines = [f"# derbench training config ({cfg.algo})"]
+    for key, value in to_dict(cfg).items():
+        if value is not None:
+            lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def load_toml(path: str | Path, *, section: str | None = None, algo: str | None = None) -> TrainConfig:
+    """Read a config file: a flat file written by :func:`to_toml`, or one ``[section]`` of it."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    if section is not None:
+        if section not in data or not isinstance(data[section], dict):
+            raise ValueError(f"{path}: no [{section}] table (tables: {sorted(data)})")
+        data = data[section]
+    if algo is not None:
+        data.setdefault("algo", algo)
+    return from_dict(None, data)
+
+
+# ---------------------------------------------------------------------- type checking
+def _unknown_field(cls: type, key: str) -> str:
+    names = [f.name for f in dataclasses.fields(cls)]
+    close = difflib.get_close_matches(key, names, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return f"unknown config field {key!r} for {cls.algo}{hint} (fields: {', '.join(names)})"
+
+
+def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(tp))
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
+
+
+def _is_optional(tp: Any) -> tuple[bool, Any]:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return True, args[0]
+    return False, tp
+
+
+def _coerce_value(key: str, value: Any, tp: Any) -> Any:
+    """Check (and lightly convert: int -> float, list -> tuple) a value against a field type."""
+    optional, inner = _is_optional(tp)
+    if value is None:
+        if optional:
+            return None
+        raise ValueError(f"config field {key!r} expects {_type_name(tp)}, got None")
+    tp = inner
+    bad = ValueError(f"config field {key!r} expects {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if value not in typing.get_args(tp) or isinstance(value, bool):
+            raise bad
+        return value
+    if origin is tuple:
+        (elem, _ellipsis) = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise bad
+        return tuple(_coerce_value(key, v, elem) for v in value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
+
+
+def _parse_string(key: str, raw: str, tp: Any) -> Any:
+    """Parse a command-line string for a field of type ``tp``; raise a clear ValueError."""
+    optional, inner = _is_optional(tp)
+    if optional and raw.lower() in ("none", "null", ""):
+        return None
+    tp = inner
+    bad = ValueError(f"config field {key!r} expects {_type_name(tp)}, got {raw!r}")
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if raw not in typing.get_args(tp):
+            raise bad
+        return raw
+    if origin is tuple:
+        (elem, _ellipsis) = typing.get_args(tp)
+        body = raw.strip("[]() ")
+        return tuple(_parse_string(key, part.strip(), elem) for part in body.split(",") if part.strip())
+    if tp is bool:
+        lowered = raw.lower()
+        if lowered in ("true", "1", "yes", "on"):
+            return True
+        if lowered in ("false", "0", "no", "off"):
+            return False
+        raise bad
+    if tp is int:
+        try:
+            return int(raw, 10)
+        except ValueError:
+            raise bad from None
+    if tp is float:
+        try:
+            return float(raw)
+        except ValueError:
+            raise bad from None
+    if tp is str:
+        return raw
+    raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
+
+
+def _check_types(cfg: TrainConfig) -> None:
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        coerced = _coerce_value(f.name, value, hints[f.name])
+        if coerced is not value:
+            object.__setattr__(cfg, f.name, coerced)
+
+
+def _positive(cfg: TrainConfig, *names: str) -> None:
+    for name in names:
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
+
+
+def _non_negative(cfg: TrainConfig, *names: str) -> None:
+    for name in names:
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")  # pragma: no cover
+

@@ -1,0 +1,213 @@
+"""From a config to a finished run: envs, algorithm, hooks, resume. Used by recipes and the CLI.
+
+:func:`train` is the one entry point; the builders it calls (:func:`make_algorithm`,
+:func:`make_evaluator`, :func:`make_trainer`) are public for scripts that want to change a
+piece. An *env factory* ``env_factory(batch_size, *, seed, scenarios=None) -> EnvBase`` decides
+which env is trained on; by default it is :func:`derbench.make_env` on the config's feeder and
+task (:func:`feeder_env_factory`), and tests pass small stand-in envs.
+
+A run folder holds ``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt`` and
+``logs/`` (the TorchRL ``CSVLogger``'s files).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import EnvBase
+from torchrl.record.loggers import CSVLogger, Logger
+
+from derbench.algos.ars import ARS
+from derbench.algos.checkpoint import load_file
+from derbench.algos.config import (
+    AdamARSConfig,
+    ARSConfig,
+    PPOConfig,
+    TrainConfig,
+    load_toml,
+    to_dict,
+    to_toml,
+)
+from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
+from derbench.algos.policies import make_policy, policy_arch
+from derbench.algos.ppo import PPO
+from derbench.algos.rollout import evaluate_policy
+from derbench.algos.trainer import Trainer
+
+__all__ = [
+    "EnvFactory",
+    "feeder_env_factory",
+    "make_algorithm",
+    "make_evaluator",
+    "make_trainer",
+    "policy_metadata",
+    "train",
+]
+
+EnvFactory = Callable[..., EnvBase]
+"""``env_factory(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None)``"""
+
+
+def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
+    """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` (and ``cfg.attack_share``)."""
+
+    def make(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None) -> EnvBase:
+        import derbench
+
+        kwargs: dict[str, Any] = {}
+        if scenarios is not None:
+            kwargs["scenarios"] = scenarios
+        if cfg.attack_share is not None:
+            kwargs["attack_share"] = cfg.attack_share
+        return derbench.make_env(feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed, **kwargs)
+
+    return make
+
+
+def make_algorithm(cfg: TrainConfig, env_factory: EnvFactory) -> ARS | PPO:
+    """Build the training env (batch ``[2 N S]`` for ARS, ``[episodes_per_epoch]`` for PPO)
+    and the algorithm described by ``cfg``."""
+    if isinstance(cfg, ARSConfig):
+        rows = 2 * cfg.directions * cfg.scenarios_per_direction
+        env = env_factory((rows,), seed=cfg.seed)
+        spec = env.action_spec_unbatched
+        arch = policy_arch(
+            kind=cfg.policy,
+            obs_dim=env.observation_spec["observation"].shape[-1],
+            action_low=spec.space.low,
+            action_high=spec.space.high,
+            hidden=cfg.hidden,
+            activation=cfg.activation,
+            squash=cfg.squash,
+            std_floor=cfg.std_floor,
+        )
+        adam = isinstance(cfg, AdamARSConfig)
+        return ARS(
+            env=env,
+            policy=make_policy(arch, zero_init=True),
+            directions=cfg.directions,
+            top_directions=cfg.top_directions,
+            noise=cfg.noise,
+            step_size=cfg.step_size,
+            optimizer=cfg.optimizer,
+            betas=(cfg.adam_beta1, cfg.adam_beta2) if adam else (0.9, 0.999),
+            eps=cfg.adam_eps if adam else 1e-8,
+            normalize_states=cfg.normalize_states,
+            scenarios_per_direction=cfg.scenarios_per_direction,
+            max_steps=cfg.episode_steps,
+            reward_shift=cfg.reward_shift,
+            seed=cfg.seed,
+        )
+    if isinstance(cfg, PPOConfig):
+        env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
+        return PPO(
+            env=env,
+            hidden=cfg.hidden,
+            activation=cfg.activation,
+            lr=cfg.lr,
+            gamma=cfg.gamma,
+            lmbda=cfg.lmbda,
+            clip_epsilon=cfg.clip_epsilon,
+            update_epochs=cfg.update_epochs,
+            minibatch_size=cfg.minibatch_size,
+            entropy_coeff=cfg.entropy_coeff,
+            critic_coeff=cfg.critic_coeff,
+            max_grad_norm=cfg.max_grad_norm,
+            init_log_std=cfg.init_log_std,
+            episode_steps=cfg.episode_steps,
+        )
+    raise ValueError(f"no algorithm for config {type(cfg).__name__}")
+
+
+def make_evaluator(cfg: TrainConfig, env_factory: EnvFactory) -> Callable[[TensorDictModule], dict[str, float]]:
+    """Deterministic evaluation on the fixed evaluation scenarios ``0 .. eval_episodes - 1``."""
+    env = env_factory((cfg.eval_episodes,), seed=cfg.seed + 1, scenarios="eval")
+    seeds = torch.arange(cfg.eval_episodes, dtype=torch.int64)
+
+    def evaluate(policy: TensorDictModule) -> dict[str, float]:
+        return evaluate_policy(env, policy, max_steps=cfg.episode_steps, scenario_seeds=seeds)
+
+    return evaluate
+
+
+def policy_metadata(cfg: TrainConfig) -> dict[str, Any]:
+    """What ``policy.pt`` records about its run."""
+    return {"algo": cfg.algo, "task": cfg.task, "feeder": cfg.feeder, "config": to_dict(cfg)}
+
+
+def make_trainer(
+    cfg: TrainConfig,
+    algorithm: ARS | PPO,
+    *,
+    out_dir: str | Path,
+    evaluate_fn: Callable[[TensorDictModule], dict[str, float]] | None = None,
+    logger: Logger | None = None,
+    progress: bool = True,
+) -> Trainer:
+    """A :class:`Trainer` with evaluation, logging, checkpoint and progress hooks, in that order."""
+    out_dir = Path(out_dir)
+    trainer = Trainer(algorithm, epochs=cfg.epochs)
+    if evaluate_fn is not None and cfg.eval_every > 0:
+        EvaluationHook(evaluate_fn, every=cfg.eval_every).register(trainer, "evaluation")
+    LogHook(logger, out_dir / "metrics.csv").register(trainer, "log")
+    CheckpointHook(out_dir, every=cfg.checkpoint_every, metadata=policy_metadata(cfg)).register(trainer, "checkpoint")
+    ProgressHook(desc=f"{cfg.algo} {cfg.task}", disable=not progress).register(trainer, "progress")
+    return trainer
+
+
+def train(
+    cfg: TrainConfig,
+    *,
+    out_dir: str | Path,
+    resume: bool = False,
+    env_factory: EnvFactory | None = None,
+    logger: Logger | None = None,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Train ``cfg`` into ``out_dir`` (or continue the run there with ``resume=True``).
+
+    A resumed run must use the saved config (only ``epochs`` may change); it continues from
+    ``checkpoint.pt`` and ends with the same policy as an uninterrupted run with the same seed.
+    Returns the last epoch's metrics (empty when there was nothing left to do).
+    """
+    out_dir = Path(out_dir)
+    checkpoint = out_dir / "checkpoint.pt"
+    if resume:
+        if not checkpoint.is_file():
+            raise FileNotFoundError(f"cannot resume: {checkpoint} does not exist")
+        saved = load_toml(out_dir / "config.toml")
+        _check_same_run(saved, cfg)
+    elif checkpoint.exists():
+        raise ValueError(f"{out_dir} already holds a run; pass resume to continue it or pick another folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_text(out_dir / "config.toml", to_toml(cfg))
+
+    # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
+    torch.manual_seed(cfg.seed)
+    env_factory = env_factory or feeder_env_factory(cfg)
+    algorithm = make_algorithm(cfg, env_factory)
+    evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
+    if logger is None:
+        logger = CSVLogger(exp_name="logs", log_dir=str(out_dir))
+    trainer = make_trainer(cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress)
+    if resume:
+        trainer.load_state_dict(load_file(checkpoint))
+    return trainer.train()
+
+
+def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
+    a, b = to_dict(saved), to_dict(cfg)
+    diff = [k for k in sorted(set(a) | set(b)) if k != "epochs" and a.get(k) != b.get(k)]
+    if diff:
+        changes = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
+        raise ValueError(f"a resumed run must keep its config (only epochs may change); changed: {changes}")
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

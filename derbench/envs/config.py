@@ -1,0 +1,166 @@
+"""Typed configuration of the feeder environment; every field documents itself.
+
+Defaults are the paper's and its predecessor framework's values (model-facts.md; the paper's
+appendix tables for the reward weights). ``EnvConfig.from_overrides`` turns keyword
+overrides into a checked config: an unknown field or a wrong type is a clear error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    # --- time --------------------------------------------------------------------------
+    step_s: int = 30
+    """Simulated seconds per agent decision (PyCIGAR's default; 20 in an older variant)."""
+    episode_s: int = 700
+    """Controlled seconds per episode (the last decision may cover fewer than ``step_s``)."""
+    warmup_s: int = 50
+    """Seconds simulated before the controlled episode so filters settle (PyCIGAR: 50)."""
+    delay_max_s: int = 4
+    """Each defending inverter applies a new setting after a random 0..delay_max_s s delay."""
+
+    # --- attack ------------------------------------------------------------------------
+    attack_start_s: int = 200
+    """Controlled second at which the attack starts."""
+    attack_end_s: int | None = None
+    """Controlled second at which it stops (None: it lasts to the end of the episode)."""
+    attack_share: float | None = None
+    """Compromised share p of every inverter's capacity; None draws it per scenario."""
+    rearm: bool = False
+    """Re-arming attack variants (see ``derbench.der.attacks``)."""
+    osc_offsets: tuple[float, ...] = (-0.001, 0.0, 0.0, 0.001, 0.002)
+    """Oscillation attack: breakpoints relative to the mean voltage of the last 10 s (pu)."""
+    imb_shift: tuple[float, ...] = (-0.1, 0.1, -0.1)
+    """Imbalance attack: shift of the attacker curve on phases a, b, c (pu)."""
+
+    # --- scenarios -----------------------------------------------------------------------
+    scenarios: str = "train"
+    """'train' draws random scenarios; 'eval' cycles the fixed 8-scenario evaluation set."""
+    train_shares: tuple[float, ...] = (0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
+    """Attack shares drawn in training (model-facts: 10, 15, ..., 50 %)."""
+    eval_shares: tuple[float, ...] = (0.10, 0.20, 0.30, 0.40)
+    """Attack shares of the evaluation set (x 2 profile windows = 8 scenarios)."""
+    n_train_windows: int = 10
+    """Profile start points across the 4 h profile used in training."""
+    load_scale: tuple[float, float] = (0.9, 1.1)
+    """Training range of the scenario's load scaling (evaluation: 1)."""
+    pv_scale: tuple[float, float] = (0.9, 1.1)
+    """Training range of the scenario's PV scaling (evaluation: 1)."""
+    tap_range: int = 2
+    """Training: one random regulator phase moves by up to this many tap steps (0.625 %)."""
+
+    # --- inverters -----------------------------------------------------------------------
+    eta_default: tuple[float, ...] = (0.98, 1.01, 1.01, 1.04, 1.07)
+    """Default Volt-VAR/Volt-Watt breakpoints (pu), PyCIGAR's ieee37 settings."""
+    sbar_ratio: float = 1.1
+    """Inverter rating Sbar over its peak PV output (the paper: 10 % oversized)."""
+    w_meas: float = 1.0
+    """Measurement low-pass filter H_M, rad/s (ieee37 settings; 1.2 in another variant)."""
+    w_out: float = 0.1
+    """Output low-pass filter H_o on p and q, rad/s (mean)."""
+    w_out_std: float = 0.0
+    """Std of w_out drawn per inverter and scenario (PyCIGAR: 0.02; benchmark mode: 0)."""
+    action_max: float = 0.1
+    """Bound of the per-phase breakpoint offset (pu)."""
+
+    # --- observers -----------------------------------------------------------------------
+    vo_h: float = 1.0
+    """VO high-pass corner h, rad/s."""
+    vo_c: float = 1e5
+    """VO square gain c."""
+    vo_l: float = 0.1
+    """VO low-pass corner l, rad/s."""
+    vo_gain: float = 0.04
+    """VO output scaling."""
+
+    # --- reward (paper eq. (rt), appendix tables) -------------------------------------------
+    s_u: float = 300.0
+    """Weight of the worst imbalance ||vi||_inf."""
+    s_y: float = 300.0
+    """Weight of the worst oscillation ||vo||_inf."""
+    s_a: float = 0.5
+    """Weight of each phase's action change indicator."""
+    s_0: float = 1.0
+    """Weight of each phase's offset magnitude |a_phi|."""
+    s_p: float = 1.0
+    """Weight of the mean squared active-power curtailment of defending inverters."""
+
+    # --- solver ------------------------------------------------------------------------
+    tolerance: float = 1e-6
+    """Power-flow convergence tolerance (relative voltage change)."""
+    max_iterations: int = 100
+    """Power-flow iteration limit; beyond it the scenario is reported non-converged."""
+
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+    """Backend-specific options passed through unchanged."""
+
+    def __post_init__(self):
+        if self.step_s < 1 or self.episode_s < 1 or self.warmup_s < 0:
+            raise ValueError("step_s and episode_s must be >= 1 s and warmup_s >= 0")
+        if self.scenarios not in ("train", "eval"):
+            raise ValueError(f"scenarios must be 'train' or 'eval', got {self.scenarios!r}")
+        shares = list(self.train_shares) + list(self.eval_shares)
+        if self.attack_share is not None:
+            shares.append(self.attack_share)
+        for p in shares:
+            if not (isinstance(p, (int, float)) and math.isfinite(p) and 0.0 <= p <= 0.5):
+                raise ValueError(f"attack share must be in [0, 0.5], got {p!r}")
+        if len(self.eta_default) != 5 or any(
+            b < a for a, b in zip(self.eta_default, self.eta_default[1:], strict=False)
+        ):
+            raise ValueError(f"eta_default must be 5 non-decreasing breakpoints, got {self.eta_default}")
+        if len(self.osc_offsets) != 5 or len(self.imb_shift) != 3:
+            raise ValueError("osc_offsets needs 5 values and imb_shift 3 (phases a, b, c)")
+        if self.delay_max_s < 0 or self.action_max <= 0:
+            raise ValueError("delay_max_s must be >= 0 and action_max > 0")
+
+    @property
+    def n_steps(self) -> int:
+        """Agent decisions per episode."""
+        return math.ceil(self.episode_s / self.step_s)
+
+    @classmethod
+    def from_overrides(cls, base: EnvConfig | None = None, **overrides) -> EnvConfig:
+        """A copy of ``base`` (or the defaults) with checked ``overrides``."""
+        base = base or cls()
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        hints = typing.get_type_hints(cls)
+        for key, value in overrides.items():
+            if key not in fields:
+                raise TypeError(
+                    f"unknown environment option {key!r}; known: {', '.join(sorted(fields))}"
+                )
+            overrides[key] = _coerce(key, value, hints[key])
+        return dataclasses.replace(base, **overrides)
+
+
+def _coerce(name: str, value, hint):
+    """Check ``value`` against the field's type; ints are accepted for floats, lists for tuples."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"option {name!r} expects a sequence, got {value!r}")
+        return tuple(_coerce(name, v, args[0]) for v in value)
+    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if hint is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if hint is bool and isinstance(value, bool):
+        return value
+    if hint is str and isinstance(value, str):
+        return value
+    if hint is dict and isinstance(value, dict):
+        return value
+    raise TypeError(f"option {name!r} expects {getattr(hint, '__name__', hint)}, got {value!r}")

@@ -1,0 +1,233 @@
+"""``FeederEnv``: the defence of a feeder as a natively batched TorchRL environment.
+
+One env step is one agent decision: the agent sets a breakpoint offset per phase for the
+defending inverters, then ``step_s`` (30) simulated seconds pass. The batch holds independent
+scenarios stepped together; ``batch_size=()`` is a single scenario.
+
+Observation (paper, "Observation"; PyCIGAR's normalisation, model-facts.md):
+    [vo, vi / 0.1, q_avail_nom, a_a, a_b, a_c, 20 (v_a - 1), 20 (v_b - 1), 20 (v_c - 1)]
+with vo the feeder's worst VO over the step, vi its worst VI at the step's end, q_avail_nom
+the mean over defending inverters of 1.5e-3 sqrt(|S^2 - max(10, P)^2|), a the offsets in
+force, v the phase voltages of the worst-imbalance bus.
+Reward (paper eq. (rt)):
+    r = -(s_u vi + s_y vo + s_a sum_phi 1[a_phi != a'_phi] + s_0 sum_phi |a_phi|
+          + s_p mean_j (1 - p_j / p_j_max)^2)
+Diagnostics that are not part of the observation sit under ``"info"``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from derbench.envs.config import EnvConfig
+from derbench.envs.scenario import TASKS, ScenarioSampler
+from derbench.envs.simulator import FeederSimulator, StepStats
+from derbench.grid.feeder import load_feeder
+
+OBS_DIM = 9
+ACT_DIM = 3
+BACKENDS = ("opendss", "torch")
+
+
+def make_backend(name: str, feeder, n: int, config: EnvConfig, device):
+    """The power-flow backend called ``name`` for ``n`` scenarios."""
+    if name == "opendss":
+        from derbench.grid.opendss import OpenDSSBackend
+
+        return OpenDSSBackend(
+            feeder, n, tolerance=config.tolerance, max_iterations=config.max_iterations
+        )
+    if name == "torch":
+        try:
+            from derbench.grid.torch_backend import TorchBackend
+        except ModuleNotFoundError as err:
+            raise ValueError("the torch power-flow backend is not available in this build") from err
+        return TorchBackend(
+            feeder, n, device=device, tolerance=config.tolerance,
+            max_iterations=config.max_iterations, **config.extra,
+        )
+    raise ValueError(f"unknown backend {name!r}; choose from {BACKENDS}")
+
+
+class FeederEnv(EnvBase):
+    """Defend a feeder against hijacked inverter curves (see the module docstring).
+
+    Args:
+        feeder: feeder name (``"ieee13"``, ``"ieee37"``, ``"ieee123"``, ``"ieee8500"``).
+        task: ``"oscillation"``, ``"imbalance"`` or ``"none"`` (no attack).
+        batch_size: number of scenarios stepped together, ``()`` for one.
+        seed: seed of the scenario draws.
+        config: an :class:`EnvConfig`; keyword ``overrides`` update it.
+        backend: power-flow backend, ``"opendss"`` or ``"torch"``.
+        device: device of the tensors (the OpenDSS backend itself runs on the CPU).
+
+    Reset accepts ``TensorDict({"scenario_seed": int64 [*B]})`` to choose each row's
+    scenario; ``"_reset"`` (bool ``[*B, 1]``) resets only some rows.
+
+    Examples:
+        >>> env = FeederEnv(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "reward"].shape
+        torch.Size([2, 3, 1])
+    """
+
+    def __init__(
+        self,
+        *,
+        feeder: str = "ieee37",
+        task: str = "oscillation",
+        batch_size: tuple | torch.Size | None = None,
+        seed: int | None = None,
+        config: EnvConfig | None = None,
+        backend: str = "opendss",
+        device: torch.device | str = "cpu",
+        **overrides,
+    ):
+        batch_size = torch.Size(batch_size or ())
+        super().__init__(device=device, batch_size=batch_size)
+        if task not in TASKS + ("none",):
+            raise ValueError(f"unknown task {task!r}; choose from {TASKS + ('none',)}")
+        self.cfg = EnvConfig.from_overrides(config, **overrides)
+        self.task, self.backend_name = task, backend
+        self.feeder = load_feeder(feeder)
+        self.n = math.prod(batch_size) if len(batch_size) else 1
+        backend_obj = make_backend(backend, self.feeder, self.n, self.cfg, self.device)
+        self.sim = FeederSimulator(self.feeder, backend_obj, self.cfg, device=self.device)
+        self.sampler = ScenarioSampler(
+            task=task, config=self.cfg, profile_length=self.sim.profile_length,
+            default_taps=tuple(r.tap for r in self.feeder.regulators),
+        )
+        self._prev_action = torch.zeros(self.n, ACT_DIM, device=self.device)
+        self._make_specs()
+        self._set_seed(seed)
+
+    # -- specs ---------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        B, dev = self.batch_size, self.device
+        f32 = dict(dtype=torch.float32, device=dev)
+        flag = lambda: Categorical(2, shape=B, dtype=torch.bool, device=dev)  # noqa: E731
+        info = Composite(
+            vo_worst=Unbounded(shape=B, **f32),
+            vi_worst=Unbounded(shape=B, **f32),
+            v_worst_bus=Unbounded(shape=(*B, 3), **f32),
+            p_def=Unbounded(shape=(*B, 3), **f32),
+            q_def=Unbounded(shape=(*B, 3), **f32),
+            p_att=Unbounded(shape=(*B, 3), **f32),
+            q_att=Unbounded(shape=(*B, 3), **f32),
+            curtailment=Unbounded(shape=B, **f32),
+            attack_active=flag(),
+            converged=flag(),
+            sim_time=Unbounded(shape=B, dtype=torch.int64, device=dev),
+            shape=B,
+        )
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*B, OBS_DIM), **f32), info=info, shape=B
+        )
+        a = self.cfg.action_max
+        self.action_spec = Bounded(low=-a, high=a, shape=(*B, ACT_DIM), **f32)
+        self.reward_spec = Unbounded(shape=(*B, 1), **f32)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            shape=B,
+        )
+
+    # -- TorchRL template methods ------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> int | None:
+        self.rng = torch.Generator()
+        self.rng.manual_seed(int(seed) if seed is not None else torch.seed() % 2**63)
+        return seed
+
+    def _flat(self, x: torch.Tensor, *tail: int) -> torch.Tensor:
+        return x.reshape(self.n, *tail)
+
+    def _reset(self, tensordict: TensorDict | None = None, **kwargs) -> TensorDict:
+        mask = torch.ones(self.n, dtype=torch.bool, device=self.device)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = self._flat(tensordict.get("_reset"), -1).any(-1).to(self.device)
+        rows = mask.nonzero().flatten()
+        if tensordict is not None and "scenario_seed" in tensordict.keys():
+            seeds = self._flat(tensordict.get("scenario_seed").to(torch.int64))[rows.cpu()]
+        else:
+            seeds = torch.randint(0, 2**31 - 1, (self.n,), generator=self.rng)[rows.cpu()]
+        scenarios = [self.sampler(int(s)) for s in seeds.tolist()]
+        self.sim.reset(rows, scenarios)
+        self._prev_action[rows] = 0.0
+        return self._output(self.sim.observe(), reward=None)
+
+    def _step(self, tensordict: TensorDict) -> TensorDict:
+        action = self._flat(tensordict.get("action"), ACT_DIM).to(self.device)
+        if not torch.isfinite(action).all():
+            raise ValueError("action contains NaN or inf; offsets must be finite numbers")
+        a = self.cfg.action_max
+        action = action.clamp(-a, a)  # out-of-bound actions are clipped to the spec
+        running = self.sim.t < self.cfg.episode_s
+        self.sim.apply_action(action, running)
+        stats = self.sim.run(running, self.cfg.step_s)
+        c = self.cfg
+        changed = (action != self._prev_action).float().sum(-1)
+        reward = -(
+            c.s_u * stats.vi_end + c.s_y * stats.vo_max + c.s_a * changed
+            + c.s_0 * action.abs().sum(-1) + c.s_p * stats.curtail
+        )
+        self._prev_action = torch.where(running.view(-1, 1), action.float(), self._prev_action)
+        return self._output(stats, reward=reward)
+
+    # -- assembling the output ---------------------------------------------------------------
+    def _output(self, stats: StepStats, *, reward: torch.Tensor | None) -> TensorDict:
+        B, cfg = self.batch_size, self.cfg
+        f = lambda x, *tail: x.to(torch.float32).reshape(*B, *tail) if (len(B) or tail) else x.to(torch.float32).reshape(())  # noqa: E731
+        obs = torch.cat(
+            [
+                stats.vo_max.view(-1, 1),
+                stats.vi_end.view(-1, 1) / 0.1,
+                stats.q_avail_nom.view(-1, 1),
+                self._prev_action.to(torch.float64),
+                (stats.v_bus - 1.0) * 20.0,
+            ],
+            dim=-1,
+        )
+        failed = self.sim.failed
+        truncated = (self.sim.t >= cfg.episode_s) | failed
+        out = {
+            "observation": f(obs, OBS_DIM),
+            "info": {
+                "vo_worst": f(stats.vo_max),
+                "vi_worst": f(stats.vi_max),
+                "v_worst_bus": f(stats.v_bus, 3),
+                "p_def": f(stats.p_def, 3),
+                "q_def": f(stats.q_def, 3),
+                "p_att": f(stats.p_att, 3),
+                "q_att": f(stats.q_att, 3),
+                "curtailment": f(stats.curtail),
+                "attack_active": stats.attack_active.reshape(B).clone(),
+                "converged": (~failed).reshape(B).clone(),
+                "sim_time": self.sim.t.reshape(B).clone(),
+            },
+            "done": truncated.reshape(*B, 1),
+            "terminated": torch.zeros(*B, 1, dtype=torch.bool, device=self.device),
+            "truncated": truncated.reshape(*B, 1),
+        }
+        if reward is not None:
+            out["reward"] = f(reward, 1)
+        return TensorDict(out, batch_size=B, device=self.device)
+
+
+def make_env(
+    feeder: str = "ieee37",
+    task: str = "oscillation",
+    batch_size: tuple | torch.Size | int | None = None,
+    seed: int | None = None,
+    **overrides,
+) -> FeederEnv:
+    """Build a :class:`FeederEnv`; ``overrides`` set :class:`EnvConfig` fields or
+    ``backend`` / ``device``."""
+    if isinstance(batch_size, int):
+        batch_size = (batch_size,)
+    return FeederEnv(feeder=feeder, task=task, batch_size=batch_size, seed=seed, **overrides)

@@ -1,0 +1,325 @@
+"""The feeder simulator: power flow + inverters + observers + attacks, second by second.
+
+It steps ``n`` independent scenarios together. Each row has its own scenario and its own
+clock (``t``: controlled seconds, negative during warm-up), so rows can be reset one at a
+time; a row that has finished its step (or failed to converge) is masked out of the power
+flow and keeps its state. One simulated second:
+
+1. defending inverters whose delayed new setting is due switch their breakpoints;
+2. loads and available PV are read from the scenario's profile window;
+3. the backend solves the power flow with the inverters' present P/Q;
+4. channel voltages -> VO per channel, VI per three-phase bus, inverter terminal voltages;
+5. the attack records the second and may (re)write the attacker breakpoints;
+6. the inverters' filters and curves produce the P/Q for the next second.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+
+from derbench.der.attacks import KINDS, AttackState
+from derbench.der.inverter import ATTACK, DEFEND, InverterBank
+from derbench.der.observers import OscillationObserver, imbalance
+from derbench.envs.config import EnvConfig
+from derbench.envs.scenario import Scenario
+from derbench.grid.backend import PowerFlowBackend
+from derbench.grid.feeder import Feeder
+from derbench.grid.profiles import derive_profiles
+
+INIT_ITERATIONS = 8  # power flows to find the static operating point before the warm-up
+Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
+
+
+def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: int) -> torch.Tensor:
+    """Integer delays in 0..high per (row, inverter), a pure function of (seed, decision, inverter)."""
+    inv = torch.arange(n_inv, device=seed.device)
+    x = (seed.view(-1, 1) * 1_000_003 + decision.view(-1, 1) * 7_919 + inv) & 0xFFFFFFFF
+    for _ in range(3):  # integer avalanche (32-bit multiply-xorshift)
+        x = ((x ^ (x >> 16)) * 0x45D9F3B) & 0xFFFFFFFF
+    x = x ^ (x >> 16)
+    return x.remainder(high + 1)
+
+
+@dataclass
+class StepStats:
+    """What one agent step produced, per row (tensors of shape [n] or [n, 3])."""
+
+    vo_max: torch.Tensor  # max over the step's seconds of the worst VO
+    vi_max: torch.Tensor  # max over the step's seconds of the worst VI
+    vo_end: torch.Tensor
+    vi_end: torch.Tensor
+    v_bus: torch.Tensor  # [n, 3] phase voltages of the worst-VI bus, last second
+    p_def: torch.Tensor  # [n, 3] kW injected per phase by defending parts (generation > 0)
+    q_def: torch.Tensor
+    p_att: torch.Tensor
+    q_att: torch.Tensor
+    curtail: torch.Tensor  # mean over defending inverters of (1 - p/p_max)^2
+    q_avail_nom: torch.Tensor  # observation feature (normalised)
+    attack_active: torch.Tensor
+    converged: torch.Tensor
+    seconds: torch.Tensor  # seconds simulated in this step
+
+
+class FeederSimulator:
+    """``n`` scenarios of one feeder; see the module docstring."""
+
+    def __init__(
+        self,
+        feeder: Feeder,
+        backend: PowerFlowBackend,
+        config: EnvConfig,
+        *,
+        device: torch.device | str = "cpu",
+    ):
+        self.feeder, self.backend, self.cfg = feeder, backend, config
+        self.n = n = backend.n
+        self.device = device = torch.device(device)
+        f64 = dict(dtype=torch.float64, device=device)
+        n_inv = self.n_inv = feeder.n_inverters
+
+        prof = derive_profiles(feeder.name, len(feeder.load_names))
+        self.profile_length = prof.length
+        self.load_shape = torch.as_tensor(prof.load, **f64)  # [L, T]
+        inv_load = torch.as_tensor(feeder.inverter_load_index, device=device)
+        self.pv_shape = torch.as_tensor(prof.pv, **f64)[inv_load]  # [N, T]
+        self.load_kw_nom = torch.as_tensor(feeder.load_kw, **f64)
+        self.load_kvar_nom = torch.as_tensor(feeder.load_kvar, **f64)
+        self.pv_peak = self.load_kw_nom[inv_load]  # peak PV = 100 % of the load's nominal kW
+        self.phase = torch.as_tensor(feeder.inverter_phase, device=device)
+        onehot = torch.zeros(n_inv, 4, **f64)
+        onehot[torch.arange(n_inv), self.phase] = 1.0
+        self.phase_matrix = onehot[:, :3] + onehot[:, 3:] / 3.0  # [N, 3], three-phase split evenly
+        self.single_phase = (self.phase < 3).to(torch.float64)
+        self.channel_matrix_t = torch.as_tensor(feeder.channel_matrix.T, dtype=torch.complex128, device=device)
+        self.inverter_average_t = torch.as_tensor(feeder.inverter_average.T, **f64)
+        self.n_monitored = feeder.n_monitored
+        self.imb_index = torch.as_tensor(feeder.imbalance_index, device=device)
+        self.eta_default = torch.tensor(config.eta_default, **f64).expand(n_inv, 5)
+
+        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device)
+        self.vo_obs = OscillationObserver(
+            n, feeder.n_monitored, h=config.vo_h, c=config.vo_c, l=config.vo_l,
+            gain=config.vo_gain, device=device,
+        )
+        self.attack = AttackState(
+            n, self.phase, self.eta_default,
+            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm,
+        )
+        li = lambda v=0: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
+        self.t, self.start, self.seed, self.decision = li(), li(), li(), li()
+        self.load_scale, self.pv_scale, self.share = (torch.ones(n, **f64) for _ in range(3))
+        self.offsets = torch.zeros(n, 3, **f64)  # the agent's present target offsets
+        self.eta_pending = self.eta_default.expand(n, -1, -1).clone()
+        self.switch_at = li().view(n, 1).expand(n, n_inv).clone()
+        self.failed = torch.zeros(n, dtype=torch.bool, device=device)
+        self.scenarios: list[Scenario | None] = [None] * n
+        self.second_hooks: list[Callable[[TensorDict], None]] = []
+        self.snap: dict | None = None  # latest per-second quantities, [n, ...] each
+        self._all = torch.arange(n, device=device)
+
+    # ---------------------------------------------------------------------------------
+    def _inputs(self, t: torch.Tensor):
+        """Loads, available PV and ratings at controlled second ``t`` ([n])."""
+        idx = (self.start + self.cfg.warmup_s + t).clamp(0, self.profile_length - 1)
+        load_kw = self.load_kw_nom * self.load_scale.view(-1, 1) * self.load_shape[:, idx].T
+        load_kvar = load_kw * (self.load_kvar_nom / self.load_kw_nom.clamp_min(1e-9))
+        p_avail = self.pv_peak * self.pv_scale.view(-1, 1) * self.pv_shape[:, idx].T
+        s_rated = self.cfg.sbar_ratio * self.pv_peak * self.pv_scale.view(-1, 1)
+        return load_kw, load_kvar, p_avail, s_rated
+
+    def _solve(self, t, rows):
+        load_kw, load_kvar, p_avail, s_rated = self._inputs(t)
+        v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
+        vmag = (v_nodes.to(self.device) @ self.channel_matrix_t).abs()
+        return vmag, ok.to(self.device), p_avail, s_rated
+
+    def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
+        """Start ``rows`` on ``scenarios``: static operating point, then the warm-up."""
+        cfg, dev = self.cfg, self.device
+        rows = rows.to(dev)
+        for r, sc in zip(rows.tolist(), scenarios, strict=True):
+            self.scenarios[r] = sc
+        col = lambda attr, dtype: torch.tensor([getattr(s, attr) for s in scenarios], dtype=dtype, device=dev)  # noqa: E731
+        self.start[rows] = col("profile_start", torch.long)
+        self.seed[rows] = col("seed", torch.long)
+        self.load_scale[rows] = col("load_scale", torch.float64)
+        self.pv_scale[rows] = col("pv_scale", torch.float64)
+        self.share[rows] = col("share", torch.float64)
+        if len(self.feeder.regulators):
+            self.backend.set_taps(rows.cpu(), torch.tensor([s.taps for s in scenarios], dtype=torch.long))
+        self.t[rows] = -cfg.warmup_s
+        self.decision[rows] = 0
+        self.failed[rows] = False
+        self.offsets[rows] = 0.0
+        eta = self.eta_default.expand(len(rows), 2, -1, -1).clone()
+        self.eta_pending[rows] = self.eta_default
+        self.switch_at[rows] = 0
+        w_out = None
+        if cfg.w_out_std > 0:
+            gens = [torch.Generator().manual_seed(s.seed) for s in scenarios]
+            w_out = torch.stack([cfg.w_out + cfg.w_out_std * torch.randn(self.n_inv, generator=g) for g in gens])
+            w_out = w_out.to(torch.float64).clamp_min(0.01).to(dev)
+
+        # Static operating point: damped fixed point of "power flow -> curves" (undamped, the
+        # loop gain of the default curves can exceed 1 on a heavily loaded feeder).
+        mask = torch.zeros(self.n, dtype=torch.bool, device=dev)
+        mask[rows] = True
+        _, _, p_avail, s_rated = self._inputs(self.t)
+        v_inv = torch.ones(len(rows), self.n_inv, dtype=torch.float64, device=dev)
+        for _ in range(INIT_ITERATIONS):
+            self.bank.reset(
+                rows, attacked_share=self.share[rows], eta=eta, v=v_inv,
+                p_avail=p_avail[rows], s_rated=s_rated[rows], w_out=w_out,
+            )
+            vmag, ok, _, _ = self._solve(self.t, rows.cpu())
+            v_inv = 0.5 * v_inv + 0.5 * (vmag @ self.inverter_average_t)[rows]
+        self.bank.reset(
+            rows, attacked_share=self.share[rows], eta=eta, v=v_inv,
+            p_avail=p_avail[rows], s_rated=s_rated[rows], w_out=w_out,
+        )
+        self.failed[rows] = ~ok[rows]
+        self.vo_obs.reset(rows, vmag[rows, : self.n_monitored])
+        kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
+        end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
+        self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
+        v_mon = vmag[:, : self.n_monitored]
+        self._snapshot(mask, v_mon, self.vo_obs.value, imbalance(v_mon[:, self.imb_index]), p_avail, s_rated)
+        if cfg.warmup_s:
+            self.run(mask, cfg.warmup_s, record=False)
+            # The VO observer starts at rest with the controlled episode, so the warm-up's
+            # settling transient is not counted as oscillation.
+            self.vo_obs.reset(rows, self.snap["v_mon"][rows])
+            self.snap["vo"][rows] = 0.0
+            self.snap["vo_worst"][rows] = 0.0
+
+    def apply_action(self, offsets: torch.Tensor, rows_mask: torch.Tensor) -> None:
+        """New per-phase offsets for the defending parts, each inverter after its own delay."""
+        offsets = offsets.to(self.device, torch.float64)
+        self.offsets = torch.where(rows_mask.view(-1, 1), offsets, self.offsets)
+        shift = (offsets[:, self.phase.clamp(max=2)] * self.single_phase).unsqueeze(-1)
+        new_eta = self.eta_default + shift  # [n, N, 5]
+        delay = _hash_delay(self.seed, self.decision, self.n_inv, self.cfg.delay_max_s)
+        m = rows_mask.view(-1, 1)
+        self.eta_pending = torch.where(m.unsqueeze(-1), new_eta, self.eta_pending)
+        self.switch_at = torch.where(m, self.t.view(-1, 1) + delay, self.switch_at)
+        self.decision = torch.where(rows_mask, self.decision + 1, self.decision)
+
+    # ---------------------------------------------------------------------------------
+    def run(self, rows_mask: torch.Tensor, seconds: int, *, record: bool = True) -> StepStats:
+        """Simulate up to ``seconds`` for the rows in ``rows_mask``.
+
+        ``record=False`` is the warm-up: rows run up to controlled second 0. Otherwise each
+        row stops at the end of its episode.
+        """
+        limit = (self.cfg.episode_s - self.t) if record else -self.t
+        remaining = torch.where(rows_mask & ~self.failed, limit.clamp(0, seconds), 0)
+        vo_max = torch.zeros(self.n, dtype=torch.float64, device=self.device)
+        vi_max = torch.zeros_like(vo_max)
+        converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
+        done_s = torch.zeros_like(remaining)
+        for _ in range(int(remaining.max())):
+            active = (done_s < remaining) & ~self.failed
+            if not active.any():
+                break
+            due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
+            self.bank.eta[:, DEFEND] = torch.where(
+                due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND]
+            )
+            vmag, ok, p_avail, s_rated = self._solve(self.t, active.nonzero().flatten().cpu())
+            newly_failed = active & ~ok
+            converged &= ~newly_failed
+            self.failed |= newly_failed
+            active = active & ok
+            v_mon = vmag[:, : self.n_monitored]
+            v_inv = vmag @ self.inverter_average_t
+            vo = self.vo_obs.step(v_mon, active)
+            vi_bus = imbalance(v_mon[:, self.imb_index])
+            vo_worst = vo.amax(dim=-1)
+            vi_worst, worst_bus = vi_bus.max(dim=-1)
+            changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
+            if eta_att is not None:
+                self.bank.eta[changed, ATTACK] = eta_att
+            self.bank.step(v_inv, p_avail, s_rated, active)
+            self._snapshot(active, v_mon, vo, vi_bus, p_avail, s_rated)
+            vo_max = torch.where(active, torch.maximum(vo_max, vo_worst), vo_max)
+            vi_max = torch.where(active, torch.maximum(vi_max, vi_worst), vi_max)
+            if record and self.second_hooks:
+                self._emit(active)
+            self.t = torch.where(active, self.t + 1, self.t)
+            done_s = done_s + active.long()
+        return self._stats(vo_max, vi_max, converged, done_s)
+
+    # ---------------------------------------------------------------------------------
+    def _snapshot(self, mask, v_mon, vo, vi_bus, p_avail, s_rated) -> None:
+        """Keep the latest second's quantities of the rows in ``mask``."""
+        vi_worst, worst_bus = vi_bus.max(dim=-1)
+        v_bus = v_mon[:, self.imb_index][torch.arange(self.n, device=self.device), worst_bus]
+        new = dict(
+            v_mon=v_mon, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
+            worst_bus=worst_bus, v_bus=v_bus, p_avail=p_avail, s_rated=s_rated,
+            attack_on=self.attack.active(self.t),
+        )
+        if self.snap is None:
+            self.snap = new
+            return
+        for k, v in new.items():
+            m = mask.view(-1, *([1] * (v.dim() - 1)))
+            self.snap[k] = torch.where(m, v, self.snap[k])
+
+    def _phase_totals(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-phase totals of a per-inverter quantity, injection positive."""
+        return -(x @ self.phase_matrix)
+
+    def _stats(self, vo_max, vi_max, converged, seconds) -> StepStats:
+        snap, bank = self.snap, self.bank
+        share_def = bank.share[:, DEFEND]  # [n, 1]
+        p_max = snap["p_avail"] * share_def
+        sun = p_max > 1e-6
+        ratio = torch.where(sun, -bank.p[:, DEFEND] / p_max.clamp_min(1e-9), 1.0)
+        curtail = ((1.0 - ratio) ** 2 * sun).sum(-1) / sun.sum(-1).clamp_min(1)
+        s_def = snap["s_rated"] * share_def
+        q_nom = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt().mean(-1) * Q_NORM
+        return StepStats(
+            vo_max=vo_max, vi_max=vi_max, vo_end=snap["vo_worst"], vi_end=snap["vi_worst"],
+            v_bus=snap["v_bus"],
+            p_def=self._phase_totals(bank.p[:, DEFEND]), q_def=self._phase_totals(bank.q[:, DEFEND]),
+            p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
+            curtail=curtail, q_avail_nom=q_nom, attack_active=snap["attack_on"],
+            converged=converged, seconds=seconds,
+        )
+
+    def observe(self) -> StepStats:
+        """The present state as step statistics of an empty step (used after a reset)."""
+        zero = torch.zeros(self.n, dtype=torch.long, device=self.device)
+        return self._stats(self.snap["vo_worst"], self.snap["vi_worst"], ~self.failed, zero)
+
+    def _emit(self, active: torch.Tensor) -> None:
+        snap, bank = self.snap, self.bank
+        td = TensorDict(
+            {
+                "sim_time": self.t.clone(),
+                "active": active,
+                "v": snap["v_mon"],
+                "vo": snap["vo"],
+                "vi_bus": snap["vi_bus"],
+                "vo_worst": snap["vo_worst"],
+                "vi_worst": snap["vi_worst"],
+                "worst_bus": snap["worst_bus"],
+                "v_worst_bus": snap["v_bus"],
+                "offsets": self.offsets.clone(),
+                "p_def": self._phase_totals(bank.p[:, DEFEND]),
+                "q_def": self._phase_totals(bank.q[:, DEFEND]),
+                "p_att": self._phase_totals(bank.p[:, ATTACK]),
+                "q_att": self._phase_totals(bank.q[:, ATTACK]),
+                "inv_p": -bank.p,
+                "inv_q": -bank.q,
+                "attack_active": snap["attack_on"],
+            },
+            batch_size=[self.n],
+        )
+        for hook in self.second_hooks:
+            hook(td)

@@ -1,0 +1,270 @@
+"""A compiled feeder: OpenDSS circuit plus the static arrays the simulator needs.
+
+``compile_circuit`` builds the circuit in one OpenDSS context (the upstream DSS files, the
+manifest's post-compile commands, the slack voltage, and one PV "dummy load" per inverter).
+``Feeder`` reads, once, everything that does not change during an episode: node order, the
+voltage channels (bus, nodes, base) that derbench monitors, the inverters' terminals and
+phases, nominal loads, topology and bus coordinates.
+
+Voltage channels are rows of a complex matrix ``M`` so that ``|M @ V_node| `` gives every
+channel's magnitude in pu at once: a line-to-neutral channel has one entry ``1/V_base``, a
+line-to-line channel has ``+1/V_base_ll`` and ``-1/V_base_ll``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import opendssdirect
+
+from derbench.grid.manifest import Manifest, load_manifest
+
+PHASE_INDEX = {"a": 0, "b": 1, "c": 2, "abc": 3}
+_LL_PAIRS = ((1, 2), (2, 3), (3, 1))  # ab, bc, ca
+PV_PREFIX = "pv_"
+
+
+class FeederError(ValueError):
+    """A feeder that does not compile or contradicts its manifest."""
+
+
+@dataclass(frozen=True)
+class Channel:
+    bus: str
+    nodes: tuple[int, ...]  # (i,) line-to-neutral, (i, j) line-to-line
+    base_v: float  # volts
+
+    @property
+    def label(self) -> str:
+        return f"{self.bus}." + ".".join(map(str, self.nodes))
+
+
+def _dss_call(ctx, command: str, what: str) -> None:
+    try:
+        ctx.Text.Command(command)
+    except opendssdirect.DSSException as err:
+        raise FeederError(f"{what}: OpenDSS refused {command!r}: {err}") from err
+
+
+def _parse_bus(spec: str) -> tuple[str, tuple[int, ...]]:
+    name, *nodes = spec.lower().split(".")
+    return name, tuple(int(n) for n in nodes)
+
+
+def compile_circuit(ctx, manifest: Manifest) -> None:
+    """Compile ``manifest`` into the OpenDSS context ``ctx`` and add its PV dummy loads."""
+    ctx.Basic.AllowChangeDir(False)
+    _dss_call(ctx, "clear", manifest.name)
+    _dss_call(ctx, f'compile "{manifest.master}"', f"feeder {manifest.name}")
+    for cmd in manifest.commands:
+        _dss_call(ctx, cmd, f"feeder {manifest.name} manifest command")
+    if manifest.source_pu is not None:
+        ctx.Vsources.First()
+        ctx.Vsources.PU(manifest.source_pu)
+    existing = set(ctx.Loads.AllNames())
+    missing = [inv.load for inv in manifest.inverters if inv.load not in existing]
+    if missing:
+        raise FeederError(
+            f"manifest {manifest.name} names load(s) not in the circuit: {', '.join(missing)}"
+        )
+    for inv in manifest.inverters:
+        ctx.Loads.Name(inv.load)
+        bus = ctx.CktElement.BusNames()[0]
+        conn = "delta" if ctx.Loads.IsDelta() else "wye"
+        # Constant-power injection (model 1) with a wide voltage band, as PyCIGAR's dummy loads.
+        _dss_call(
+            ctx,
+            f"New Load.{PV_PREFIX}{inv.load} Bus1={bus} Phases={ctx.Loads.Phases()} "
+            f"Conn={conn} Model=1 kV={ctx.Loads.kV()} kW=0 kvar=0 vminpu=0.8 vmaxpu=1.2",
+            f"feeder {manifest.name}",
+        )
+    for reg in manifest.regulators:
+        set_tap(ctx, reg.transformer, reg.winding, reg.tap)
+    ctx.Solution.Solve()
+    if not ctx.Solution.Converged():
+        raise FeederError(f"feeder {manifest.name}: base power flow does not converge")
+
+
+TAP_STEP = 0.00625  # 5/8 % per step, the IEEE test feeders' regulators (32 steps over +-10 %)
+
+
+def set_tap(ctx, transformer: str, winding: int, steps: int) -> None:
+    if transformer not in ctx.Transformers.AllNames():
+        raise FeederError(f"regulator transformer {transformer!r} is not in the circuit")
+    ctx.Transformers.Name(transformer)
+    ctx.Transformers.Wdg(winding)
+    ctx.Transformers.Tap(1.0 + TAP_STEP * steps)
+
+
+class Feeder:
+    """Static description of a compiled feeder (see module docstring)."""
+
+    def __init__(self, manifest: Manifest):
+        self.manifest = manifest
+        self.name = manifest.name
+        ctx = opendssdirect.NewContext()
+        compile_circuit(ctx, manifest)
+        self.node_names: list[str] = [n.lower() for n in ctx.Circuit.AllNodeNames()]
+        node_index = {n: i for i, n in enumerate(self.node_names)}
+        self._node_index = node_index
+
+        bus_nodes: dict[str, tuple[int, ...]] = {}
+        bus_kv: dict[str, float] = {}
+        for bus in ctx.Circuit.AllBusNames():
+            ctx.Circuit.SetActiveBus(bus)
+            bus_nodes[bus.lower()] = tuple(n for n in ctx.Bus.Nodes() if 1 <= n <= 3)
+            bus_kv[bus.lower()] = ctx.Bus.kVBase()
+        self.bus_names = list(bus_nodes)
+        self.bus_kv_ln = bus_kv
+
+        # Monitored channels: every bus but the excluded ones.
+        monitored: list[Channel] = []
+        imbalance_buses, imbalance_rows = [], []
+        for bus, nodes in bus_nodes.items():
+            if bus in manifest.exclude_buses or not nodes or bus_kv[bus] <= 0:
+                continue
+            chans = self._bus_channels(bus, nodes, manifest.voltage)
+            if set(nodes) == {1, 2, 3}:
+                imbalance_buses.append(bus)
+                imbalance_rows.append([len(monitored) + k for k in range(3)])
+            monitored.extend(chans)
+        self.channels = monitored
+        self.imbalance_buses = imbalance_buses
+        self.imbalance_index = np.asarray(imbalance_rows, dtype=np.int64).reshape(-1, 3)
+        if len(imbalance_buses) == 0:
+            raise FeederError(f"feeder {self.name} has no three-phase bus to watch for imbalance")
+
+        # Loads (all of them follow profiles) and inverters (at the manifest's loads).
+        self.load_names: list[str] = [
+            n for n in ctx.Loads.AllNames() if not n.startswith(PV_PREFIX)
+        ]
+        kw, kvar = [], []
+        for name in self.load_names:
+            ctx.Loads.Name(name)
+            kw.append(ctx.Loads.kW())
+            kvar.append(ctx.Loads.kvar())
+        self.load_kw = np.asarray(kw)
+        self.load_kvar = np.asarray(kvar)
+        load_index = {n: i for i, n in enumerate(self.load_names)}
+
+        inv_channels: list[list[Channel]] = []
+        self.inverter_bus: list[str] = []
+        for inv in manifest.inverters:
+            ctx.Loads.Name(inv.load)
+            bus, nodes = _parse_bus(ctx.CktElement.BusNames()[0])
+            nodes = tuple(n for n in nodes if n != 0) or (1, 2, 3)[: ctx.Loads.Phases()]
+            delta = ctx.Loads.IsDelta()
+            if delta and len(nodes) == 2 and ctx.Loads.Phases() == 1:
+                chans = [self._channel(bus, nodes, ll=True)]
+            elif delta and len(nodes) == 3:
+                chans = [self._channel(bus, p, ll=True) for p in _LL_PAIRS]
+            else:  # wye: every phase terminal to neutral
+                chans = [self._channel(bus, (n,), ll=False) for n in nodes]
+            inv_channels.append(chans)
+            self.inverter_bus.append(bus)
+        self.inverter_load_index = np.asarray(
+            [load_index[inv.load] for inv in manifest.inverters], dtype=np.int64
+        )
+        self.inverter_phase = np.asarray(
+            [PHASE_INDEX[inv.phase] for inv in manifest.inverters], dtype=np.int64
+        )
+        self.n_inverters = len(manifest.inverters)
+
+        # One matrix for every channel: the monitored ones first, then the inverter terminals.
+        rows = list(monitored)
+        row_of = {(c.bus, c.nodes): i for i, c in enumerate(rows)}
+        avg = np.zeros((self.n_inverters, 0))
+        pairs = []
+        for k, chans in enumerate(inv_channels):
+            for ch in chans:
+                key = (ch.bus, ch.nodes)
+                if key not in row_of:
+                    row_of[key] = len(rows)
+                    rows.append(ch)
+                pairs.append((k, row_of[key], 1.0 / len(chans)))
+        avg = np.zeros((self.n_inverters, len(rows)))
+        for k, r, w in pairs:
+            avg[k, r] += w
+        self.all_channels = rows
+        self.n_monitored = len(monitored)
+        self.inverter_average = avg  # [N, C_all]: inverter voltage = average of its terminals
+        self.channel_matrix = self._matrix(rows)  # [C_all, nodes] complex, rows in 1/volt
+
+        self.source_pu = manifest.source_pu
+        self.edges = self._edges(ctx)
+        self.bus_xy = self._coords()
+        self.regulators = manifest.regulators
+
+    # -- helpers -------------------------------------------------------------------------
+    def _channel(self, bus: str, nodes: tuple[int, ...], *, ll: bool) -> Channel:
+        kv = self.bus_kv_ln[bus] * (math.sqrt(3.0) if ll else 1.0)
+        for n in nodes:
+            if f"{bus}.{n}" not in self._node_index:
+                raise FeederError(f"feeder {self.name}: node {bus}.{n} does not exist")
+        return Channel(bus=bus, nodes=tuple(nodes), base_v=kv * 1000.0)
+
+    def _bus_channels(self, bus: str, nodes: tuple[int, ...], voltage: str) -> list[Channel]:
+        if voltage == "ll" and len(nodes) >= 2:
+            pairs = [p for p in _LL_PAIRS if set(p) <= set(nodes)]
+            return [self._channel(bus, p, ll=True) for p in pairs]
+        return [self._channel(bus, (n,), ll=False) for n in sorted(nodes)]
+
+    def _matrix(self, rows: list[Channel]) -> np.ndarray:
+        m = np.zeros((len(rows), len(self.node_names)), dtype=np.complex128)
+        for r, ch in enumerate(rows):
+            sign = 1.0
+            for n in ch.nodes:
+                m[r, self._node_index[f"{ch.bus}.{n}"]] += sign / ch.base_v
+                sign = -1.0
+        return m
+
+    def _edges(self, ctx) -> list[tuple[str, str]]:
+        edges = []
+        for cls in ("Lines", "Transformers"):
+            api = getattr(ctx, cls)
+            i = api.First()
+            while i:
+                buses = [_parse_bus(b)[0] for b in ctx.CktElement.BusNames()]
+                edges.extend((buses[0], b) for b in buses[1:] if b != buses[0])
+                i = api.Next()
+        return edges
+
+    def _coords(self) -> np.ndarray:
+        xy = np.full((len(self.bus_names), 2), np.nan)
+        path = self.manifest.bus_coords
+        if path is None or not path.exists():
+            return xy
+        index = {b: i for i, b in enumerate(self.bus_names)}
+        for line in path.read_text().splitlines():
+            parts = line.replace(",", " ").split()
+            if len(parts) < 3 or parts[0].startswith(("!", "/")):
+                continue
+            try:
+                x, y = float(parts[1]), float(parts[2])
+            except ValueError:
+                continue
+            i = index.get(parts[0].lower())
+            if i is not None:
+                xy[i] = (x, y)
+        return xy
+
+    def monitored_voltages(self, v_nodes: np.ndarray) -> np.ndarray:
+        """Monitored channel magnitudes in pu from complex node voltages (numpy, [..., nodes])."""
+        return np.abs(v_nodes @ self.channel_matrix[: self.n_monitored].T)
+
+    def __repr__(self) -> str:
+        return (
+            f"Feeder({self.name!r}: {len(self.bus_names)} buses, {len(self.node_names)} nodes, "
+            f"{len(self.load_names)} loads, {self.n_inverters} inverters, "
+            f"{self.n_monitored} monitored {self.manifest.voltage.upper()} channels, "
+            f"{len(self.imbalance_buses)} three-phase buses)"
+        )
+
+
+@lru_cache(maxsize=8)
+def load_feeder(name: str) -> Feeder:
+    """The feeder called ``name`` (or a manifest path), compiled once per process."""
+    return Feeder(load_manifest(name))

@@ -1,0 +1,137 @@
+"""Write the feeder manifests ``feeders/<name>.toml`` from the upstream DSS files.
+
+Run once after changing the upstream data (``python feeders/make_manifests.py``); the
+manifests are committed. For every load of the circuit it lists one PV inverter and its
+phase; regulators with an active RegControl are solved once with controls on, then their taps
+are frozen (``set ControlMode=OFF``) at the solved positions, which the manifest records.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import opendssdirect
+
+HERE = Path(__file__).resolve().parent
+
+FEEDERS = {
+    "ieee13": dict(
+        title="IEEE 13-node test feeder (EPRI OpenDSS model; regulator taps frozen at the base case)",
+        master="electricdss-tst/13Bus/IEEE13Nodeckt.dss",
+        bus_coords="electricdss-tst/13Bus/IEEE13Node_BusXY.csv",
+        voltage="ln",
+        exclude=["sourcebus"],
+        source_pu=None,
+    ),
+    "ieee37": dict(
+        title="IEEE 37-node test feeder, PyCIGAR variant (3-wire delta, regulator control off, fixed taps)",
+        master="pycigar/ieee37busdata/ieee37.dss",
+        bus_coords="electricdss-tst/37Bus/IEEE37_BusXY.csv",
+        voltage="ll",
+        exclude=["sourcebus"],
+        source_pu=1.02,  # PyCIGAR's slack setting (model-facts.md, "Data and feeders")
+    ),
+    "ieee123": dict(
+        title="IEEE 123-node test feeder (EPRI OpenDSS model; taps at the published positions)",
+        master="electricdss-tst/123Bus/IEEE123Master.dss",
+        bus_coords="electricdss-tst/123Bus/BusCoords.dat",
+        voltage="ln",
+        exclude=["150"],
+        source_pu=None,
+        # Run_IEEE123Bus.DSS, second part: taps fixed to the published values.
+        taps={"reg1a": 7, "reg2a": -1, "reg3a": 0, "reg3c": -1, "reg4a": 8, "reg4b": 1, "reg4c": 5},
+    ),
+    "ieee8500": dict(
+        title="IEEE 8500-node test feeder, balanced loads (EPRI OpenDSS model; controls frozen at the base case)",
+        master="electricdss-tst/8500-Node/Master.dss",
+        bus_coords="electricdss-tst/8500-Node/Buscoords.dss",
+        voltage="ln",
+        exclude=["sourcebus"],
+        source_pu=None,
+    ),
+}
+
+TAP_STEP = 0.00625
+PHASE = {1: "a", 2: "b", 3: "c"}
+
+
+def _bus(spec: str) -> tuple[str, list[int]]:
+    name, *nodes = spec.lower().split(".")
+    return name, [int(n) for n in nodes if n != "0"]
+
+
+def _split_phase_letter(load: str) -> str:
+    """Phase of a split-phase secondary load, from the 8500 feeder's naming (``...B0`` -> b)."""
+    m = re.search(r"([abc])\d*$", load.lower())
+    if not m:
+        raise ValueError(f"cannot tell the primary phase of split-phase load {load!r}")
+    return m.group(1)
+
+
+def manifest_text(name: str, spec: dict) -> str:
+    ctx = opendssdirect.NewContext()
+    ctx.Basic.AllowChangeDir(False)
+    ctx.Text.Command(f'compile "{HERE / spec["master"]}"')
+    taps = dict(spec.get("taps", {}))
+    if taps:
+        for tr, steps in taps.items():
+            ctx.Transformers.Name(tr)
+            ctx.Transformers.Wdg(2)
+            ctx.Transformers.Tap(1 + TAP_STEP * steps)
+    else:
+        ctx.Solution.Solve()  # controls act: regulators and capacitors settle
+        i = ctx.RegControls.First()
+        while i:
+            tr = ctx.RegControls.Transformer().lower()
+            ctx.Transformers.Name(tr)
+            ctx.Transformers.Wdg(ctx.RegControls.Winding())
+            taps[tr] = round((ctx.Transformers.Tap() - 1.0) / TAP_STEP)
+            i = ctx.RegControls.Next()
+    regs = []
+    for tr, steps in taps.items():
+        ctx.Transformers.Name(tr)
+        bus, nodes = _bus(ctx.CktElement.BusNames()[0])
+        phase = PHASE.get(nodes[0], "a") if nodes else "abc"
+        regs.append((tr, phase, steps))
+
+    lines = [
+        f"# derbench feeder manifest, written by feeders/make_manifests.py from {spec['master']}",
+        f'name = "{name}"',
+        f'title = "{spec["title"]}"',
+        f'master = "{spec["master"]}"',
+        f'bus_coords = "{spec["bus_coords"]}"',
+        f'voltage = "{spec["voltage"]}"  # monitored voltages: "ll" line-to-line, "ln" line-to-neutral',
+        "exclude_buses = [" + ", ".join(f'"{b}"' for b in spec["exclude"]) + "]",
+    ]
+    if spec["source_pu"] is not None:
+        lines.append(f"source_pu = {spec['source_pu']}")
+    # Freeze regulator and capacitor controls: taps are fixed inside an episode.
+    lines.append('commands = ["set ControlMode=OFF"]')
+    lines.append("")
+    for tr, phase, steps in regs:
+        lines += ["[[regulators]]", f'transformer = "{tr}"', "winding = 2", f'phase = "{phase}"', f"tap = {steps}", ""]
+    i = ctx.Loads.First()
+    while i:
+        bus, nodes = _bus(ctx.CktElement.BusNames()[0])
+        phases = ctx.Loads.Phases()
+        if phases >= 3:
+            phase = "abc"
+        elif phases == 2 and not ctx.Loads.IsDelta():
+            phase = _split_phase_letter(ctx.Loads.Name())  # split-phase secondary (IEEE 8500)
+        else:
+            phase = PHASE[nodes[0]] if nodes else "abc"
+        lines += ["[[inverters]]", f'load = "{ctx.Loads.Name()}"', f'phase = "{phase}"', ""]
+        i = ctx.Loads.Next()
+    return "\n".join(lines)
+
+
+def main() -> None:
+    for name, spec in FEEDERS.items():
+        text = manifest_text(name, spec)
+        (HERE / f"{name}.toml").write_text(text)
+        print(f"wrote feeders/{name}.toml ({text.count('[[inverters]]')} inverters)")
+
+
+if __name__ == "__main__":
+    main()
