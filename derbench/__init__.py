@@ -5,6 +5,9 @@
 """
 
 from derbench.envs import EnvConfig, FeederEnv, Scenario, make_env
+from derbench.envs.gym import register_all as _register_gym
+
+_register_gym()  # gymnasium.make("derbench/IEEE37-Imbalance-v0")
 
 __all__ = ["EnvConfig", "FeederEnv", "Scenario", "make_env"]
 __version__ = "0.1.0"

@@ -44,7 +44,9 @@ def direction_seed(seed: int, index: int) -> int:
     """A well-mixed 63-bit generator seed for direction ``index`` of a run seeded ``seed``."""
     if index < 0:
         raise ValueError(f"direction index must be >= 0, got {index}")
-    state = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(seed) >> 32 & 0xFFFFFFFF, int(index)])
+    state = np.random.SeedSequence(
+        [int(seed) & 0xFFFFFFFF, int(seed) >> 32 & 0xFFFFFFFF, int(index)]
+    )
     return int(state.generate_state(1, np.uint64)[0]) & _SEED_MAX
 
 
@@ -150,7 +152,9 @@ class ARS:
         if not 1 <= b <= directions:
             raise ValueError(f"top_directions must be in 1..directions={directions}, got {b}")
         if scenarios_per_direction <= 0:
-            raise ValueError(f"scenarios_per_direction must be positive, got {scenarios_per_direction}")
+            raise ValueError(
+                f"scenarios_per_direction must be positive, got {scenarios_per_direction}"
+            )
         if noise <= 0 or step_size <= 0:
             raise ValueError(f"noise and step_size must be positive, got {noise} and {step_size}")
         if max_steps <= 0:
@@ -173,7 +177,9 @@ class ARS:
         self.seed = int(seed)
         params = list(policy.net.parameters())
         if optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(params, lr=step_size, betas=betas, eps=eps)
+            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
+                params, lr=step_size, betas=betas, eps=eps
+            )
         elif optimizer == "sgd":
             self.optimizer = torch.optim.SGD(params, lr=step_size)
         else:
@@ -195,7 +201,11 @@ class ARS:
     def scenario_seeds(self) -> Tensor:
         """``[2N * S]`` int64 seeds: fresh per iteration, shared by the two rows of a +/- pair."""
         seeds = torch.randint(
-            0, 2**31 - 1, (self.directions, 1, self.scenarios), generator=self.generator, dtype=torch.int64
+            0,
+            2**31 - 1,
+            (self.directions, 1, self.scenarios),
+            generator=self.generator,
+            dtype=torch.int64,
         )
         return seeds.expand(-1, 2, -1).reshape(-1)
 
@@ -206,11 +216,16 @@ class ARS:
         deltas = sample_directions(self.seed, indices, self.population.num_params)
         self.population.set_population(self.population_parameters(deltas))
         batch = run_episodes(
-            self.env, self._population_module, max_steps=self.max_steps, scenario_seeds=self.scenario_seeds()
+            self.env,
+            self._population_module,
+            max_steps=self.max_steps,
+            scenario_seeds=self.scenario_seeds(),
         )
         # Per member: mean over its S scenarios; members are interleaved (+, -) per direction.
         returns = batch.returns.reshape(2 * n, self.scenarios)
-        shifted = (batch.returns - self.reward_shift * batch.steps).reshape(2 * n, self.scenarios).mean(1)
+        shifted = (
+            (batch.returns - self.reward_shift * batch.steps).reshape(2 * n, self.scenarios).mean(1)
+        )
         g, info = ars_gradient(shifted[0::2], shifted[1::2], deltas, self.b)
         self.apply_ascent(g)
         if self.normalize_states:

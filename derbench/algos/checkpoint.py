@@ -24,11 +24,29 @@ from tensordict.nn import TensorDictModule
 
 from derbench.algos.policies import DeterministicPolicy, make_policy, to_module
 
-__all__ = ["POLICY_FORMAT", "atomic_save", "load_file", "load_policy", "policy_payload", "save_policy"]
+__all__ = [
+    "POLICY_FORMAT",
+    "atomic_save",
+    "load_file",
+    "load_policy",
+    "policy_payload",
+    "save_policy",
+]
 
 POLICY_FORMAT = "derbench.policy"
 POLICY_VERSION = 1
-_ARCH_KEYS = ("kind", "obs_dim", "action_dim", "hidden", "activation", "bias", "squash", "action_low", "action_high", "std_floor")
+_ARCH_KEYS = (
+    "kind",
+    "obs_dim",
+    "action_dim",
+    "hidden",
+    "activation",
+    "bias",
+    "squash",
+    "action_low",
+    "action_high",
+    "std_floor",
+)
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -63,7 +81,14 @@ def load_file(path: str | os.PathLike) -> Any:
         raise FileNotFoundError(f"no such file: {path}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError, OSError, ValueError) as err:
+    except (
+        RuntimeError,
+        EOFError,
+        zipfile.BadZipFile,
+        pickle.UnpicklingError,
+        OSError,
+        ValueError,
+    ) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"{path} is corrupt, truncated or not a derbench file ({first})") from None
 
@@ -83,7 +108,9 @@ def policy_payload(policy: DeterministicPolicy, metadata: dict[str, Any]) -> dic
     }
 
 
-def save_policy(path: str | os.PathLike, policy: DeterministicPolicy, metadata: dict[str, Any]) -> Path:
+def save_policy(
+    path: str | os.PathLike, policy: DeterministicPolicy, metadata: dict[str, Any]
+) -> Path:
     """Write a policy file atomically."""
     return atomic_save(policy_payload(policy, metadata), path)
 
@@ -112,17 +139,24 @@ def load_policy(
     missing = [k for k in _ARCH_KEYS if k not in arch]
     if missing:
         raise ValueError(f"{path}: malformed policy file (arch lacks {missing})")
-    checks = (("obs_dim", expect_obs_dim, arch["obs_dim"]), ("task", expect_task, meta.get("task")),
-              ("feeder", expect_feeder, meta.get("feeder")))
+    checks = (
+        ("obs_dim", expect_obs_dim, arch["obs_dim"]),
+        ("task", expect_task, meta.get("task")),
+        ("feeder", expect_feeder, meta.get("feeder")),
+    )
     for name, expected, actual in checks:
         if expected is not None and expected != actual:
-            raise ValueError(f"{path}: policy was trained for {name}={actual!r}, expected {expected!r}")
+            raise ValueError(
+                f"{path}: policy was trained for {name}={actual!r}, expected {expected!r}"
+            )
     try:
         policy = make_policy(arch)
         policy.load_state_dict(state, strict=True)
     except (RuntimeError, ValueError, TypeError, KeyError) as err:
         first = str(err).strip().splitlines()[0]
-        raise ValueError(f"{path}: policy weights do not match its architecture ({first})") from None
+        raise ValueError(
+            f"{path}: policy weights do not match its architecture ({first})"
+        ) from None
     policy.eval()
     meta = {**meta, "obs_dim": arch["obs_dim"], "action_dim": arch["action_dim"]}
     return to_module(policy), meta

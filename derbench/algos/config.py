@@ -182,7 +182,9 @@ class PPOConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _positive(self, "lr", "episodes_per_epoch", "update_epochs", "minibatch_size", "clip_epsilon")
+        _positive(
+            self, "lr", "episodes_per_epoch", "update_epochs", "minibatch_size", "clip_epsilon"
+        )
         for name in ("gamma", "lmbda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
@@ -191,21 +193,43 @@ class PPOConfig(TrainConfig):
             raise ValueError(f"hidden must be a list of positive sizes, got {self.hidden}")
 
 
-ALGOS: dict[str, type[TrainConfig]] = {"adam-ars": AdamARSConfig, "ars": ARSConfig, "ppo": PPOConfig}
+ALGOS: dict[str, type[TrainConfig]] = {
+    "adam-ars": AdamARSConfig,
+    "ars": ARSConfig,
+    "ppo": PPOConfig,
+}
 
-# The paper's appendix: Table 2 (oscillation) and Table 1 (imbalance). ``top_directions`` is not
-# stated in the paper; it uses the "-t" variant (b < N), and we keep the better half (b = N / 2).
+# The paper's appendix: Table 2 (oscillation) and Table 1 (imbalance); "episodes" there is the
+# number of directions N for ARS. Not stated in the paper: ``top_directions`` (it uses the "-t"
+# variant, b < N; we keep the better half, b = N / 2) and ``epochs`` (ARS converges in ~80 epochs,
+# PPO needs > 3x as many: 100 and 300).
+_OSC_ARS = dict(epochs=100, policy="linear", noise=1e-2, directions=8, top_directions=4)
+_IMB_ARS = dict(
+    epochs=100,
+    policy="mlp",
+    hidden=(16, 16),
+    activation="tanh",
+    noise=3e-2,
+    directions=16,
+    top_directions=8,
+)
+_PPO = dict(
+    epochs=300,
+    hidden=(16, 16),
+    activation="tanh",
+    lr=1e-3,
+    gamma=0.5,
+    lmbda=0.95,
+    clip_epsilon=0.1,
+    episodes_per_epoch=8,
+)
 _PAPER: dict[tuple[str, str], dict[str, Any]] = {
-    ("adam-ars", "oscillation"): dict(policy="linear", step_size=3e-3, noise=1e-2, directions=8, top_directions=4),
-    ("ars", "oscillation"): dict(policy="linear", step_size=3e-3, noise=1e-2, directions=8, top_directions=4),
-    ("adam-ars", "imbalance"): dict(
-        policy="mlp", hidden=(16, 16), activation="tanh", step_size=5e-2, noise=3e-2, directions=16, top_directions=8
-    ),
-    ("ars", "imbalance"): dict(
-        policy="mlp", hidden=(16, 16), activation="tanh", step_size=1e-2, noise=3e-2, directions=16, top_directions=8
-    ),
-    ("ppo", "oscillation"): dict(hidden=(16, 16), lr=1e-3, gamma=0.5, lmbda=0.95, clip_epsilon=0.1, episodes_per_epoch=8),
-    ("ppo", "imbalance"): dict(hidden=(16, 16), lr=1e-3, gamma=0.5, lmbda=0.95, clip_epsilon=0.1, episodes_per_epoch=8),
+    ("adam-ars", "oscillation"): dict(_OSC_ARS, step_size=3e-3),
+    ("ars", "oscillation"): dict(_OSC_ARS, step_size=3e-3),
+    ("adam-ars", "imbalance"): dict(_IMB_ARS, step_size=5e-2),
+    ("ars", "imbalance"): dict(_IMB_ARS, step_size=1e-2),
+    ("ppo", "oscillation"): dict(_PPO),
+    ("ppo", "imbalance"): dict(_PPO),
 }
 
 
@@ -286,7 +310,9 @@ def to_toml(cfg: TrainConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def load_toml(path: str | Path, *, section: str | None = None, algo: str | None = None) -> TrainConfig:
+def load_toml(
+    path: str | Path, *, section: str | None = None, algo: str | None = None
+) -> TrainConfig:
     """Read a config file: a flat file written by :func:`to_toml`, or one ``[section]`` of it."""
     path = Path(path)
     try:
@@ -334,7 +360,9 @@ def _coerce_value(key: str, value: Any, tp: Any) -> Any:
             return None
         raise ValueError(f"config field {key!r} expects {_type_name(tp)}, got None")
     tp = inner
-    bad = ValueError(f"config field {key!r} expects {_type_name(tp)}, got {value!r} ({type(value).__name__})")
+    bad = ValueError(
+        f"config field {key!r} expects {_type_name(tp)}, got {value!r} ({type(value).__name__})"
+    )
     origin = typing.get_origin(tp)
     if origin is Literal:
         if value not in typing.get_args(tp) or isinstance(value, bool):
@@ -379,7 +407,9 @@ def _parse_string(key: str, raw: str, tp: Any) -> Any:
     if origin is tuple:
         (elem, _ellipsis) = typing.get_args(tp)
         body = raw.strip("[]() ")
-        return tuple(_parse_string(key, part.strip(), elem) for part in body.split(",") if part.strip())
+        return tuple(
+            _parse_string(key, part.strip(), elem) for part in body.split(",") if part.strip()
+        )
     if tp is bool:
         lowered = raw.lower()
         if lowered in ("true", "1", "yes", "on"):
@@ -435,4 +465,3 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} to TOML")  # pragma: no cover
-

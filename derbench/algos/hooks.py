@@ -27,7 +27,15 @@ from derbench.algos.trainer import Trainer
 __all__ = ["CheckpointHook", "EvaluationHook", "LogHook", "METRIC_COLUMNS", "ProgressHook"]
 
 #: Columns that lead ``metrics.csv`` (algorithm-specific ones follow).
-METRIC_COLUMNS = ("epoch", "train/reward", "eval/reward", "eval/vo_max", "eval/vi_max", "time/epoch_s", "time/env_steps")
+METRIC_COLUMNS = (
+    "epoch",
+    "train/reward",
+    "eval/reward",
+    "eval/vo_max",
+    "eval/vi_max",
+    "time/epoch_s",
+    "time/env_steps",
+)
 
 
 class _Hook(TrainerHookBase):
@@ -57,7 +65,9 @@ class EvaluationHook(_Hook):
     (:func:`derbench.algos.rollout.evaluate_policy` bound to an evaluation env, typically).
     """
 
-    def __init__(self, evaluate_fn: Callable[[TensorDictModule], dict[str, float]], *, every: int = 1) -> None:
+    def __init__(
+        self, evaluate_fn: Callable[[TensorDictModule], dict[str, float]], *, every: int = 1
+    ) -> None:
         self.evaluate_fn = evaluate_fn
         self.every = int(every)
 
@@ -95,7 +105,11 @@ class LogHook(_Hook):
         with self.csv_path.open(newline="") as f:
             reader = csv.DictReader(f)
             self.columns = list(reader.fieldnames or [])
-            rows = [row for row in reader if row.get("epoch") and int(row["epoch"]) <= self.trainer.epoch]
+            rows = [
+                row
+                for row in reader
+                if row.get("epoch") and int(row["epoch"]) <= self.trainer.epoch
+            ]
         tmp = self.csv_path.with_suffix(".csv.tmp")
         with tmp.open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=self.columns)
@@ -131,7 +145,9 @@ class CheckpointHook(_Hook):
     carries ``metadata`` (algo, task, feeder, config) plus the epoch.
     """
 
-    def __init__(self, directory: str | Path, *, every: int = 1, metadata: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, directory: str | Path, *, every: int = 1, metadata: dict[str, Any] | None = None
+    ) -> None:
         self.directory = Path(directory)
         self.every = int(every)
         self.metadata = dict(metadata or {})
@@ -169,15 +185,22 @@ class ProgressHook(_Hook):
         from tqdm.auto import tqdm
 
         self.bar = tqdm(
-            total=self.trainer.epochs, initial=self.trainer.epoch, desc=self.desc, unit="epoch", disable=self.disable
+            total=self.trainer.epochs,
+            initial=self.trainer.epoch,
+            desc=self.desc,
+            unit="epoch",
+            disable=self.disable,
         )
 
     def post_epoch(self) -> None:
         if self.bar is None:
             return
         metrics = self.trainer.metrics
-        postfix = {k.split("/")[-1] if k != "eval/reward" else "eval": f"{metrics[k]:.4g}"
-                   for k in ("train/reward", "eval/reward") if k in metrics}
+        postfix = {
+            k.split("/")[-1] if k != "eval/reward" else "eval": f"{metrics[k]:.4g}"
+            for k in ("train/reward", "eval/reward")
+            if k in metrics
+        }
         self.bar.set_postfix(postfix, refresh=False)
         self.bar.update(1)
 

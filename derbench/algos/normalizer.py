@@ -64,7 +64,9 @@ class RunningNorm(nn.Module):
     def update(self, x: Tensor) -> None:
         """Fold a batch of states ``x`` (shape ``[..., dim]``) into the accumulator."""
         if x.shape[-1] != self.dim:
-            raise ValueError(f"expected states with last dimension {self.dim}, got {tuple(x.shape)}")
+            raise ValueError(
+                f"expected states with last dimension {self.dim}, got {tuple(x.shape)}"
+            )
         x = x.reshape(-1, self.dim).to(torch.float64)
         n = x.shape[0]
         if n == 0:

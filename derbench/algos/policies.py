@@ -64,7 +64,9 @@ def make_net(
     if kind not in ("linear", "mlp"):
         raise ValueError(f"unknown policy kind {kind!r}: expected 'linear' or 'mlp'")
     if activation not in ACTIVATIONS:
-        raise ValueError(f"unknown activation {activation!r}: expected one of {sorted(ACTIVATIONS)}")
+        raise ValueError(
+            f"unknown activation {activation!r}: expected one of {sorted(ACTIVATIONS)}"
+        )
     if kind == "linear":
         cells: list[int] = []
         bias = False if bias is None else bias
@@ -117,7 +119,11 @@ class DeterministicPolicy(nn.Module):
     """``observation -> action``: normaliser, network, squash (see the module docstring)."""
 
     def __init__(
-        self, normalizer: RunningNorm, net: nn.Module, squash: ActionSquash, arch: dict[str, Any] | None = None
+        self,
+        normalizer: RunningNorm,
+        net: nn.Module,
+        squash: ActionSquash,
+        arch: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.arch = arch  # the policy_arch() dict it was built from (needed to save it)
@@ -175,7 +181,9 @@ def make_policy(arch: dict[str, Any], *, zero_init: bool = True) -> Deterministi
         zero_init=zero_init,
     )
     norm = RunningNorm(arch["obs_dim"], std_floor=arch["std_floor"])
-    squash = ActionSquash(torch.tensor(arch["action_low"]), torch.tensor(arch["action_high"]), arch["squash"])
+    squash = ActionSquash(
+        torch.tensor(arch["action_low"]), torch.tensor(arch["action_high"]), arch["squash"]
+    )
     return DeterministicPolicy(norm, net, squash, arch=dict(arch))
 
 
@@ -201,18 +209,24 @@ class PopulationPolicy(nn.Module):
         self._layers: list[tuple[str, Any]] = []
         for module in list(policy.net.children()) or [policy.net]:
             if isinstance(module, nn.Linear):
-                self._layers.append(("linear", (module.out_features, module.in_features, module.bias is not None)))
+                self._layers.append(
+                    ("linear", (module.out_features, module.in_features, module.bias is not None))
+                )
             elif isinstance(module, _ELEMENTWISE):
                 self._layers.append(("act", module))
             else:
-                raise TypeError(f"PopulationPolicy supports Linear and elementwise layers, got {module}")
+                raise TypeError(
+                    f"PopulationPolicy supports Linear and elementwise layers, got {module}"
+                )
         self.num_params = policy.num_params
         self.theta: Tensor | None = None
 
     def set_population(self, theta: Tensor) -> None:
         """Set the ``[P, n_params]`` parameter matrix used by the next forward calls."""
         if theta.ndim != 2 or theta.shape[1] != self.num_params:
-            raise ValueError(f"expected a [P, {self.num_params}] parameter matrix, got {tuple(theta.shape)}")
+            raise ValueError(
+                f"expected a [P, {self.num_params}] parameter matrix, got {tuple(theta.shape)}"
+            )
         self.theta = theta
 
     def forward(self, observation: Tensor) -> Tensor:

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
@@ -80,17 +81,25 @@ class PPO:
         low, high = action_spec.space.low.flatten(), action_spec.space.high.flatten()
         obs_dim = env.observation_spec["observation"].shape[-1]
         self.arch = policy_arch(
-            kind="mlp", obs_dim=obs_dim, action_low=low, action_high=high, hidden=hidden,
-            activation=activation, squash="tanh",
+            kind="mlp",
+            obs_dim=obs_dim,
+            action_low=low,
+            action_high=high,
+            hidden=hidden,
+            activation=activation,
+            squash="tanh",
         )
         # Deterministic view (tanh(loc) in the bounds); its net is the actor's loc network.
         self.policy = make_policy(self.arch, zero_init=False)
         loc_net = TensorDictModule(
-            nn.Sequential(self.policy.normalizer, self.policy.net), in_keys=["observation"], out_keys=["loc"]
+            nn.Sequential(self.policy.normalizer, self.policy.net),
+            in_keys=["observation"],
+            out_keys=["loc"],
         )
         scale = TensorDictModule(
             AddStateIndependentNormalScale(low.numel(), init_value=init_log_std),
-            in_keys=["loc"], out_keys=["loc", "scale"],
+            in_keys=["loc"],
+            out_keys=["loc", "scale"],
         )
         self.actor = ProbabilisticActor(
             TensorDictSequential(loc_net, scale),
@@ -101,18 +110,29 @@ class PPO:
             return_log_prob=True,
         )
         self.critic = ValueOperator(
-            MLP(in_features=obs_dim, out_features=1, num_cells=list(hidden), activation_class=ACTIVATIONS[activation]),
+            MLP(
+                in_features=obs_dim,
+                out_features=1,
+                num_cells=list(hidden),
+                activation_class=ACTIVATIONS[activation],
+            ),
             in_keys=["observation"],
         )
         self.advantage = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic, average_gae=False)
         self.loss = ClipPPOLoss(
-            self.actor, self.critic, clip_epsilon=clip_epsilon, entropy_coeff=entropy_coeff,
-            critic_coeff=critic_coeff, normalize_advantage=True,
+            self.actor,
+            self.critic,
+            clip_epsilon=clip_epsilon,
+            entropy_coeff=entropy_coeff,
+            critic_coeff=critic_coeff,
+            normalize_advantage=True,
         )
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=lr)
         self.frames_per_batch = env.batch_size.numel() * int(episode_steps)
         if minibatch_size > self.frames_per_batch:
-            raise ValueError(f"minibatch_size {minibatch_size} exceeds the {self.frames_per_batch} frames of an epoch")
+            raise ValueError(
+                f"minibatch_size {minibatch_size} exceeds the {self.frames_per_batch} frames of an epoch"
+            )
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(self.frames_per_batch),
             sampler=SamplerWithoutReplacement(drop_last=True),
@@ -123,21 +143,24 @@ class PPO:
         self.max_grad_norm = float(max_grad_norm)
         self.iteration = 0
         self.env_steps = 0
-        self._batches = None  # the collector's iterator, built on the first step (after a resume)
 
-    def _next_batch(self):
-        if self._batches is None:
-            collector = Collector(
-                self.env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
-                reset_at_each_iter=True,
-            )
-            self._collector = collector
-            self._batches = iter(collector)
-        return next(self._batches)
+    def _collect(self) -> TensorDictBase:
+        """One epoch of episodes from a fresh :class:`Collector` (so a resumed run replays exactly)."""
+        collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=self.frames_per_batch,
+            total_frames=self.frames_per_batch,
+            auto_register_policy_transforms=False,  # a feed-forward policy needs no InitTracker
+        )
+        try:
+            return next(iter(collector))
+        finally:
+            collector.shutdown(close_env=False)
 
     def step(self) -> dict[str, float]:
         """Collect one epoch of episodes and run the PPO updates on it."""
-        batch = self._next_batch()
+        batch = self._collect()
         with torch.no_grad():
             self.advantage(batch)
         episodes = max(1, int(batch["next", "done"].sum()))

@@ -26,8 +26,10 @@ class EpisodeBatch:
     def __init__(self, rollout: TensorDictBase) -> None:
         self.rollout = rollout  # shape [B, T]
         done = rollout["next", "done"].reshape(*rollout.shape[:2], -1).any(-1)
+        done_at_start = rollout["done"].reshape(*rollout.shape[:2], -1).any(-1)[:, :1]
         seen = done.long().cumsum(-1) - done.long()
-        self.alive: Tensor = seen == 0  # [B, T]: steps up to and including the first done
+        # [B, T]: steps up to and including the row's first done (none if done straight after reset)
+        self.alive: Tensor = (seen == 0) & ~done_at_start
         reward = rollout["next", "reward"].reshape(*rollout.shape[:2], -1).sum(-1)
         self.returns: Tensor = (reward * self.alive).sum(-1)  # [B]
         self.steps: Tensor = self.alive.sum(-1)  # [B]
@@ -61,18 +63,25 @@ def run_episodes(
     """Reset every row of ``env`` (to ``scenario_seeds`` when given) and roll one episode.
 
     ``env`` must have a one-dimensional batch size ``[B]``; ``scenario_seeds`` is int64 ``[B]``.
-    The rollout stops at ``max_steps`` or when any row is done (rows of the feeder env finish
-    together).
+    The rollout stops at ``max_steps`` or when every row is done; a row that is done earlier
+    (e.g. a failed power flow) keeps being stepped but its later steps are masked out.
     """
     if len(env.batch_size) != 1:
-        raise ValueError(f"run_episodes needs an env with batch size [B], got {tuple(env.batch_size)}")
+        raise ValueError(
+            f"run_episodes needs an env with batch size [B], got {tuple(env.batch_size)}"
+        )
     if scenario_seeds is None:
         td = env.reset()
     else:
         seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64).reshape(env.batch_size)
         td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
     rollout = env.rollout(
-        max_steps, policy, auto_reset=False, tensordict=td, break_when_any_done=True
+        max_steps,
+        policy,
+        auto_reset=False,
+        tensordict=td,
+        break_when_any_done=False,
+        break_when_all_done=True,
     )
     return EpisodeBatch(rollout)
 

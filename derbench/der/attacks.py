@@ -83,9 +83,11 @@ class AttackState:
         ``v_inv`` are the inverters' raw voltages of this second; ``vo_worst``/``vi_worst`` the
         feeder's worst observer values; only ``active`` rows move.
         """
-        self.v_hist[self._rows, t.remainder(self.window_s)] = torch.where(
-            active.view(-1, 1), v_inv, self.v_hist[self._rows, t.remainder(self.window_s)]
-        )
+        slot = t.remainder(self.window_s)
+        self.v_hist[self._rows, slot] = torch.where(active.view(-1, 1), v_inv, self.v_hist[self._rows, slot])
+        due = active & ((t >= self.start) & ~self.launched & (self.kind != NONE) | self.launched & (t >= self.end))
+        if not self.rearm and not bool(due.any()):
+            return self._rows[:0], None
         launch = active & (self.kind != NONE) & ~self.launched & (t >= self.start)
         stop = active & self.launched & (t >= self.end)
         recentre = torch.zeros_like(launch)

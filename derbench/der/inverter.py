@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 
 from derbench.der.curves import volt_var_volt_watt
-from derbench.der.filters import lowpass
+from derbench.der.filters import LowPass
 
 DEFEND, ATTACK = 0, 1
 
@@ -38,10 +38,11 @@ class InverterBank:
         device: torch.device | str = "cpu",
     ):
         self.n, self.n_inv, self.dt = n, n_inv, dt
-        self.w_meas = w_meas
+        self.meas_filter = LowPass(w_meas, dt)
         z = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
         # output filter constant per (row, inverter): randomisable per scenario
         self.w_out = torch.full((n, 1, n_inv), w_out, dtype=dtype, device=device)
+        self.out_filter = LowPass(self.w_out, dt)
         self.share = z(n, 2, 1)  # capacity fraction of each part
         self.eta = z(n, 2, n_inv, 5)
         self.v_in = z(n, n_inv)  # last raw voltage (filter memory)
@@ -66,6 +67,7 @@ class InverterBank:
         self.eta[rows] = eta
         if w_out is not None:
             self.w_out[rows] = w_out.view(-1, 1, self.n_inv)
+            self.out_filter = LowPass(self.w_out, self.dt)
         self.v_in[rows] = v
         self.v_hat[rows] = v
         up, uq = self._setpoints(rows, v, p_avail, s_rated)
@@ -79,16 +81,20 @@ class InverterBank:
         )
 
     def step(
-        self, v: torch.Tensor, p_avail: torch.Tensor, s_rated: torch.Tensor, active: torch.Tensor
+        self, v: torch.Tensor, p_avail: torch.Tensor, s_rated: torch.Tensor,
+        active: torch.Tensor | None = None,
     ) -> None:
-        """Advance the rows where ``active`` (bool [n]) by one second under voltages ``v``."""
-        v_hat = lowpass(v, self.v_in, self.v_hat, self.w_meas, self.dt)
+        """Advance the rows where ``active`` (bool [n]; None: all) by one second under ``v``."""
+        v_hat = self.meas_filter(v, self.v_in, self.v_hat)
         share = self.share
         up, uq = volt_var_volt_watt(
             v_hat.unsqueeze(1), self.eta, p_avail.unsqueeze(1) * share, s_rated.unsqueeze(1) * share
         )
-        p = lowpass(up, self.u_p, self.p, self.w_out, self.dt)
-        q = lowpass(uq, self.u_q, self.q, self.w_out, self.dt)
+        p = self.out_filter(up, self.u_p, self.p)
+        q = self.out_filter(uq, self.u_q, self.q)
+        if active is None:
+            self.v_in, self.v_hat, self.u_p, self.u_q, self.p, self.q = v, v_hat, up, uq, p, q
+            return
         m1, m2 = active.view(-1, 1), active.view(-1, 1, 1)
         self.v_in = torch.where(m1, v, self.v_in)
         self.v_hat = torch.where(m1, v_hat, self.v_hat)

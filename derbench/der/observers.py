@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from derbench.der.filters import highpass, lowpass
+from derbench.der.filters import HighPass, LowPass
 
 
 class OscillationObserver:
@@ -32,7 +32,8 @@ class OscillationObserver:
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
     ):
-        self.h, self.c, self.l, self.gain, self.dt = h, c, l, gain, dt
+        self.c, self.gain = c, gain
+        self.hp, self.lp_filter = HighPass(h, dt), LowPass(l, dt)
         z = lambda: torch.zeros(n, channels, dtype=dtype, device=device)  # noqa: E731
         self.x, self.psi, self.s, self.lp = z(), z(), z(), z()
 
@@ -43,11 +44,14 @@ class OscillationObserver:
         self.s[rows] = 0.0
         self.lp[rows] = 0.0
 
-    def step(self, v: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        """Advance by one second; returns VO per channel ``[n, channels]``."""
-        psi = highpass(v, self.x, self.psi, self.h, self.dt)
-        s = self.c * psi * psi
-        lp = lowpass(s, self.s, self.lp, self.l, self.dt)
+    def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        """Advance the ``active`` rows (None: all) by one second; returns VO ``[n, channels]``."""
+        psi = self.hp(v, self.x, self.psi)
+        s = psi.square().mul_(self.c)
+        lp = self.lp_filter(s, self.s, self.lp)
+        if active is None:
+            self.x, self.psi, self.s, self.lp = v, psi, s, lp
+            return self.gain * lp
         m = active.view(-1, 1)
         self.x = torch.where(m, v, self.x)
         self.psi = torch.where(m, psi, self.psi)

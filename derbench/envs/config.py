@@ -54,6 +54,8 @@ class EnvConfig:
     """Training range of the scenario's PV scaling (evaluation: 1)."""
     tap_range: int = 2
     """Training: one random regulator phase moves by up to this many tap steps (0.625 %)."""
+    freeze_profile: bool = False
+    """Hold loads and PV at the first second of the window (steady-state studies, tests)."""
 
     # --- inverters -----------------------------------------------------------------------
     eta_default: tuple[float, ...] = (0.98, 1.01, 1.01, 1.04, 1.07)
@@ -90,6 +92,9 @@ class EnvConfig:
     """Weight of each phase's offset magnitude |a_phi|."""
     s_p: float = 1.0
     """Weight of the mean squared active-power curtailment of defending inverters."""
+    failure_penalty: float = 500.0
+    """Charged once on the step whose power flow fails, more than a whole undefended episode
+    costs (~140 on IEEE 37), so no policy gains by ending episodes early."""
 
     # --- solver ------------------------------------------------------------------------
     tolerance: float = 1e-6

@@ -12,7 +12,9 @@ force, v the phase voltages of the worst-imbalance bus.
 Reward (paper eq. (rt)):
     r = -(s_u vi + s_y vo + s_a sum_phi 1[a_phi != a'_phi] + s_0 sum_phi |a_phi|
           + s_p mean_j (1 - p_j / p_j_max)^2)
-Diagnostics that are not part of the observation sit under ``"info"``.
+A step whose power flow fails ends the episode (truncated, ``info/converged`` False) and
+costs ``failure_penalty``. Diagnostics that are not part of the observation sit under
+``"info"``.
 """
 
 from __future__ import annotations
@@ -89,7 +91,9 @@ class FeederEnv(EnvBase):
         **overrides,
     ):
         batch_size = torch.Size(batch_size or ())
-        super().__init__(device=device, batch_size=batch_size)
+        # A scenario whose first power flow fails is reported done (truncated, not converged)
+        # straight after reset, so that outcome must be allowed.
+        super().__init__(device=device, batch_size=batch_size, allow_done_after_reset=True)
         if task not in TASKS + ("none",):
             raise ValueError(f"unknown task {task!r}; choose from {TASKS + ('none',)}")
         self.cfg = EnvConfig.from_overrides(config, **overrides)
@@ -175,7 +179,7 @@ class FeederEnv(EnvBase):
         reward = -(
             c.s_u * stats.vi_end + c.s_y * stats.vo_max + c.s_a * changed
             + c.s_0 * action.abs().sum(-1) + c.s_p * stats.curtail
-        )
+        ) - c.failure_penalty * (~stats.converged).double()
         self._prev_action = torch.where(running.view(-1, 1), action.float(), self._prev_action)
         return self._output(stats, reward=reward)
 

@@ -11,6 +11,9 @@ flow and keeps its state. One simulated second:
 4. channel voltages -> VO per channel, VI per three-phase bus, inverter terminal voltages;
 5. the attack records the second and may (re)write the attacker breakpoints;
 6. the inverters' filters and curves produce the P/Q for the next second.
+
+The common case — every row active — skips all masking (``active=None`` below), which
+keeps the per-second tensor work small next to the power flow.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.feeder import Feeder
 from derbench.grid.profiles import derive_profiles
 
-INIT_ITERATIONS = 8  # power flows to find the static operating point before the warm-up
+INIT_ITERATIONS = 8  # damped power flows to find the static operating point before the warm-up
 Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
 
 
@@ -42,6 +45,13 @@ def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: in
         x = ((x ^ (x >> 16)) * 0x45D9F3B) & 0xFFFFFFFF
     x = x ^ (x >> 16)
     return x.remainder(high + 1)
+
+
+def _where(mask: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` on the rows of ``mask`` (all rows when None), ``old`` elsewhere."""
+    if mask is None:
+        return new
+    return torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)
 
 
 @dataclass
@@ -81,20 +91,26 @@ class FeederSimulator:
         f64 = dict(dtype=torch.float64, device=device)
         n_inv = self.n_inv = feeder.n_inverters
 
+        # Profiles, time-major ([T, L] / [T, N]) so one second's values are one row.
         prof = derive_profiles(feeder.name, len(feeder.load_names))
         self.profile_length = prof.length
-        self.load_shape = torch.as_tensor(prof.load, **f64)  # [L, T]
         inv_load = torch.as_tensor(feeder.inverter_load_index, device=device)
-        self.pv_shape = torch.as_tensor(prof.pv, **f64)[inv_load]  # [N, T]
+        self.load_shape = torch.as_tensor(prof.load.T.copy(), **f64)
+        self.pv_shape = torch.as_tensor(prof.pv.T.copy(), **f64)[:, inv_load].contiguous()
         self.load_kw_nom = torch.as_tensor(feeder.load_kw, **f64)
-        self.load_kvar_nom = torch.as_tensor(feeder.load_kvar, **f64)
+        # each load keeps its nominal power factor (IEEE 37: kvar/kW 0.47-0.5, pf ~0.9)
+        self.load_q_ratio = torch.as_tensor(feeder.load_kvar, **f64) / self.load_kw_nom.clamp_min(1e-9)
         self.pv_peak = self.load_kw_nom[inv_load]  # peak PV = 100 % of the load's nominal kW
+
         self.phase = torch.as_tensor(feeder.inverter_phase, device=device)
         onehot = torch.zeros(n_inv, 4, **f64)
         onehot[torch.arange(n_inv), self.phase] = 1.0
         self.phase_matrix = onehot[:, :3] + onehot[:, 3:] / 3.0  # [N, 3], three-phase split evenly
         self.single_phase = (self.phase < 3).to(torch.float64)
-        self.channel_matrix_t = torch.as_tensor(feeder.channel_matrix.T, dtype=torch.complex128, device=device)
+        # The channel matrix is real (+-1/base), so |M V| needs two real matmuls, not a complex one.
+        if abs(feeder.channel_matrix.imag).max() > 0:
+            raise ValueError("channel matrix must be real")
+        self.channel_matrix_t = torch.as_tensor(feeder.channel_matrix.real.T.copy(), **f64)
         self.inverter_average_t = torch.as_tensor(feeder.inverter_average.T, **f64)
         self.n_monitored = feeder.n_monitored
         self.imb_index = torch.as_tensor(feeder.imbalance_index, device=device)
@@ -111,31 +127,35 @@ class FeederSimulator:
         )
         li = lambda v=0: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
         self.t, self.start, self.seed, self.decision = li(), li(), li(), li()
-        self.load_scale, self.pv_scale, self.share = (torch.ones(n, **f64) for _ in range(3))
+        self.share = torch.zeros(n, **f64)
+        self.load_base = self.load_kw_nom.expand(n, -1).clone()  # nominal kW x scenario scale
+        self.pv_base = self.pv_peak.expand(n, -1).clone()  # peak PV x scenario scale
+        self.s_rated = config.sbar_ratio * self.pv_base  # Sbar = 1.1 x peak PV
         self.offsets = torch.zeros(n, 3, **f64)  # the agent's present target offsets
         self.eta_pending = self.eta_default.expand(n, -1, -1).clone()
-        self.switch_at = li().view(n, 1).expand(n, n_inv).clone()
+        self.switch_at = torch.zeros(n, n_inv, dtype=torch.long, device=device)
+        self._switch_seconds = 0  # seconds left in which a delayed setting may still be due
         self.failed = torch.zeros(n, dtype=torch.bool, device=device)
         self.scenarios: list[Scenario | None] = [None] * n
         self.second_hooks: list[Callable[[TensorDict], None]] = []
-        self.snap: dict | None = None  # latest per-second quantities, [n, ...] each
-        self._all = torch.arange(n, device=device)
+        self.snap: dict = {}  # latest per-second quantities, [n, ...] each
 
     # ---------------------------------------------------------------------------------
     def _inputs(self, t: torch.Tensor):
-        """Loads, available PV and ratings at controlled second ``t`` ([n])."""
-        idx = (self.start + self.cfg.warmup_s + t).clamp(0, self.profile_length - 1)
-        load_kw = self.load_kw_nom * self.load_scale.view(-1, 1) * self.load_shape[:, idx].T
-        load_kvar = load_kw * (self.load_kvar_nom / self.load_kw_nom.clamp_min(1e-9))
-        p_avail = self.pv_peak * self.pv_scale.view(-1, 1) * self.pv_shape[:, idx].T
-        s_rated = self.cfg.sbar_ratio * self.pv_peak * self.pv_scale.view(-1, 1)
-        return load_kw, load_kvar, p_avail, s_rated
+        """Loads and available PV at controlled second ``t`` ([n])."""
+        offset = 0 if self.cfg.freeze_profile else self.cfg.warmup_s + t
+        idx = (self.start + offset).clamp_(0, self.profile_length - 1)
+        load_kw = self.load_base * self.load_shape[idx]
+        return load_kw, load_kw * self.load_q_ratio, self.pv_base * self.pv_shape[idx]
 
-    def _solve(self, t, rows):
-        load_kw, load_kvar, p_avail, s_rated = self._inputs(t)
+    def _solve(self, t: torch.Tensor, rows: torch.Tensor | None):
+        """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail."""
+        load_kw, load_kvar, p_avail = self._inputs(t)
         v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
-        vmag = (v_nodes.to(self.device) @ self.channel_matrix_t).abs()
-        return vmag, ok.to(self.device), p_avail, s_rated
+        parts = torch.view_as_real(v_nodes.to(self.device)).transpose(1, 2).reshape(2 * self.n, -1)
+        re_im = (parts @ self.channel_matrix_t).view(self.n, 2, -1)  # real and imaginary parts
+        vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
+        return vmag, ok.to(self.device), p_avail
 
     def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
         """Start ``rows`` on ``scenarios``: static operating point, then the warm-up."""
@@ -146,9 +166,10 @@ class FeederSimulator:
         col = lambda attr, dtype: torch.tensor([getattr(s, attr) for s in scenarios], dtype=dtype, device=dev)  # noqa: E731
         self.start[rows] = col("profile_start", torch.long)
         self.seed[rows] = col("seed", torch.long)
-        self.load_scale[rows] = col("load_scale", torch.float64)
-        self.pv_scale[rows] = col("pv_scale", torch.float64)
         self.share[rows] = col("share", torch.float64)
+        self.load_base[rows] = self.load_kw_nom * col("load_scale", torch.float64).view(-1, 1)
+        self.pv_base[rows] = self.pv_peak * col("pv_scale", torch.float64).view(-1, 1)
+        self.s_rated[rows] = cfg.sbar_ratio * self.pv_base[rows]
         if len(self.feeder.regulators):
             self.backend.set_taps(rows.cpu(), torch.tensor([s.taps for s in scenarios], dtype=torch.long))
         self.t[rows] = -cfg.warmup_s
@@ -168,26 +189,25 @@ class FeederSimulator:
         # loop gain of the default curves can exceed 1 on a heavily loaded feeder).
         mask = torch.zeros(self.n, dtype=torch.bool, device=dev)
         mask[rows] = True
-        _, _, p_avail, s_rated = self._inputs(self.t)
+        _, _, p_avail = self._inputs(self.t)
         v_inv = torch.ones(len(rows), self.n_inv, dtype=torch.float64, device=dev)
-        for _ in range(INIT_ITERATIONS):
+        for k in range(INIT_ITERATIONS + 1):
             self.bank.reset(
                 rows, attacked_share=self.share[rows], eta=eta, v=v_inv,
-                p_avail=p_avail[rows], s_rated=s_rated[rows], w_out=w_out,
+                p_avail=p_avail[rows], s_rated=self.s_rated[rows], w_out=w_out,
             )
-            vmag, ok, _, _ = self._solve(self.t, rows.cpu())
+            if k == INIT_ITERATIONS:
+                break
+            vmag, ok, _ = self._solve(self.t, rows.cpu())
             v_inv = 0.5 * v_inv + 0.5 * (vmag @ self.inverter_average_t)[rows]
-        self.bank.reset(
-            rows, attacked_share=self.share[rows], eta=eta, v=v_inv,
-            p_avail=p_avail[rows], s_rated=s_rated[rows], w_out=w_out,
-        )
         self.failed[rows] = ~ok[rows]
-        self.vo_obs.reset(rows, vmag[rows, : self.n_monitored])
+        v_mon = vmag[:, : self.n_monitored]
+        self.vo_obs.reset(rows, v_mon[rows])
         kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
         end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
         self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
-        v_mon = vmag[:, : self.n_monitored]
-        self._snapshot(mask, v_mon, self.vo_obs.value, imbalance(v_mon[:, self.imb_index]), p_avail, s_rated)
+        vi_bus = imbalance(v_mon[:, self.imb_index])
+        self._snapshot(mask, v_mon, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail)
         if cfg.warmup_s:
             self.run(mask, cfg.warmup_s, record=False)
             # The VO observer starts at rest with the controlled episode, so the warm-up's
@@ -207,6 +227,7 @@ class FeederSimulator:
         self.eta_pending = torch.where(m.unsqueeze(-1), new_eta, self.eta_pending)
         self.switch_at = torch.where(m, self.t.view(-1, 1) + delay, self.switch_at)
         self.decision = torch.where(rows_mask, self.decision + 1, self.decision)
+        self._switch_seconds = self.cfg.delay_max_s + 1
 
     # ---------------------------------------------------------------------------------
     def run(self, rows_mask: torch.Tensor, seconds: int, *, record: bool = True) -> StepStats:
@@ -223,52 +244,55 @@ class FeederSimulator:
         done_s = torch.zeros_like(remaining)
         for _ in range(int(remaining.max())):
             active = (done_s < remaining) & ~self.failed
-            if not active.any():
+            all_on = bool(active.all())
+            if not all_on and not bool(active.any()):
                 break
-            due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
-            self.bank.eta[:, DEFEND] = torch.where(
-                due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND]
-            )
-            vmag, ok, p_avail, s_rated = self._solve(self.t, active.nonzero().flatten().cpu())
-            newly_failed = active & ~ok
-            converged &= ~newly_failed
-            self.failed |= newly_failed
-            active = active & ok
+            if self._switch_seconds > 0:  # a delayed defending setting may be due
+                due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
+                self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
+                self._switch_seconds -= 1
+            vmag, ok, p_avail = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
+            if not bool(ok.all()):
+                newly_failed = active & ~ok
+                converged &= ~newly_failed
+                self.failed |= newly_failed
+                active = active & ok
+                all_on = False
+            every = None if all_on else active  # None: no masking needed
             v_mon = vmag[:, : self.n_monitored]
             v_inv = vmag @ self.inverter_average_t
-            vo = self.vo_obs.step(v_mon, active)
+            vo = self.vo_obs.step(v_mon, every)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
             vi_worst, worst_bus = vi_bus.max(dim=-1)
             changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
             if eta_att is not None:
                 self.bank.eta[changed, ATTACK] = eta_att
-            self.bank.step(v_inv, p_avail, s_rated, active)
-            self._snapshot(active, v_mon, vo, vi_bus, p_avail, s_rated)
-            vo_max = torch.where(active, torch.maximum(vo_max, vo_worst), vo_max)
-            vi_max = torch.where(active, torch.maximum(vi_max, vi_worst), vi_max)
+            self.bank.step(v_inv, p_avail, self.s_rated, every)
+            self._snapshot(every, v_mon, vo, vi_bus, vi_worst, worst_bus, p_avail)
+            vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
+            vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
             if record and self.second_hooks:
                 self._emit(active)
-            self.t = torch.where(active, self.t + 1, self.t)
-            done_s = done_s + active.long()
+            step = active.long()
+            self.t += step
+            done_s += step
         return self._stats(vo_max, vi_max, converged, done_s)
 
     # ---------------------------------------------------------------------------------
-    def _snapshot(self, mask, v_mon, vo, vi_bus, p_avail, s_rated) -> None:
-        """Keep the latest second's quantities of the rows in ``mask``."""
-        vi_worst, worst_bus = vi_bus.max(dim=-1)
-        v_bus = v_mon[:, self.imb_index][torch.arange(self.n, device=self.device), worst_bus]
-        new = dict(
-            v_mon=v_mon, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
-            worst_bus=worst_bus, v_bus=v_bus, p_avail=p_avail, s_rated=s_rated,
-            attack_on=self.attack.active(self.t),
-        )
-        if self.snap is None:
+    def _snapshot(self, mask, v_mon, vo, vi_bus, vi_worst, worst_bus, p_avail) -> None:
+        """Keep the latest second's quantities of the rows in ``mask`` (None: all rows)."""
+        new = dict(v_mon=v_mon, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
+                   worst_bus=worst_bus, p_avail=p_avail)
+        if not self.snap or mask is None:
             self.snap = new
-            return
-        for k, v in new.items():
-            m = mask.view(-1, *([1] * (v.dim() - 1)))
-            self.snap[k] = torch.where(m, v, self.snap[k])
+        else:
+            self.snap = {k: _where(mask, v, self.snap[k]) for k, v in new.items()}
+
+    def worst_bus_voltages(self) -> torch.Tensor:
+        """[n, 3] phase voltages of each row's worst-imbalance bus at its latest second."""
+        bus = self.imb_index[self.snap["worst_bus"]]  # [n, 3] channel indices
+        return self.snap["v_mon"].gather(1, bus)
 
     def _phase_totals(self, x: torch.Tensor) -> torch.Tensor:
         """Per-phase totals of a per-inverter quantity, injection positive."""
@@ -281,14 +305,14 @@ class FeederSimulator:
         sun = p_max > 1e-6
         ratio = torch.where(sun, -bank.p[:, DEFEND] / p_max.clamp_min(1e-9), 1.0)
         curtail = ((1.0 - ratio) ** 2 * sun).sum(-1) / sun.sum(-1).clamp_min(1)
-        s_def = snap["s_rated"] * share_def
+        s_def = self.s_rated * share_def
         q_nom = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt().mean(-1) * Q_NORM
         return StepStats(
             vo_max=vo_max, vi_max=vi_max, vo_end=snap["vo_worst"], vi_end=snap["vi_worst"],
-            v_bus=snap["v_bus"],
+            v_bus=self.worst_bus_voltages(),
             p_def=self._phase_totals(bank.p[:, DEFEND]), q_def=self._phase_totals(bank.q[:, DEFEND]),
             p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
-            curtail=curtail, q_avail_nom=q_nom, attack_active=snap["attack_on"],
+            curtail=curtail, q_avail_nom=q_nom, attack_active=self.attack.active(self.t - 1),
             converged=converged, seconds=seconds,
         )
 
@@ -309,7 +333,7 @@ class FeederSimulator:
                 "vo_worst": snap["vo_worst"],
                 "vi_worst": snap["vi_worst"],
                 "worst_bus": snap["worst_bus"],
-                "v_worst_bus": snap["v_bus"],
+                "v_worst_bus": self.worst_bus_voltages(),
                 "offsets": self.offsets.clone(),
                 "p_def": self._phase_totals(bank.p[:, DEFEND]),
                 "q_def": self._phase_totals(bank.q[:, DEFEND]),
@@ -317,7 +341,7 @@ class FeederSimulator:
                 "q_att": self._phase_totals(bank.q[:, ATTACK]),
                 "inv_p": -bank.p,
                 "inv_q": -bank.q,
-                "attack_active": snap["attack_on"],
+                "attack_active": self.attack.active(self.t),
             },
             batch_size=[self.n],
         )

@@ -106,6 +106,9 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
         )
         for r in raw.get("regulators", [])
     )
+    for reg in regulators:
+        if reg.phase not in PHASES:
+            raise ValueError(f"manifest {path}: regulator {reg.transformer!r} has phase {reg.phase!r}")
     return Manifest(
         name=str(raw.get("name", path.stem)),
         title=str(raw.get("title", path.stem)),

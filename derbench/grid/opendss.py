@@ -33,24 +33,40 @@ class _Context:
         self.solution = self.circuit.Solution
         self.solution.Tolerance = tolerance
         self.solution.MaxIterations = max_iterations
-        self.batch = self.ctx.to_altdss().Load.batch()
-        names = [n.lower() for n in self.batch.Name]
+        batch = self.ctx.to_altdss().Load.batch()
+        names = [n.lower() for n in batch.Name]
         wanted = list(feeder.load_names) + [PV_PREFIX + n for n in feeder.manifest.loads]
         if sorted(names) != sorted(wanted):
             raise RuntimeError("the OpenDSS load list differs from the feeder's")
-        # values are given in feeder order (loads, then inverters); the batch wants its order
-        self.order = np.asarray([wanted.index(n) for n in names]) if names != wanted else None
+        # Values come in feeder order (loads, then inverters); the batch wants its own order.
+        self.order = np.asarray([wanted.index(n) for n in names])
         nodes = [n.lower() for n in self.circuit.AllNodeNames]
         if nodes != feeder.node_names:
             raise RuntimeError("OpenDSS node order differs between contexts")
+        # The batch setter, called directly: persistent buffers, no per-call conversions.
+        # (AltDSS's public ``batch._set_kW(values, flags)`` does the same with more overhead.)
+        self._batch = batch  # keeps the element pointer list alive
+        self._lib = batch._lib
+        self._ptr, self._cnt = batch._get_ptr_cnt()
+        self._kw = np.zeros(len(names))
+        self._kvar = np.zeros(len(names))
+        ffi = batch._api_util.ffi
+        self._kw_ptr = ffi.cast("double*", ffi.from_buffer(self._kw.data))
+        self._kvar_ptr = ffi.cast("double*", ffi.from_buffer(self._kvar.data))
+        self._set = self._lib.BatchOperation_Set
+        # 1-based property indices of Load.kW / Load.kvar, as the batch API numbers them.
+        self.ctx.Loads.First()
+        props = [p.lower() for p in self.ctx.Element.AllPropertyNames()]
+        self._KW, self._KVAR = props.index("kw") + 1, props.index("kvar") + 1
 
     def solve(self, kw: np.ndarray, kvar: np.ndarray) -> tuple[np.ndarray, bool]:
-        if self.order is not None:
-            kw, kvar = kw[self.order], kvar[self.order]
-        self.batch._set_kW(kw, _FLAGS)
-        self.batch._set_kvar(kvar, _FLAGS)
+        np.take(kw, self.order, out=self._kw)
+        np.take(kvar, self.order, out=self._kvar)
+        lib = self._lib
+        lib.Batch_Float64Array(self._ptr, self._cnt, self._KW, self._set, self._kw_ptr, _FLAGS)
+        lib.Batch_Float64Array(self._ptr, self._cnt, self._KVAR, self._set, self._kvar_ptr, _FLAGS)
         self.solution.Solve()
-        return self.circuit.AllBusVolts, bool(self.solution.Converged)
+        return self.circuit.AllBusVolts, self.solution.Converged
 
 
 class OpenDSSBackend(PowerFlowBackend):
@@ -85,14 +101,16 @@ class OpenDSSBackend(PowerFlowBackend):
         kw = torch.cat([load_kw, inv_kw], dim=-1).to(torch.float64).cpu().numpy()
         kvar = torch.cat([load_kvar, inv_kvar], dim=-1).to(torch.float64).cpu().numpy()
         rows_list = range(self.n) if rows is None else rows.tolist()
-        converged = np.ones(self.n, dtype=bool)
+        ok = np.zeros(self.n, dtype=bool)
+        solved = np.zeros(self.n, dtype=bool)
+        v_new = np.empty_like(self._v)
         for r in rows_list:
-            v, ok = self._contexts[r].solve(kw[r], kvar[r])
-            if ok and np.all(np.isfinite(v)):
-                self._v[r] = v
-            else:
-                converged[r] = False
-        return torch.from_numpy(self._v.copy()), torch.from_numpy(converged)
+            v_new[r], ok[r] = self._contexts[r].solve(kw[r], kvar[r])
+            solved[r] = True
+        ok &= np.isfinite(v_new).all(axis=1) | ~solved
+        good = solved & ok
+        self._v[good] = v_new[good]
+        return torch.from_numpy(self._v.copy()), torch.from_numpy(ok | ~solved)
 
     def close(self) -> None:
         self._contexts.clear()

@@ -63,7 +63,9 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
             kwargs["scenarios"] = scenarios
         if cfg.attack_share is not None:
             kwargs["attack_share"] = cfg.attack_share
-        return derbench.make_env(feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed, **kwargs)
+        return derbench.make_env(
+            feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed, **kwargs
+        )
 
     return make
 
@@ -123,7 +125,9 @@ def make_algorithm(cfg: TrainConfig, env_factory: EnvFactory) -> ARS | PPO:
     raise ValueError(f"no algorithm for config {type(cfg).__name__}")
 
 
-def make_evaluator(cfg: TrainConfig, env_factory: EnvFactory) -> Callable[[TensorDictModule], dict[str, float]]:
+def make_evaluator(
+    cfg: TrainConfig, env_factory: EnvFactory
+) -> Callable[[TensorDictModule], dict[str, float]]:
     """Deterministic evaluation on the fixed evaluation scenarios ``0 .. eval_episodes - 1``."""
     env = env_factory((cfg.eval_episodes,), seed=cfg.seed + 1, scenarios="eval")
     seeds = torch.arange(cfg.eval_episodes, dtype=torch.int64)
@@ -154,7 +158,9 @@ def make_trainer(
     if evaluate_fn is not None and cfg.eval_every > 0:
         EvaluationHook(evaluate_fn, every=cfg.eval_every).register(trainer, "evaluation")
     LogHook(logger, out_dir / "metrics.csv").register(trainer, "log")
-    CheckpointHook(out_dir, every=cfg.checkpoint_every, metadata=policy_metadata(cfg)).register(trainer, "checkpoint")
+    CheckpointHook(out_dir, every=cfg.checkpoint_every, metadata=policy_metadata(cfg)).register(
+        trainer, "checkpoint"
+    )
     ProgressHook(desc=f"{cfg.algo} {cfg.task}", disable=not progress).register(trainer, "progress")
     return trainer
 
@@ -182,7 +188,9 @@ def train(
         saved = load_toml(out_dir / "config.toml")
         _check_same_run(saved, cfg)
     elif checkpoint.exists():
-        raise ValueError(f"{out_dir} already holds a run; pass resume to continue it or pick another folder")
+        raise ValueError(
+            f"{out_dir} already holds a run; pass resume to continue it or pick another folder"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_text(out_dir / "config.toml", to_toml(cfg))
 
@@ -193,7 +201,9 @@ def train(
     evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
     if logger is None:
         logger = CSVLogger(exp_name="logs", log_dir=str(out_dir))
-    trainer = make_trainer(cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress)
+    trainer = make_trainer(
+        cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress
+    )
     if resume:
         trainer.load_state_dict(load_file(checkpoint))
     return trainer.train()
@@ -204,7 +214,9 @@ def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
     diff = [k for k in sorted(set(a) | set(b)) if k != "epochs" and a.get(k) != b.get(k)]
     if diff:
         changes = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
-        raise ValueError(f"a resumed run must keep its config (only epochs may change); changed: {changes}")
+        raise ValueError(
+            f"a resumed run must keep its config (only epochs may change); changed: {changes}"
+        )
 
 
 def _write_text(path: Path, text: str) -> None:

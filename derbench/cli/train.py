@@ -1,0 +1,185 @@
+"""``derbench train``: train Adam-ARS, ARS or PPO on a feeder task.
+
+    derbench train --algo adam-ars --task oscillation --feeder ieee37 --epochs 100 --seed 0 \\
+        --out runs/adam_ars_osc [--set noise=0.02 --set directions=16] [--config FILE]
+    derbench train --resume runs/adam_ars_osc [--epochs 150]
+
+The config starts from the paper's values for the algorithm and task
+(:func:`derbench.algos.config.paper_config`, the same as ``recipes/configs/<task>.toml``) or
+from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set field=value`` are
+applied on top, each type-checked. A resumed run reads ``DIR/config.toml``; only ``--epochs``
+may change. The recipe scripts in ``recipes/`` use these same functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from pathlib import Path
+
+from derbench.algos.config import (
+    ALGOS,
+    TASKS,
+    TrainConfig,
+    apply_overrides,
+    from_dict,
+    load_toml,
+    paper_config,
+)
+
+__all__ = ["add_arguments", "build_config", "recipe_main", "register", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -> None:
+    """Add the training options; ``algo`` fixes the algorithm (recipes) instead of ``--algo``."""
+    if algo is None:
+        parser.add_argument("--algo", choices=sorted(ALGOS), help="training algorithm")
+    else:
+        parser.set_defaults(algo=algo)
+    parser.add_argument(
+        "--task", choices=TASKS, help="attack to defend against (required unless --resume)"
+    )
+    parser.add_argument("--feeder", help="feeder name (default: ieee37)")
+    parser.add_argument("--epochs", type=int, help="number of epochs (a resumed run may raise it)")
+    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument(
+        "--out", type=Path, help="run folder: config.toml, metrics.csv, checkpoint.pt, policy.pt"
+    )
+    parser.add_argument(
+        "--resume", type=Path, metavar="DIR", help="continue the run in DIR where it stopped"
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="TOML config: a flat file, or one with an [<algo>] table (as recipes/configs/<task>.toml)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override one config field (repeatable), e.g. --set directions=16",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _from_file(path: Path, algo: str, task: str | None) -> TrainConfig:
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    if isinstance(data.get(algo), dict):
+        data = dict(data[algo])
+    elif any(isinstance(v, dict) for v in data.values()):
+        tables = sorted(k for k, v in data.items() if isinstance(v, dict))
+        raise ValueError(f"{path} has no [{algo}] table (tables: {tables})")
+    data.setdefault("algo", algo)
+    if task is not None:
+        data["task"] = task
+    return from_dict(None, data)
+
+
+def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
+    """``(config, out_dir, resume)`` from the parsed options; bad input raises ValueError."""
+    if args.resume is not None:
+        if args.out is not None and args.out.resolve() != args.resume.resolve():
+            raise ValueError(f"--out {args.out} and --resume {args.resume} name different folders")
+        saved = args.resume / "config.toml"
+        if not saved.is_file():
+            raise FileNotFoundError(f"cannot resume: {saved} does not exist")
+        cfg = load_toml(saved)
+        if args.algo is not None and args.algo != cfg.algo:
+            raise ValueError(
+                f"--algo {args.algo} does not match the run in {args.resume} ({cfg.algo})"
+            )
+        given = {"task": args.task, "feeder": args.feeder, "seed": args.seed}
+        changed = {k: v for k, v in given.items() if v is not None and v != getattr(cfg, k)}
+        if changed or args.overrides or args.config is not None:
+            raise ValueError(
+                "a resumed run keeps its config; only --epochs may be given "
+                f"(got {', '.join([*(f'--{k}' for k in changed), *(['--set'] if args.overrides else []), *(['--config'] if args.config else [])])})"
+            )
+        if args.epochs is not None:
+            cfg = apply_overrides(cfg, {"epochs": args.epochs})
+        return cfg, args.resume, True
+
+    if args.algo is None:
+        raise ValueError("--algo is required (adam-ars, ars or ppo)")
+    if args.out is None:
+        raise ValueError("--out DIR is required")
+    if args.config is not None:
+        cfg = _from_file(args.config, args.algo, args.task)
+    else:
+        if args.task is None:
+            raise ValueError("--task is required (oscillation or imbalance)")
+        cfg = paper_config(args.algo, args.task)
+    direct = {
+        k: v
+        for k, v in {"feeder": args.feeder, "epochs": args.epochs, "seed": args.seed}.items()
+        if v is not None
+    }
+    if direct:
+        cfg = apply_overrides(cfg, direct)
+    if args.overrides:
+        cfg = apply_overrides(cfg, args.overrides)
+    return cfg, args.out, False
+
+
+def run(args: argparse.Namespace) -> int:
+    from derbench.algos.run import train
+
+    cfg, out_dir, resume = build_config(args)
+    metrics = train(cfg, out_dir=out_dir, resume=resume, progress=not args.no_progress)
+    if metrics:
+        shown = ", ".join(
+            f"{k}={metrics[k]:.4g}" for k in ("train/reward", "eval/reward") if k in metrics
+        )
+        print(
+            f"{cfg.algo} {cfg.task}: {int(metrics['epoch'])} epochs done ({shown}); policy: {out_dir / 'policy.pt'}"
+        )
+    else:
+        print(f"{out_dir}: already trained for {cfg.epochs} epochs; nothing to do")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train Adam-ARS, ARS or PPO",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def recipe_main(
+    algo: str,
+    argv: list[str] | None = None,
+    *,
+    doc: str | None = None,
+    config_dir: Path | None = None,
+) -> int:
+    """The body of ``recipes/<algo>.py``: the same options as ``derbench train`` minus ``--algo``;
+    the config defaults to ``config_dir/<task>.toml``'s ``[<algo>]`` table."""
+    import sys
+
+    parser = argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_arguments(parser, algo=algo)
+    args = parser.parse_args(argv)
+    if (
+        config_dir is not None
+        and args.config is None
+        and args.resume is None
+        and args.task is not None
+    ):
+        args.config = Path(config_dir) / f"{args.task}.toml"
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2

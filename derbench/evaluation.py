@@ -1,0 +1,207 @@
+"""Evaluate a defence policy (or none) on a batch of episodes, with per-second traces.
+
+All episodes of an evaluation run as one batched environment. Each row's scenario comes
+from its scenario seed: ``seed * episodes + k`` for episode ``k``; with ``scenarios="eval"``
+that is evaluation scenario ``(seed * episodes + k) % 8`` (shares 10/20/30/40 % x 2 profile
+windows), the seed itself only drawing the inverters' switching delays.
+
+Metrics per episode, from the per-second worst VO / VI of the feeder:
+``{vo,vi}_{pre,attack}_{max,mean}`` before the attack (controlled seconds [0, start)) and
+inside the attack window ([start, end)), the total reward, whether every power flow
+converged, and the scenario.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from derbench.envs.feeder_env import FeederEnv, make_env
+
+METRICS = (
+    "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean",
+    "vi_pre_max", "vi_pre_mean", "vi_attack_max", "vi_attack_mean", "reward",
+)
+TRACE_KEYS = (
+    "sim_time", "active", "v", "vo_worst", "vi_worst", "worst_bus", "v_worst_bus", "offsets",
+    "p_def", "q_def", "p_att", "q_att", "attack_active",
+)
+
+
+@dataclass
+class Rollout:
+    """One batched rollout: per-step TensorDict ``[n, steps]`` and per-second trace ``[n, T]``."""
+
+    steps: TensorDict
+    trace: TensorDict
+    scenarios: list
+    wall_s: float
+
+
+def zero_policy(td: TensorDict) -> TensorDict:
+    """No defence: the defending inverters keep their default curves."""
+    obs = td.get("observation")
+    return td.set("action", torch.zeros(*obs.shape[:-1], 3, dtype=obs.dtype, device=obs.device))
+
+
+def rollout(
+    env: FeederEnv,
+    policy: Callable[[TensorDict], TensorDict] | None,
+    scenario_seeds: torch.Tensor,
+    *,
+    trace_keys: tuple[str, ...] = TRACE_KEYS,
+    on_second: Callable[[TensorDict], None] | None = None,
+) -> Rollout:
+    """Run one full episode per row of ``env``; record the per-second quantities.
+
+    ``on_second`` additionally receives every second's full TensorDict (for live streaming).
+    """
+    policy = policy or zero_policy
+    seconds: list[TensorDict] = []
+
+    def hook(td: TensorDict) -> None:
+        seconds.append(td.select(*trace_keys).clone())
+        if on_second is not None:
+            on_second(td)
+
+    env.sim.second_hooks.append(hook)
+    t0 = time.perf_counter()
+    try:
+        td = env.reset(TensorDict({"scenario_seed": scenario_seeds}, batch_size=env.batch_size))
+        with torch.no_grad():
+            steps = env.rollout(
+                env.cfg.n_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
+            )
+    finally:
+        env.sim.second_hooks.remove(hook)
+    wall = time.perf_counter() - t0
+    trace = torch.stack(seconds, dim=1) if seconds else TensorDict({}, batch_size=[env.n, 0])
+    return Rollout(steps=steps, trace=trace, scenarios=list(env.sim.scenarios), wall_s=wall)
+
+
+def episode_metrics(ro: Rollout, cfg) -> list[dict]:
+    """The per-episode metrics of a rollout (see the module docstring)."""
+    t = ro.trace["sim_time"]
+    active = ro.trace["active"]
+    start = cfg.attack_start_s
+    end = cfg.attack_end_s if cfg.attack_end_s is not None else math.inf
+    pre = active & (t < start)
+    attack = active & (t >= start) & (t < end)
+    reward = ro.steps["next", "reward"].squeeze(-1).sum(-1)
+    converged = ro.steps["next", "info", "converged"].all(-1)
+    out = []
+    for i, sc in enumerate(ro.scenarios):
+        row = {"episode": i, **asdict(sc)}
+        for name, series in (("vo", ro.trace["vo_worst"][i]), ("vi", ro.trace["vi_worst"][i])):
+            for window, m in (("pre", pre[i]), ("attack", attack[i])):
+                vals = series[m]
+                row[f"{name}_{window}_max"] = float(vals.max()) if vals.numel() else float("nan")
+                row[f"{name}_{window}_mean"] = float(vals.mean()) if vals.numel() else float("nan")
+        row["reward"] = float(reward[i])
+        row["converged"] = bool(converged[i])
+        row["wall_s"] = ro.wall_s / len(ro.scenarios)  # the batch ran together
+        out.append(row)
+    return out
+
+
+@dataclass
+class EvalResult:
+    config: dict
+    episodes: list[dict]
+    summary: dict = field(default_factory=dict)
+    rollout: Rollout | None = field(default=None, repr=False)
+
+    def to_json(self) -> dict:
+        return {"config": self.config, "episodes": self.episodes, "summary": self.summary}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the results as JSON atomically (a crash never leaves half a file)."""
+        return write_json_atomic(path, self.to_json())
+
+
+def summarise(episodes: list[dict]) -> dict:
+    summary = {}
+    for key in METRICS:
+        vals = torch.tensor([e[key] for e in episodes], dtype=torch.float64)
+        summary[key] = float(vals.mean())
+        summary[f"{key}_std"] = float(vals.std(unbiased=False)) if len(vals) > 1 else 0.0
+    summary["converged"] = all(e["converged"] for e in episodes)
+    summary["episodes"] = len(episodes)
+    return summary
+
+
+def evaluate(
+    policy: Callable[[TensorDict], TensorDict] | None = None,
+    *,
+    feeder: str = "ieee37",
+    task: str = "imbalance",
+    attack_share: float | None = None,
+    episodes: int = 8,
+    seed: int = 0,
+    scenarios: str = "eval",
+    backend: str = "opendss",
+    env: FeederEnv | None = None,
+    on_second: Callable[[TensorDict], None] | None = None,
+    **overrides,
+) -> EvalResult:
+    """Evaluate ``policy`` (None: no defence) on ``episodes`` episodes run as one batch."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if env is None:
+        env = make_env(
+            feeder=feeder, task=task, batch_size=(episodes,), seed=seed, backend=backend,
+            scenarios=scenarios, attack_share=attack_share, **overrides,
+        )
+    seeds = torch.arange(episodes, dtype=torch.int64) + seed * episodes
+    ro = rollout(env, policy, seeds, on_second=on_second)
+    eps = episode_metrics(ro, env.cfg)
+    config = dict(
+        feeder=env.feeder.name, task=env.task, attack_share=attack_share, episodes=episodes,
+        seed=seed, scenarios=env.cfg.scenarios, backend=env.backend_name,
+        attack_start_s=env.cfg.attack_start_s, attack_end_s=env.cfg.attack_end_s,
+        episode_s=env.cfg.episode_s, step_s=env.cfg.step_s,
+    )
+    summary = summarise(eps)
+    summary["wall_s"] = ro.wall_s
+    return EvalResult(config=config, episodes=eps, summary=summary, rollout=ro)
+
+
+def write_json_atomic(path: str | os.PathLike, data) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def format_table(rows: list[tuple[str, dict]]) -> str:
+    """A plain-text table of summaries, one line per (label, summary)."""
+    cols = [
+        ("reward", "reward", "{:9.2f}"), ("VO pre max", "vo_pre_max", "{:10.4f}"),
+        ("VO att max", "vo_attack_max", "{:10.4f}"), ("VO att mean", "vo_attack_mean", "{:11.4f}"),
+        ("VI pre max", "vi_pre_max", "{:10.4f}"), ("VI att max", "vi_attack_max", "{:10.4f}"),
+        ("VI att mean", "vi_attack_mean", "{:11.4f}"),
+    ]
+    width = max([len(label) for label, _ in rows] + [6])
+    head = f"{'policy':<{width}} " + " ".join(f"{c[0]:>{len(c[2].format(0.0))}}" for c in cols)
+    lines = [head, "-" * len(head)]
+    for label, s in rows:
+        lines.append(f"{label:<{width}} " + " ".join(c[2].format(s[c[1]]) for c in cols))
+    return "\n".join(lines)

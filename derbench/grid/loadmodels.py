@@ -1,0 +1,169 @@
+"""OpenDSS's voltage-dependent load models as batched tensor functions.
+
+Each load model the feeders use (OpenDSS ``Load.pas``, the ``Do*Load`` procedures of DSS C-API
+0.15, which derbench's OpenDSS backend runs) is, per load branch, an *equivalent admittance*
+that depends only on the branch voltage magnitude ``|U|``:
+
+    J = y U,    y = (P f_P(v) - j Q f_Q(v)) / V_base^2,    v = |U| / V_base
+
+with ``P``, ``Q`` the branch's nominal watts and vars (``WNominal``, ``varNominal``) and the
+real factor ``f`` chosen by OpenDSS's region tests, in OpenDSS's order:
+
+======  ===============================  ==============================================
+region  condition                        f  (model 1 PQ, 2 Z, 4 CVR, 5 |I|)
+======  ===============================  ==============================================
+0 low   ``|U| <= vlowpu V_base``         1 (the nominal admittance ``Yeq``)
+1       ``|U| <= vminpu V_base``         ``c1 + c0 / v``: the straight line from ``ILow``
+                                         at ``vlowpu`` to ``I95`` at ``vminpu`` (``M95``,
+                                         ``M95I``)
+3 high  ``|U| >  vmaxpu V_base``         ``k_high``: ``1 / vmaxpu^2`` (``Yeq105``) or
+                                         ``1 / vmaxpu`` (``Yeq105I``, model 5)
+2 band  otherwise                        ``v^(a - 2)``: ``S = P v^a_P + j Q v^a_Q`` with
+                                         ``a = 0`` (model 1), ``2`` (model 2, which has no
+                                         regions), ``a_P = CVRwatts, a_Q = CVRvars``
+                                         (model 4), ``1`` (model 5)
+======  ===============================  ==============================================
+
+``I95 = k95 Yeq V_base`` with ``k95 = 1 / vminpu`` (``Yeq95 Vbase95``, models 1 and 4) or
+``1`` (``IBase``, model 5), so ``c1 = (k95 - vlow) / (vmin - vlow)`` and ``c0 = vlow (1 - c1)``.
+
+In every region ``f`` is a combination of ``1``, ``1/v`` and ``1/v^2`` (band exponents 0, 1,
+2 are the ones OpenDSS's feeders use), so the admittance of a *branch* — the sum over the
+loads hanging on it, e.g. a load and its inverter's PV dummy load — is
+
+    y_b = A + B / |U| + C / |U|^2
+
+with complex ``A, B, C`` fixed as long as no load on the branch changes region. The backend
+computes ``(A, B, C)`` and each branch's validity interval ``(lo, hi]`` once per solve
+(:meth:`LoadModels.branch_coefficients`) and again only when a voltage leaves its interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from derbench.grid.ybus import LoadTable
+
+N_REGIONS = 4
+_BAND_EXPONENT = {1: 0.0, 2: 2.0, 5: 1.0}  # a of the band (model 4 reads CVRwatts / CVRvars)
+
+
+def _basis(exponent: np.ndarray, vb: np.ndarray) -> np.ndarray:
+    """``v^(a-2)`` as coefficients of ``(1, 1/|U|, 1/|U|^2)`` in volts, ``[E, 3]``."""
+    out = np.zeros((len(exponent), 3))
+    for a, col in ((2.0, 0), (1.0, 1), (0.0, 2)):
+        out[exponent == a, col] = vb[exponent == a] ** col
+    return out
+
+
+def region_tables(loads: LoadTable) -> dict[str, np.ndarray]:
+    """Per-element thresholds (volts) and per-region coefficient tables (numpy float64).
+
+    ``coef[e, r]`` is ``[[alpha_P, alpha_Q], [beta_P, beta_Q], [gamma_P, gamma_Q]]`` with
+    ``f = alpha + beta / |U| + gamma / |U|^2`` in region ``r``; ``bounds[e, r]`` the interval
+    ``(lower, upper]`` of ``|U|`` in which the element stays in region ``r``.
+    """
+    m, vb = loads.model, loads.v_base
+    vmin, vmax, vlow = loads.vminpu, loads.vmaxpu, loads.vlowpu
+    a_p = np.where(m == 4, loads.cvr_watts, [_BAND_EXPONENT.get(int(k), 0.0) for k in m])
+    a_q = np.where(m == 4, loads.cvr_vars, a_p)
+    bad = ~np.isin(a_p, (0.0, 1.0, 2.0)) | ~np.isin(a_q, (0.0, 1.0, 2.0))
+    if bad.any():
+        e = int(np.argmax(bad))
+        raise NotImplementedError(
+            f"load {loads.names[e]}: CVR exponents ({a_p[e]}, {a_q[e]}) outside {{0, 1, 2}}"
+        )
+    k95 = np.where(vmin != 0, np.where(m == 5, 1.0, 1.0 / np.where(vmin != 0, vmin, 1.0)), 0.0)
+    safe_vmax = np.where(vmax != 0, vmax, 1.0)
+    k_high = np.where(vmax != 0, np.where(m == 5, 1.0 / safe_vmax, 1.0 / safe_vmax**2), 1.0)
+    c1 = np.where(vmin > vlow, (k95 - vlow) / np.where(vmin > vlow, vmin - vlow, 1.0), 0.0)
+    c0 = vlow * (1.0 - c1)
+
+    # Thresholds made monotone so that "region = number of thresholds below |U|" follows
+    # OpenDSS's if-chain (low first, then <= vmin, then > vmax); model 2 has no regions.
+    t_low = vlow * vb
+    t_min = np.maximum(vmin * vb, t_low)
+    t_max = np.maximum(vmax * vb, t_min)
+    const_z = m == 2
+    t_low, t_min = np.where(const_z, -1.0, t_low), np.where(const_z, -1.0, t_min)
+    t_max = np.where(const_z, np.inf, t_max)
+
+    E = len(m)
+    coef = np.zeros((E, N_REGIONS, 3, 2))
+    coef[:, 0, 0, :] = 1.0
+    coef[:, 1, 0, :] = c1[:, None]
+    coef[:, 1, 1, :] = (c0 * vb)[:, None]
+    coef[:, 2, :, 0] = _basis(a_p, vb)
+    coef[:, 2, :, 1] = _basis(a_q, vb)
+    coef[:, 3, 0, :] = k_high[:, None]
+    edges = np.stack([np.full(E, -np.inf), t_low, t_min, t_max, np.full(E, np.inf)], axis=1)
+    bounds = np.stack([edges[:, :-1], edges[:, 1:]], axis=-1)  # [E, 4, 2]
+    return {"t_low": t_low, "t_min": t_min, "t_max": t_max, "coef": coef, "bounds": bounds}
+
+
+class LoadModels:
+    """The load table's models as tensors on ``device`` (see the module docstring)."""
+
+    def __init__(self, loads: LoadTable, *, device, dtype: torch.dtype = torch.float64):
+        tables = region_tables(loads)
+        t = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)  # noqa: E731
+        self.n_elements, self.n_branches = loads.n_elements, loads.n_branches
+        self.branch = torch.as_tensor(loads.branch, device=device)
+        self.t_low, self.t_min, self.t_max = t(tables["t_low"]), t(tables["t_min"]), t(tables["t_max"])
+        E = loads.n_elements
+        # One row per (element, region): 6 coefficients then the validity interval.
+        self.table = t(np.concatenate(
+            [tables["coef"].reshape(E * N_REGIONS, 6), tables["bounds"].reshape(E * N_REGIONS, 2)], axis=1
+        ))
+        self.row_offset = torch.arange(E, device=device) * N_REGIONS
+        # [loads + inverters] kW then kvar -> per element (P, -Q) / V_base^2, interleaved.
+        self.n_power = int(loads.owner.max()) + 1 if E else 0
+        self.owner2 = torch.as_tensor(
+            np.stack([loads.owner, loads.owner + self.n_power], axis=1).reshape(-1), device=device
+        )
+        w = loads.w_per_kw / loads.v_base**2
+        self.scale2 = t(np.stack([w, -w], axis=1))  # [E, 2]
+
+    def weights(self, kw: torch.Tensor, kvar: torch.Tensor) -> torch.Tensor:
+        """``[b, E, 2]``: every element's ``(P, -Q) / V_base^2`` from ``[b, loads+inverters]``."""
+        both = torch.cat([kw, kvar], dim=-1)
+        return both.index_select(1, self.owner2).view(-1, self.n_elements, 2) * self.scale2
+
+    def regions(self, vm_branch: torch.Tensor) -> torch.Tensor:
+        """Region (0..3, long ``[b, E]``) of every element at branch magnitudes ``vm_branch``."""
+        vm = vm_branch.index_select(1, self.branch)
+        return (vm > self.t_low).long() + (vm > self.t_min).long() + (vm > self.t_max).long()
+
+    def branch_coefficients(self, vm_branch: torch.Tensor, w: torch.Tensor):
+        """``(abc, lo, hi)`` at branch magnitudes ``vm_branch`` ([b, Nb]) for weights ``w``.
+
+        ``abc``: real ``[b, 3, 2, Nb]``: ``A, B, C`` of ``y = A + B/|U| + C/|U|^2``, each as
+        (real part, imaginary part) planes; ``lo, hi``: ``[b, Nb]``, the interval ``(lo, hi]``
+        of ``|U|`` in which ``abc`` holds.
+        """
+        b = vm_branch.shape[0]
+        rows = (self.regions(vm_branch) + self.row_offset).view(-1)
+        tab = self.table.index_select(0, rows).view(b, self.n_elements, 8)
+        coef = tab[..., :6].view(b, self.n_elements, 3, 2) * w.unsqueeze(2)
+        coef = torch.view_as_complex(coef)  # [b, E, 3]: P part real, -Q part imaginary
+        abc = torch.zeros(b, self.n_branches, 3, dtype=coef.dtype, device=coef.device)
+        abc.index_add_(1, self.branch, coef)
+        index = self.branch.expand(b, -1)
+        lo = torch.full((b, self.n_branches), -torch.inf, dtype=tab.dtype, device=tab.device)
+        hi = torch.full((b, self.n_branches), torch.inf, dtype=tab.dtype, device=tab.device)
+        lo.scatter_reduce_(1, index, tab[..., 6], "amax")
+        hi.scatter_reduce_(1, index, tab[..., 7], "amin")
+        return torch.view_as_real(abc).permute(0, 2, 3, 1).contiguous(), lo, hi
+
+    def element_currents(self, u_branch: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Reference evaluation, element by element: complex ``[b, E]`` currents drawn by every
+        element (from its branch's first node to its second) at branch voltages ``u_branch``."""
+        u = u_branch.index_select(1, self.branch)
+        vm = u.abs()
+        rows = (self.regions(u_branch.abs()) + self.row_offset).view(-1)
+        coef = self.table.index_select(0, rows)[:, :6].view(*vm.shape, 3, 2)
+        basis = torch.stack([torch.ones_like(vm), 1.0 / vm, 1.0 / vm**2], dim=-1).unsqueeze(-1)
+        f = (coef * basis).sum(-2)  # [b, E, 2]: (f_P, f_Q) scaled to volts
+        y = torch.view_as_complex((f * w).contiguous())
+        return y * u

@@ -1,0 +1,215 @@
+"""What the torch power-flow backend reads from OpenDSS, once per feeder and tap setting.
+
+The torch backend (``derbench.grid.torch_backend``) keeps the network linear and fixed and
+treats every load (and every inverter's PV dummy load) as a voltage-dependent current drawn
+through a *branch*: one phase of a wye load (phase node to its neutral node, usually ground)
+or one leg of a delta load (node ``i`` to node ``i + 1``, wrapping). This module builds, from
+the compiled OpenDSS circuit:
+
+* :func:`read_loads` — the load table: one row per load branch with its model parameters
+  (model number, base voltage, vminpu / vmaxpu / vlowpu, CVR exponents, W per kW) and its
+  two node indices;
+* :meth:`NetworkExtractor.network` — for one regulator tap setting, the network admittance
+  matrix ``Y`` *without* the loads' own admittances (all loads disabled, so OpenDSS leaves
+  their Yprims out) in ``feeder.node_names`` order, and the no-load voltages
+  ``V0 = Y^-1 I_source`` (the Vsource stays in ``Y`` as its Norton equivalent);
+* :func:`reduce_network` — the branch-space reduction the iteration runs on: with ``D`` the
+  branch-node incidence (``+1`` at the from node, ``-1`` at the to node, ground dropped),
+  ``X = Y^-1 D^T`` (sparse LU, one solve per branch), the branch impedance matrix
+  ``Zb = D X``, the no-load branch voltages ``U0 = D V0``, and ``X^T`` to rebuild every node
+  voltage from the branch currents: ``V = V0 - X J``.
+
+See ``docs/powerflow.md`` for the equations and the OpenDSS source they reproduce.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import opendssdirect
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from derbench.grid.feeder import PV_PREFIX, Feeder, FeederError, compile_circuit, set_tap
+
+SUPPORTED_MODELS = (1, 2, 4, 5)  # constant PQ, constant Z, CVR (exponential), constant |I|
+
+
+@dataclass(frozen=True)
+class LoadTable:
+    """One row per load branch (a wye phase or a delta leg) of every load and PV dummy load.
+
+    ``owner`` indexes the backend's power vectors ``[loads..., inverters...]`` (the feeder's
+    load order, then the manifest's inverter order); ``w_per_kw`` turns that element's kW (or
+    kvar) into the branch's watts (vars): ``1000 * LoadMult / phases`` (OpenDSS's WNominal).
+    """
+
+    owner: np.ndarray  # int64 [E]
+    w_per_kw: np.ndarray  # float [E]
+    branch: np.ndarray  # int64 [E]: index into the unique branches
+    from_node: np.ndarray  # int64 [Nb]: node index of each unique branch
+    to_node: np.ndarray  # int64 [Nb]: node index, -1 for ground
+    model: np.ndarray  # int64 [E]: OpenDSS load model
+    v_base: np.ndarray  # float [E]: volts (line-neutral for wye, line-line for delta/1-phase kV)
+    vminpu: np.ndarray
+    vmaxpu: np.ndarray
+    vlowpu: np.ndarray
+    cvr_watts: np.ndarray
+    cvr_vars: np.ndarray
+    names: tuple[str, ...]  # "load.phase" label of each row
+
+    @property
+    def n_elements(self) -> int:
+        return len(self.owner)
+
+    @property
+    def n_branches(self) -> int:
+        return len(self.from_node)
+
+    def incidence(self, n_nodes: int) -> sp.csr_matrix:
+        """``D``: ``[Nb, n_nodes]``, +1 at each branch's from node, -1 at its to node."""
+        rows = np.concatenate([np.arange(self.n_branches), np.arange(self.n_branches)])
+        cols = np.concatenate([self.from_node, self.to_node])
+        vals = np.concatenate([np.ones(self.n_branches), -np.ones(self.n_branches)])
+        keep = cols >= 0
+        return sp.csr_matrix(
+            (vals[keep], (rows[keep], cols[keep])), shape=(self.n_branches, n_nodes), dtype=np.complex128
+        )
+
+
+def _property(ctx, element: str, name: str) -> float:
+    ctx.Text.Command(f"? {element}.{name}")
+    return float(ctx.Text.Result())
+
+
+def read_loads(ctx, feeder: Feeder) -> LoadTable:
+    """The load table of the compiled circuit in ``ctx`` (see :class:`LoadTable`)."""
+    node_index = {n: i for i, n in enumerate(feeder.node_names)}
+    order = list(feeder.load_names) + [PV_PREFIX + inv.load for inv in feeder.manifest.inverters]
+    load_mult = ctx.Solution.LoadMult()
+    rows: dict[str, list] = {k: [] for k in (
+        "owner", "w_per_kw", "pair", "model", "v_base", "vminpu", "vmaxpu", "vlowpu",
+        "cvr_watts", "cvr_vars", "names",
+    )}
+    for owner, name in enumerate(order):
+        ctx.Loads.Name(name)
+        if ctx.Loads.Name().lower() != name:
+            raise FeederError(f"feeder {feeder.name}: load {name!r} not found in the circuit")
+        model = ctx.Loads.Model()
+        if model not in SUPPORTED_MODELS:
+            raise NotImplementedError(
+                f"load {name}: OpenDSS load model {model} is not implemented by the torch backend "
+                f"(supported: {SUPPORTED_MODELS})"
+            )
+        phases, delta = ctx.Loads.Phases(), ctx.Loads.IsDelta()
+        bus = ctx.CktElement.BusNames()[0].split(".")[0].lower()
+        conductors = list(ctx.CktElement.NodeOrder())
+        nodes = [node_index[f"{bus}.{k}"] if k else -1 for k in conductors]
+        if delta and phases == 2:
+            raise NotImplementedError(f"load {name}: 2-phase (open) delta loads are not implemented")
+        if not delta and nodes[-1] >= 0 and ctx.Loads.Rneut() >= 0:
+            raise NotImplementedError(f"load {name}: a neutral impedance to a non-ground node")
+        if delta:  # OpenDSS TLoadObj.CalcVTerminalPhase: leg i from conductor i to i + 1, wrapping
+            pairs = [(nodes[i], nodes[(i + 1) % len(nodes)]) for i in range(phases)]
+        else:  # wye: phase conductor i to the last (neutral) conductor
+            pairs = [(nodes[i], nodes[-1]) for i in range(phases)]
+        kv = ctx.Loads.kV()
+        v_base = kv * 1000.0 if (delta or phases == 1) else kv * 1000.0 / np.sqrt(3.0)
+        # SetNominalLoad: snapshot solutions scale by LoadMult unless the load is fixed/exempt.
+        factor = load_mult if ctx.Loads.Status() == 0 else 1.0
+        enabled = ctx.CktElement.Enabled()
+        element = f"load.{name}"
+        vlow = _property(ctx, element, "vlowpu")
+        for k, pair in enumerate(pairs):
+            rows["owner"].append(owner)
+            rows["w_per_kw"].append(1000.0 * factor / phases if enabled else 0.0)
+            rows["pair"].append(pair)
+            rows["model"].append(model)
+            rows["v_base"].append(v_base)
+            rows["vminpu"].append(ctx.Loads.Vminpu())
+            rows["vmaxpu"].append(ctx.Loads.Vmaxpu())
+            rows["vlowpu"].append(vlow)
+            rows["cvr_watts"].append(ctx.Loads.CVRwatts())
+            rows["cvr_vars"].append(ctx.Loads.CVRvars())
+            rows["names"].append(f"{name}.{k + 1}")
+    unique: dict[tuple[int, int], int] = {}
+    branch = [unique.setdefault(p, len(unique)) for p in rows["pair"]]
+    pairs = np.asarray(list(unique), dtype=np.int64).reshape(-1, 2)
+    if np.any(pairs[:, 0] < 0) or np.any(pairs[:, 0] == pairs[:, 1]):
+        raise FeederError(f"feeder {feeder.name}: a load branch has no phase node")
+    f = lambda key, dt=np.float64: np.asarray(rows[key], dtype=dt)  # noqa: E731
+    return LoadTable(
+        owner=f("owner", np.int64), w_per_kw=f("w_per_kw"), branch=np.asarray(branch, dtype=np.int64),
+        from_node=pairs[:, 0].copy(), to_node=pairs[:, 1].copy(), model=f("model", np.int64),
+        v_base=f("v_base"), vminpu=f("vminpu"), vmaxpu=f("vmaxpu"), vlowpu=f("vlowpu"),
+        cvr_watts=f("cvr_watts"), cvr_vars=f("cvr_vars"), names=tuple(rows["names"]),
+    )
+
+
+class NetworkExtractor:
+    """An OpenDSS context of ``feeder`` with every load disabled, to read ``Y`` and ``V0``.
+
+    It also keeps the base-case solution (loads enabled, the manifest's taps), which the
+    backend uses as its initial voltages, as the OpenDSS backend does.
+    """
+
+    def __init__(self, feeder: Feeder):
+        self.feeder = feeder
+        self.ctx = ctx = opendssdirect.NewContext()
+        compile_circuit(ctx, feeder.manifest)
+        nodes = [n.lower() for n in ctx.Circuit.AllNodeNames()]
+        if nodes != feeder.node_names:
+            raise FeederError(f"feeder {feeder.name}: OpenDSS node order differs from the feeder's")
+        self.loads = read_loads(ctx, feeder)
+        self.v_base_case = _complex(ctx.Circuit.AllBusVolts())
+        self.default_taps = tuple(r.tap for r in feeder.regulators)
+        ctx.Text.Command("batchedit load..* enabled=false")
+        solution = ctx.to_dss_python().ActiveCircuit.Solution
+        solution.Tolerance = 1e-12
+        solution.MaxIterations = 50
+
+    def network(self, taps: tuple[int, ...] | None = None) -> tuple[sp.csc_matrix, np.ndarray]:
+        """``(Y, V0)`` in ``feeder.node_names`` order for the regulator positions ``taps``."""
+        ctx, feeder = self.ctx, self.feeder
+        taps = self.default_taps if taps is None else tuple(int(t) for t in taps)
+        if len(taps) != len(feeder.regulators):
+            raise ValueError(f"expected {len(feeder.regulators)} tap positions, got {len(taps)}")
+        for reg, steps in zip(feeder.regulators, taps, strict=True):
+            set_tap(ctx, reg.transformer, reg.winding, steps)
+        ctx.Solution.Solve()  # linear with the loads out: exact after one iteration
+        if not ctx.Solution.Converged():
+            raise FeederError(f"feeder {feeder.name}: the no-load network does not solve")
+        ynodes = [n.lower() for n in ctx.Circuit.YNodeOrder()]
+        index = {n: i for i, n in enumerate(ynodes)}
+        perm = np.asarray([index[n] for n in feeder.node_names])
+        data, indices, indptr = ctx.YMatrix.getYsparse(False)
+        y = sp.csc_matrix((data, indices, indptr), shape=(len(ynodes), len(ynodes)))
+        y = y[perm][:, perm].tocsc()
+        v0 = _complex(ctx.Circuit.YNodeVArray())[perm]
+        return y, v0
+
+
+@dataclass(frozen=True)
+class ReducedNetwork:
+    """The branch-space model of one tap setting (numpy, complex128)."""
+
+    taps: tuple[int, ...]
+    u0: np.ndarray  # [Nb] no-load branch voltages
+    zb: np.ndarray  # [Nb, Nb] branch impedance matrix D Y^-1 D^T
+    xt: np.ndarray  # [Nb, n_nodes] (Y^-1 D^T)^T: node voltage drop per unit branch current
+    v0: np.ndarray  # [n_nodes] no-load node voltages
+
+
+def reduce_network(y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, taps=()) -> ReducedNetwork:
+    """Factorise ``Y`` once and reduce it to the load branches (see the module docstring)."""
+    d = loads.incidence(y.shape[0])
+    lu = spla.splu(y.tocsc())
+    x = lu.solve(np.ascontiguousarray(d.T.toarray()))  # [n, Nb]
+    zb = np.asarray(d @ x)
+    return ReducedNetwork(taps=tuple(taps), u0=np.asarray(d @ v0), zb=zb, xt=np.ascontiguousarray(x.T), v0=v0)
+
+
+def _complex(flat) -> np.ndarray:
+    a = np.asarray(flat, dtype=np.float64)
+    return a[0::2] + 1j * a[1::2]

@@ -1,0 +1,442 @@
+"""Stream evaluation episodes to rerun, one entity root per episode, at 1 s resolution.
+
+:func:`record_episodes` runs several policies on the same scenario as the rows of ONE
+batched environment (a row per policy, same scenario seed), so "no defence vs trained
+policy" costs about one episode. Every simulated second is buffered; every ``flush_every``
+seconds (default: one agent decision, 30 s) the buffered block goes out with
+``send_columns`` (one call per entity), so a live viewer follows the episode while logging
+stays a small share of the runtime.
+
+Entity paths under each root (``/<label>``), all on the ``sim_time`` timeline (controlled
+seconds, a duration), one row per simulated second unless noted:
+
+=========================  ==================================================================
+``voltage/worst_bus``      phase voltages a, b, c (pu) at the bus with the worst imbalance
+``voltage/range``          min and max over all monitored channels (pu)
+``vo_worst``, ``vi_worst`` worst VO and worst VI over the feeder
+``offsets``                the agent's breakpoint offsets per phase (pu)
+``power/{p,q}_{def,att}``  P (kW) / Q (kvar) injected per phase by defending / attacking parts
+``attack/active``          1 inside the attack window, 0 outside
+``attack/window``          :class:`rerun.StateChange` "no attack" / "attack" (at the changes)
+``worst_bus``              :class:`rerun.StateChange`: name of the worst-imbalance bus
+``scenario``               static :class:`rerun.TextDocument` (attack type, share, seed, ...)
+``summary``                static text: the episode's metrics (logged at the end)
+``map/lines``              one strip per line, coloured by voltage (per second)
+``map/buses``              one point per bus, coloured by voltage (per second)
+``map/vo``, ``map/vi``     second layer: VO per bus / VI per three-phase bus (per second)
+``map/attackers``          one point per inverter's attacker part, size ~ its kVA
+=========================  ==================================================================
+
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import rerun as rr
+import torch
+from tensordict import TensorDict
+
+from derbench.evaluation import episode_metrics, rollout, zero_policy
+from derbench.viz.feedermap import FeederMap, pack_rgba, stress_colors, voltage_colors
+
+TIMELINE = "sim_time"
+STREAM_KEYS = (
+    "sim_time", "active", "v", "vo", "vi_bus", "vo_worst", "vi_worst", "worst_bus", "v_worst_bus",
+    "offsets", "p_def", "q_def", "p_att", "q_att", "inv_p", "inv_q", "attack_active",
+)
+#: Time-series entities (relative to the root) -> (trace field, series names).
+SERIES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "voltage/worst_bus": ("v_worst_bus", ("a", "b", "c")),
+    "voltage/range": ("v_range", ("min", "max")),
+    "vo_worst": ("vo_worst", ("VO",)),
+    "vi_worst": ("vi_worst", ("VI",)),
+    "offsets": ("offsets", ("a", "b", "c")),
+    "power/p_def": ("p_def", ("a", "b", "c")),
+    "power/q_def": ("q_def", ("a", "b", "c")),
+    "power/p_att": ("p_att", ("a", "b", "c")),
+    "power/q_att": ("q_att", ("a", "b", "c")),
+    "attack/active": ("attack_active", ("attack",)),
+}
+MAP_ENTITIES = ("map/lines", "map/buses", "map/vo", "map/vi", "map/attackers")
+PHASE_RGB = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44]], dtype=np.float64)  # a, b, c
+VO_COLOR_MAX = 0.01  # VO at which the map saturates
+VI_COLOR_MAX = 0.03  # VI (3 %) at which the map saturates
+
+
+@dataclass
+class EpisodeTrace:
+    """One episode's per-second series (numpy), as streamed and as plotted."""
+
+    label: str
+    root: str
+    feeder: str
+    task: str
+    policy: str
+    scenario: dict
+    attack_start_s: int
+    attack_end_s: int | None
+    episode_s: int
+    t: np.ndarray  # [T] controlled seconds
+    v_worst_bus: np.ndarray  # [T, 3]
+    v_range: np.ndarray  # [T, 2] min, max
+    vo_worst: np.ndarray  # [T]
+    vi_worst: np.ndarray  # [T]
+    worst_bus: list[str]  # [T] bus names
+    offsets: np.ndarray  # [T, 3]
+    p_def: np.ndarray  # [T, 3]
+    q_def: np.ndarray
+    p_att: np.ndarray
+    q_att: np.ndarray
+    attack_active: np.ndarray  # [T] bool
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def attack_window(self) -> tuple[float, float]:
+        end = self.attack_end_s if self.attack_end_s is not None else self.episode_s
+        return float(self.attack_start_s), float(end)
+
+
+def entity_root(label: str) -> str:
+    """A label as a one-level entity path (letters, digits, ``_`` and ``-``)."""
+    root = re.sub(r"[^A-Za-z0-9_\-]+", "_", label).strip("_")
+    return root or "episode"
+
+
+def unique_labels(labels: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    for lab in labels:
+        cand, k = lab, 2
+        while cand in out:
+            cand, k = f"{lab}_{k}", k + 1
+        out.append(cand)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+class EpisodeStream:
+    """Writes one episode (one row of a batched rollout) under ``/<root>``."""
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        root: str,
+        *,
+        label: str,
+        fmap: FeederMap,
+        feeder,
+        task: str,
+        policy: str,
+        scenario: dict,
+        cfg,
+        style: int = 0,
+        multi: bool = False,
+        with_map: bool = True,
+    ):
+        self.rec, self.root, self.label = rec, root, label
+        self.fmap, self.feeder, self.task, self.policy = fmap, feeder, task, policy
+        self.scenario, self.cfg = scenario, cfg
+        self.style, self.multi, self.with_map = style, multi, with_map
+        self._parts: list[dict[str, np.ndarray]] = []
+        self._last_attack: bool | None = None
+        self._last_bus: int | None = None
+        self._inv_rating: np.ndarray | None = None
+
+    def path(self, rel: str) -> str:
+        return f"/{self.root}/{rel}"
+
+    # -- static ------------------------------------------------------------------------
+    def log_static(self, attacker_kva: np.ndarray | None = None) -> None:
+        rec = self.rec
+        rec.log(self.path("scenario"), rr.TextDocument(self.scenario_markdown(), media_type="text/markdown"),
+                rr.AnyValues(scenario_json=json.dumps(self._meta())), static=True)
+        for rel, (_, names) in SERIES.items():
+            rec.log(self.path(rel), self._series_style(rel, names), static=True)
+        if not self.with_map:
+            return
+        fm = self.fmap
+        rec.log(self.path("map/lines"), rr.LineStrips2D(fm.strips(), radii=rr.Radius.ui_points(2.0)), static=True)
+        rec.log(self.path("map/buses"), rr.Points2D(
+            fm.xy, radii=rr.Radius.ui_points(5.0), labels=list(fm.bus_names), show_labels=False), static=True)
+        rec.log(self.path("map/vo"), rr.Points2D(
+            fm.xy, radii=rr.Radius.ui_points(6.0), labels=list(fm.bus_names), show_labels=False), static=True)
+        vi_xy = fm.xy[fm.imbalance_bus]
+        rec.log(self.path("map/vi"), rr.Points2D(
+            vi_xy, radii=rr.Radius.ui_points(6.0), labels=[fm.bus_names[i] for i in fm.imbalance_bus],
+            show_labels=False), static=True)
+        if attacker_kva is not None:
+            kva = np.asarray(attacker_kva, dtype=np.float64)
+            self._inv_rating = np.maximum(kva, 1e-9)
+            top = max(float(kva.max()), 1e-9)
+            radii = 2.0 + 8.0 * np.sqrt(kva / top)
+            labels = [
+                f"inverter {k} at {fm.bus_names[b]} ({'abc'[p] if p < 3 else 'abc'}): attacker {kva[k]:.0f} kVA"
+                for k, (b, p) in enumerate(zip(fm.inverter_bus, fm.inverter_phase, strict=True))
+            ]
+            rec.log(self.path("map/attackers"), rr.Points2D(
+                fm.inverter_xy, radii=[rr.Radius.ui_points(float(r)) for r in radii], labels=labels,
+                show_labels=False, draw_order=40.0), static=True)
+
+    def _meta(self) -> dict:
+        return {
+            "index": self.style, "label": self.label, "feeder": self.feeder.name, "task": self.task, "policy": self.policy,
+            "scenario": self.scenario, "attack_start_s": self.cfg.attack_start_s,
+            "attack_end_s": self.cfg.attack_end_s, "episode_s": self.cfg.episode_s, "step_s": self.cfg.step_s,
+        }
+
+    def scenario_markdown(self) -> str:
+        sc, cfg = self.scenario, self.cfg
+        end = f"{cfg.attack_end_s} s" if cfg.attack_end_s is not None else f"the end ({cfg.episode_s} s)"
+        return "\n".join([
+            f"## {self.label}",
+            f"* policy: `{self.policy}`",
+            f"* feeder: **{self.feeder.name}**, task: **{self.task}**",
+            f"* attack: **{sc.get('attack')}**, compromised share **{100 * sc.get('share', 0):.0f} %**, "
+            f"from {cfg.attack_start_s} s to {end}",
+            f"* scenario seed {sc.get('seed')}, profile start {sc.get('profile_start')} s, "
+            f"load x{sc.get('load_scale', 1):.2f}, PV x{sc.get('pv_scale', 1):.2f}, taps {tuple(sc.get('taps', ()))}",
+            f"* {cfg.episode_s} s per episode, one decision every {cfg.step_s} s",
+        ])
+
+    def _series_style(self, rel: str, names: tuple[str, ...]):
+        if len(names) == 3:
+            rgb = PHASE_RGB.copy()
+        elif rel == "voltage/range":
+            rgb = np.array([[90, 90, 90], [150, 150, 150]], dtype=np.float64)
+        elif rel == "attack/active":
+            rgb = np.array([[214, 39, 40]], dtype=np.float64)
+        else:
+            rgb = np.array([[214, 39, 40]] if rel == "vi_worst" else [[148, 103, 189]], dtype=np.float64)
+        if rel.endswith("_att"):
+            rgb = rgb + (255.0 - rgb) * 0.45  # attacker parts: lighter
+        if self.style:
+            rgb = rgb * max(0.35, 1.0 - 0.35 * self.style)  # later episodes: darker
+        suffix = f" ({self.label})" if self.multi else ""
+        kind = " att" if rel.endswith("_att") else (" def" if rel.endswith("_def") else "")
+        return rr.SeriesLines(
+            colors=[tuple(int(c) for c in row) for row in rgb.round()],
+            names=[f"{n}{kind}{suffix}" for n in names],
+            widths=[1.5 + 1.0 * self.style] * len(names),
+        )
+
+    # -- per second --------------------------------------------------------------------
+    def send(self, block: dict[str, np.ndarray]) -> None:
+        """Log a block of consecutive seconds (arrays with a leading time axis)."""
+        t = block["sim_time"]
+        if len(t) == 0:
+            return
+        self._parts.append({k: block[k] for k in _TRACE_FIELDS_SRC})
+        rec, idx = self.rec, [rr.TimeColumn(TIMELINE, duration=t.astype(np.int64))]
+        v = block["v"]
+        derived = {
+            "v_range": np.stack([v.min(axis=1), v.max(axis=1)], axis=1),
+            "attack_active": block["attack_active"].astype(np.float64),
+        }
+        for rel, (key, _) in SERIES.items():
+            data = derived[key] if key in derived else block[key]
+            rec.send_columns(self.path(rel), indexes=idx, columns=rr.Scalars.columns(scalars=data))
+        self._send_states(t, block["attack_active"], block["worst_bus"])
+        if self.with_map:
+            self._send_map(idx, t, block)
+
+    def _send_states(self, t: np.ndarray, attack: np.ndarray, worst: np.ndarray) -> None:
+        prev_a = np.concatenate([[not attack[0] if self._last_attack is None else self._last_attack], attack[:-1]])
+        ch = np.flatnonzero(attack != prev_a)
+        if len(ch):
+            self.rec.send_columns(self.path("attack/window"), indexes=[rr.TimeColumn(TIMELINE, duration=t[ch])],
+                                  columns=rr.StateChange.columns(state=["attack" if attack[i] else "no attack" for i in ch]))
+        self._last_attack = bool(attack[-1])
+        prev_b = np.concatenate([[-1 if self._last_bus is None else self._last_bus], worst[:-1]])
+        ch = np.flatnonzero(worst != prev_b)
+        if len(ch):
+            names = [self.feeder.imbalance_buses[int(worst[i])] for i in ch]
+            self.rec.send_columns(self.path("worst_bus"), indexes=[rr.TimeColumn(TIMELINE, duration=t[ch])],
+                                  columns=rr.StateChange.columns(state=names))
+        self._last_bus = int(worst[-1])
+
+    def _send_map(self, idx, t: np.ndarray, block: dict[str, np.ndarray]) -> None:
+        fm, rec, n = self.fmap, self.rec, len(t)
+        bus_v = fm.bus_voltage(block["v"])
+        colors = {
+            "map/buses": pack_rgba(voltage_colors(bus_v)),
+            "map/lines": pack_rgba(voltage_colors(fm.line_values(bus_v))),
+            "map/vo": pack_rgba(stress_colors(fm.bus_max(block["vo"]), vmax=VO_COLOR_MAX)),
+            "map/vi": pack_rgba(stress_colors(block["vi_bus"], vmax=VI_COLOR_MAX)),
+        }
+        if self._inv_rating is not None:
+            s_att = np.hypot(block["inv_p"][:, 1], block["inv_q"][:, 1])  # [k, N] attacker |S|
+            level = np.clip(s_att / self._inv_rating, 0.0, 1.0)
+            on = block["attack_active"][:, None]
+            rgb = np.where(on[..., None], np.array([214.0, 39.0, 40.0]), np.array([120.0, 120.0, 120.0]))
+            rgb = np.broadcast_to(rgb, (*level.shape, 3))
+            alpha = np.where(on, 120 + 135 * level, 110.0)
+            colors["map/attackers"] = pack_rgba(np.concatenate([rgb, alpha[..., None]], axis=-1).round())
+        for rel, c in colors.items():
+            width = c.shape[1]
+            cls = rr.LineStrips2D if rel == "map/lines" else rr.Points2D
+            rec.send_columns(self.path(rel), indexes=idx,
+                             columns=cls.columns(colors=c.reshape(-1)).partition(np.full(n, width)))
+
+    def log_summary(self, metrics: dict) -> None:
+        keys = ("vo_pre_max", "vo_attack_max", "vo_attack_mean", "vi_pre_max", "vi_attack_max", "vi_attack_mean",
+                "reward", "converged")
+        rows = [f"| {k} | {metrics[k]:.4f} |" if isinstance(metrics[k], float) else f"| {k} | {metrics[k]} |"
+                for k in keys if k in metrics]
+        text = "\n".join([f"## {self.label}: metrics", "| metric | value |", "|---|---|", *rows])
+        self.rec.log(self.path("summary"), rr.TextDocument(text, media_type="text/markdown"),
+                     rr.AnyValues(metrics_json=json.dumps(metrics, default=str)), static=True)
+
+    # -- result ------------------------------------------------------------------------
+    def trace(self, metrics: dict | None = None) -> EpisodeTrace:
+        parts = self._parts
+        cat = {k: (np.concatenate([p[k] for p in parts]) if parts else np.zeros((0,))) for k in _TRACE_FIELDS_SRC}
+        v = cat["v"]
+        v_range = np.stack([v.min(axis=1), v.max(axis=1)], axis=1) if len(v) else np.zeros((0, 2))
+        return EpisodeTrace(
+            label=self.label, root=self.root, feeder=self.feeder.name, task=self.task, policy=self.policy,
+            scenario=self.scenario, attack_start_s=self.cfg.attack_start_s, attack_end_s=self.cfg.attack_end_s,
+            episode_s=self.cfg.episode_s, t=cat["sim_time"].astype(np.int64), v_worst_bus=cat["v_worst_bus"],
+            v_range=v_range, vo_worst=cat["vo_worst"], vi_worst=cat["vi_worst"],
+            worst_bus=[self.feeder.imbalance_buses[int(i)] for i in cat["worst_bus"]], offsets=cat["offsets"],
+            p_def=cat["p_def"], q_def=cat["q_def"], p_att=cat["p_att"], q_att=cat["q_att"],
+            attack_active=cat["attack_active"].astype(bool), metrics=dict(metrics or {}),
+        )
+
+
+_TRACE_FIELDS_SRC = ("sim_time", "v", "v_worst_bus", "vo_worst", "vi_worst", "worst_bus", "offsets",
+                     "p_def", "q_def", "p_att", "q_att", "attack_active")
+
+
+# --------------------------------------------------------------------------------------
+class RowPolicy:
+    """Row ``i`` of the batch acts with ``policies[i]`` (None: no defence)."""
+
+    def __init__(self, policies: Sequence[Callable[[TensorDict], TensorDict] | None]):
+        self.policies = [p or zero_policy for p in policies]
+
+    def __call__(self, td: TensorDict) -> TensorDict:
+        if len(self.policies) == 1:
+            return self.policies[0](td)
+        actions = [self.policies[i](td[i : i + 1].clone()).get("action") for i in range(len(self.policies))]
+        return td.set("action", torch.cat(actions, dim=0).to(td.get("observation").dtype))
+
+
+def _attacker_kva(env, row: int) -> np.ndarray:
+    """Rated kVA of each inverter's attacker part in ``row``: share x Sbar (after the reset)."""
+    sim = env.sim
+    s_rated = getattr(sim, "s_rated", None)
+    if s_rated is None:  # Sbar = sbar_ratio x peak PV (x the scenario's PV scale)
+        scale = sim.pv_scale[row] if hasattr(sim, "pv_scale") else 1.0
+        s_rated = env.cfg.sbar_ratio * sim.pv_peak * scale
+    else:
+        s_rated = s_rated[row]
+    return (sim.share[row] * torch.as_tensor(s_rated)).detach().cpu().numpy().reshape(-1)
+
+
+class _BlockHook:
+    """The per-second hook: buffers seconds, sends a block every ``flush_every`` seconds."""
+
+    def __init__(self, env, streams: list[EpisodeStream], flush_every: int):
+        self.env, self.streams, self.flush_every = env, streams, max(1, int(flush_every))
+        self.pending: list[list[torch.Tensor]] = []
+        self.started = False
+        self.log_s = 0.0
+
+    def __call__(self, td: TensorDict) -> None:
+        t0 = time.perf_counter()
+        if not self.started:
+            self.started = True
+            sim = self.env.sim
+            for row, s in enumerate(self.streams):  # the rows are reset now: scenarios are known
+                s.scenario = json.loads(json.dumps(asdict(sim.scenarios[row])))  # plain data
+                s.log_static(attacker_kva=_attacker_kva(self.env, row))
+        # The simulator emits fresh tensors every second; copying is cheap insurance.
+        self.pending.append([td.get(k).detach().clone() for k in STREAM_KEYS])
+        if len(self.pending) >= self.flush_every:
+            self._flush()
+        self.log_s += time.perf_counter() - t0
+
+    def flush(self) -> None:
+        t0 = time.perf_counter()
+        self._flush()
+        self.log_s += time.perf_counter() - t0
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        cols = list(zip(*self.pending, strict=True))
+        self.pending = []
+        arrays = {k: torch.stack(c, dim=1).cpu().numpy() for k, c in zip(STREAM_KEYS, cols, strict=True)}
+        for row, s in enumerate(self.streams):
+            m = arrays["active"][row]
+            s.send({k: a[row][m] for k, a in arrays.items()})
+
+
+@dataclass
+class EpisodeSpec:
+    label: str
+    policy: Callable[[TensorDict], TensorDict] | None
+    policy_name: str = "none"
+
+
+def record_episodes(
+    rec: rr.RecordingStream,
+    episodes: Sequence[EpisodeSpec],
+    *,
+    feeder: str = "ieee37",
+    task: str = "imbalance",
+    attack_share: float | None = None,
+    seed: int = 0,
+    scenarios: str = "eval",
+    backend: str = "opendss",
+    flush_every: int | None = None,
+    with_map: bool = True,
+    env=None,
+    **overrides,
+) -> list[EpisodeTrace]:
+    """Run ``episodes`` on the same scenario (one batched env) and stream them to ``rec``.
+
+    The scenario is the one ``derbench evaluate --episodes 1 --seed seed`` runs (scenario
+    seed ``seed``). Returns one :class:`EpisodeTrace` per episode, with its metrics; the
+    recording's roots are ``entity_root(label)``. ``flush_every`` defaults to the env's
+    ``step_s`` (one block per agent decision).
+    """
+    from derbench.envs import make_env
+
+    if not episodes:
+        raise ValueError("no episode to record")
+    labels = unique_labels([e.label for e in episodes])
+    roots = unique_labels([entity_root(lab) for lab in labels])
+    if env is None:
+        env = make_env(feeder=feeder, task=task, batch_size=(len(episodes),), seed=seed, backend=backend,
+                       scenarios=scenarios, attack_share=attack_share, **overrides)
+    elif env.n != len(episodes):
+        raise ValueError(f"env has {env.n} rows for {len(episodes)} episodes")
+    seeds = torch.full((len(episodes),), int(seed), dtype=torch.int64)
+    fmap = FeederMap.from_feeder(env.feeder)
+    streams = [
+        EpisodeStream(rec, root, label=lab, fmap=fmap, feeder=env.feeder, task=env.task, policy=e.policy_name,
+                      scenario={}, cfg=env.cfg, style=k, multi=len(episodes) > 1, with_map=with_map)
+        for k, (e, lab, root) in enumerate(zip(episodes, labels, roots, strict=True))
+    ]
+    hook = _BlockHook(env, streams, flush_every or env.cfg.step_s)
+    ro = rollout(env, RowPolicy([e.policy for e in episodes]), seeds, trace_keys=("sim_time", "active", "vo_worst", "vi_worst"),
+                 on_second=hook)
+    hook.flush()
+    metrics = episode_metrics(ro, env.cfg)
+    traces = []
+    for s, m in zip(streams, metrics, strict=True):
+        s.log_summary(m)
+        tr = s.trace(m)
+        traces.append(tr)
+    rec.flush()
+    for tr in traces:
+        tr.metrics["wall_s"] = ro.wall_s
+        tr.metrics["log_s"] = hook.log_s
+    return traces
+

@@ -1,0 +1,159 @@
+import csv
+import runpy
+import sys
+from functools import partial
+from pathlib import Path
+
+import pytest
+
+from derbench.algos import run as train_module
+from derbench.algos.config import load_toml, paper_config
+from derbench.cli import main
+
+from ._standin import make_lqr_env
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+SMALL = ["--set", "episode_steps=3", "--set", "eval_episodes=2", "--no-progress"]
+
+
+@pytest.fixture(autouse=True)
+def standin_feeder(monkeypatch):
+    """Train on the LQR stand-in instead of the feeder env."""
+    factory = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=3, action_bound=0.1)
+    monkeypatch.setattr(train_module, "feeder_env_factory", lambda cfg: factory)
+
+
+def _epochs(path):
+    with open(path, newline="") as f:
+        return [int(row["epoch"]) for row in csv.DictReader(f)]
+
+
+class TestTrainCommand:
+    def test_train_then_resume(self, tmp_path, capsys):
+        out = tmp_path / "run"
+        args = [
+            "train",
+            "--algo",
+            "adam-ars",
+            "--task",
+            "imbalance",
+            "--epochs",
+            "2",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+        ]
+        assert main(args + SMALL + ["--set", "eval_every=1"]) == 0
+        for name in ("policy.pt", "metrics.csv", "config.toml", "checkpoint.pt"):
+            assert (out / name).is_file()
+        cfg = load_toml(out / "config.toml")
+        assert (
+            cfg.algo == "adam-ars"
+            and cfg.seed == 3
+            and cfg.directions == 16
+            and cfg.episode_steps == 3
+        )
+        assert "2 epochs done" in capsys.readouterr().out
+        assert main(["train", "--resume", str(out), "--epochs", "3", "--no-progress"]) == 0
+        assert _epochs(out / "metrics.csv") == [1, 2, 3]
+        assert load_toml(out / "config.toml").epochs == 3
+
+    @pytest.mark.parametrize(
+        "extra,match",
+        [
+            (["--set", "directions=0"], "directions must be positive"),
+            (["--set", "top_directions=17"], "top_directions must be in 1..directions=16"),
+            (["--set", "nosie=0.1"], "did you mean 'noise'"),
+            (["--set", "noise=big"], "'noise' expects float"),
+        ],
+    )
+    def test_bad_fields_give_one_clear_line(self, tmp_path, capsys, extra, match):
+        code = main(
+            ["train", "--algo", "ars", "--task", "imbalance", "--out", str(tmp_path), *extra]
+        )
+        assert code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("derbench train: error:") and match in err
+        assert not (tmp_path / "checkpoint.pt").exists()
+
+    def test_unknown_algorithm_is_rejected_by_the_parser(self, tmp_path, capsys):
+        with pytest.raises(SystemExit) as exc:
+            main(["train", "--algo", "sac", "--task", "imbalance", "--out", str(tmp_path)])
+        assert exc.value.code == 2
+        assert "invalid choice: 'sac'" in capsys.readouterr().err
+
+    def test_missing_options_and_resume_changes(self, tmp_path, capsys):
+        assert main(["train", "--algo", "ppo", "--out", str(tmp_path)]) == 2
+        assert "--task is required" in capsys.readouterr().err
+        assert main(["train", "--task", "imbalance", "--out", str(tmp_path)]) == 2
+        assert "--algo is required" in capsys.readouterr().err
+        out = tmp_path / "r"
+        assert (
+            main(
+                [
+                    "train",
+                    "--algo",
+                    "ars",
+                    "--task",
+                    "oscillation",
+                    "--epochs",
+                    "1",
+                    "--out",
+                    str(out),
+                    *SMALL,
+                ]
+            )
+            == 0
+        )
+        assert main(["train", "--resume", str(out), "--set", "noise=0.5"]) == 2
+        assert "only --epochs may be given" in capsys.readouterr().err
+        assert main(["train", "--resume", str(out), "--algo", "ppo"]) == 2
+        assert "does not match" in capsys.readouterr().err
+        assert main(["train", "--resume", str(tmp_path / "none")]) == 2
+
+    def test_config_file_option(self, tmp_path):
+        out = tmp_path / "c"
+        args = [
+            "train",
+            "--algo",
+            "ppo",
+            "--task",
+            "oscillation",
+            "--config",
+            str(RECIPES / "configs" / "oscillation.toml"),
+            "--epochs",
+            "1",
+            "--out",
+            str(out),
+            "--set",
+            "minibatch_size=8",
+            "--set",
+            "update_epochs=1",
+            *SMALL,
+        ]
+        assert main(args) == 0
+        cfg = load_toml(out / "config.toml")
+        assert cfg.lr == 1e-3 and cfg.gamma == 0.5 and cfg.minibatch_size == 8
+
+
+class TestRecipes:
+    @pytest.mark.parametrize(
+        "script,algo", [("adam_ars.py", "adam-ars"), ("ars.py", "ars"), ("ppo.py", "ppo")]
+    )
+    def test_recipe_runs_with_its_task_config(self, tmp_path, monkeypatch, script, algo):
+        out = tmp_path / algo
+        argv = [script, "--task", "oscillation", "--epochs", "1", "--out", str(out), *SMALL]
+        if algo == "ppo":
+            argv += ["--set", "minibatch_size=8", "--set", "update_epochs=1"]
+        monkeypatch.setattr(sys, "argv", argv)
+        with pytest.raises(SystemExit) as exc:
+            runpy.run_path(str(RECIPES / script), run_name="__main__")
+        assert exc.value.code == 0
+        cfg = load_toml(out / "config.toml")
+        paper = paper_config(algo, "oscillation")
+        assert cfg.algo == algo
+        for name in ("step_size", "noise", "directions", "lr", "gamma", "clip_epsilon"):
+            if hasattr(paper, name):
+                assert getattr(cfg, name) == getattr(paper, name)
+        assert (out / "policy.pt").is_file()

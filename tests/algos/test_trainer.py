@@ -1,0 +1,215 @@
+import csv
+from functools import partial
+
+import pytest
+import torch
+from torchrl.record.loggers import Logger
+
+from derbench.algos.checkpoint import load_file, load_policy
+from derbench.algos.config import apply_overrides, paper_config
+from derbench.algos.hooks import METRIC_COLUMNS
+from derbench.algos.run import train
+from derbench.algos.trainer import Trainer
+
+from ._standin import make_lqr_env
+
+# The feeder env's layout (obs 9, 3 actions in [-0.1, 0.1]) on a tiny LQR: 4-step episodes.
+FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound=0.1)
+
+
+def _cfg(algo, **kw):
+    base = dict(epochs=6, episode_steps=4, eval_every=2, eval_episodes=4)
+    if algo == "ppo":
+        base.update(update_epochs=2, minibatch_size=16)
+    base.update(kw)
+    return paper_config(algo, "imbalance", **base)
+
+
+class RecordingLogger(Logger):
+    def __init__(self):
+        super().__init__(exp_name="rec", log_dir=None)
+        self.records = []
+
+    def _create_experiment(self):
+        return None
+
+    def log_scalar(self, name, value, step=None):
+        self.records.append((name, value, step))
+
+    def log_video(self, *a, **k):
+        pass
+
+    def log_hparams(self, *a, **k):
+        pass
+
+    def log_histogram(self, *a, **k):
+        pass
+
+    def __repr__(self):
+        return "RecordingLogger()"
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _same_policy(a, b):
+    sa, sb = a.module.state_dict(), b.module.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+class TestTrainerLoop:
+    def test_hooks_run_in_registration_order_and_see_the_metrics(self):
+        class Algo:
+            name, env, policy = "dummy", None, None
+
+            def __init__(self):
+                self.n = 0
+
+            def step(self):
+                self.n += 1
+                return {"train/reward": float(self.n)}
+
+        trainer = Trainer(Algo(), epochs=3)
+        calls = []
+        trainer.register_op("setup", lambda: calls.append("setup"))
+        trainer.register_op("pre_epoch", lambda: calls.append(f"pre{trainer.epoch}"))
+        trainer.register_op("post_epoch", lambda: trainer.metrics.update(extra=1.0))
+        trainer.register_op(
+            "post_epoch",
+            lambda: calls.append(f"post{trainer.metrics['epoch']}:{trainer.metrics['extra']}"),
+        )
+        trainer.register_op("shutdown", lambda: calls.append("shutdown"))
+        last = trainer.train()
+        assert calls == [
+            "setup",
+            "pre0",
+            "post1:1.0",
+            "pre1",
+            "post2:1.0",
+            "pre2",
+            "post3:1.0",
+            "shutdown",
+        ]
+        assert last["train/reward"] == 3.0 and last["epoch"] == 3 and last["time/epoch_s"] >= 0
+
+    def test_unknown_stage_and_bad_epochs(self):
+        with pytest.raises(ValueError, match="unknown hook stage 'post_optim'"):
+            Trainer(object(), epochs=1).register_op("post_optim", lambda: None)
+        with pytest.raises(ValueError, match="epochs must be positive"):
+            Trainer(object(), epochs=0)
+
+
+class TestTrainRuns:
+    @pytest.mark.parametrize("algo", ["adam-ars", "ars", "ppo"])
+    def test_run_folder_and_metrics(self, tmp_path, algo):
+        logger = RecordingLogger()
+        last = train(
+            _cfg(algo), out_dir=tmp_path, env_factory=FACTORY, logger=logger, progress=False
+        )
+        for name in ("policy.pt", "metrics.csv", "config.toml", "checkpoint.pt"):
+            assert (tmp_path / name).is_file()
+        rows = _rows(tmp_path / "metrics.csv")
+        assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+        assert list(rows[0])[: len(METRIC_COLUMNS)] == list(METRIC_COLUMNS)
+        assert rows[0]["eval/reward"] == "" and rows[1]["eval/reward"] != ""  # eval every 2 epochs
+        assert float(rows[1]["eval/vo_max"]) > 0 and float(rows[1]["eval/vi_max"]) > 0
+        names = {name for name, _, _ in logger.records}
+        assert {
+            "train/reward",
+            "eval/reward",
+            "eval/vo_max",
+            "eval/vi_max",
+            "time/epoch_s",
+            "time/env_steps",
+        } <= names
+        assert last["time/env_steps"] == float(rows[-1]["time/env_steps"]) > 0
+        module, meta = load_policy(
+            tmp_path / "policy.pt", expect_obs_dim=9, expect_task="imbalance"
+        )
+        assert meta["algo"] == algo and meta["epoch"] == 6 and meta["config"]["epochs"] == 6
+
+    def test_default_logger_is_torchrl_csv(self, tmp_path):
+        train(_cfg("ars", epochs=2), out_dir=tmp_path, env_factory=FACTORY, progress=False)
+        assert (tmp_path / "logs" / "scalars" / "train" / "reward.csv").is_file()
+
+    @pytest.mark.parametrize("algo", ["adam-ars", "ppo"])
+    def test_resume_equals_an_uninterrupted_run(self, tmp_path, algo):
+        full = train(_cfg(algo), out_dir=tmp_path / "full", env_factory=FACTORY, progress=False)
+        train(_cfg(algo, epochs=3), out_dir=tmp_path / "part", env_factory=FACTORY, progress=False)
+        resumed = train(
+            _cfg(algo), out_dir=tmp_path / "part", resume=True, env_factory=FACTORY, progress=False
+        )
+        assert resumed["train/reward"] == full["train/reward"]
+        assert resumed["eval/reward"] == full["eval/reward"]
+        a, _ = load_policy(tmp_path / "full" / "policy.pt")
+        b, _ = load_policy(tmp_path / "part" / "policy.pt")
+        assert _same_policy(a, b)
+        ca = load_file(tmp_path / "full" / "checkpoint.pt")["algorithm"]["optimizer"]["state"]
+        cb = load_file(tmp_path / "part" / "checkpoint.pt")["algorithm"]["optimizer"]["state"]
+        assert all(
+            torch.equal(ca[k][s], cb[k][s]) for k in ca for s in ca[k] if torch.is_tensor(ca[k][s])
+        )
+
+    def test_resume_after_a_crash_between_checkpoints(self, tmp_path, monkeypatch):
+        cfg = _cfg("adam-ars", checkpoint_every=2, epochs=7)
+        full = train(cfg, out_dir=tmp_path / "full", env_factory=FACTORY, progress=False)
+
+        from derbench.algos import hooks
+
+        original = hooks.LogHook.post_epoch
+
+        def crash_at_5(self):
+            original(self)
+            if self.trainer.epoch == 5:
+                raise KeyboardInterrupt  # killed after epoch 5 was logged, before its checkpoint
+
+        monkeypatch.setattr(hooks.LogHook, "post_epoch", crash_at_5)
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, out_dir=tmp_path / "crash", env_factory=FACTORY, progress=False)
+        monkeypatch.undo()
+        assert load_file(tmp_path / "crash" / "checkpoint.pt")["epoch"] == 4
+        resumed = train(
+            cfg, out_dir=tmp_path / "crash", resume=True, env_factory=FACTORY, progress=False
+        )
+        assert resumed["train/reward"] == full["train/reward"]
+        a, _ = load_policy(tmp_path / "full" / "policy.pt")
+        b, _ = load_policy(tmp_path / "crash" / "policy.pt")
+        assert _same_policy(a, b)
+        rows = _rows(tmp_path / "crash" / "metrics.csv")
+        assert [int(r["epoch"]) for r in rows] == list(range(1, 8))  # epoch 5 once, not twice
+        assert [r["train/reward"] for r in rows] == [
+            r["train/reward"] for r in _rows(tmp_path / "full" / "metrics.csv")
+        ]
+
+    def test_run_folder_guards(self, tmp_path):
+        train(_cfg("ars", epochs=2), out_dir=tmp_path, env_factory=FACTORY, progress=False)
+        with pytest.raises(ValueError, match="already holds a run"):
+            train(_cfg("ars", epochs=2), out_dir=tmp_path, env_factory=FACTORY, progress=False)
+        with pytest.raises(ValueError, match="only epochs may change.*noise"):
+            train(
+                apply_overrides(_cfg("ars", epochs=3), {"noise": 0.5}),
+                out_dir=tmp_path,
+                resume=True,
+                env_factory=FACTORY,
+                progress=False,
+            )
+        with pytest.raises(FileNotFoundError, match="cannot resume"):
+            train(
+                _cfg("ars"),
+                out_dir=tmp_path / "nothing",
+                resume=True,
+                env_factory=FACTORY,
+                progress=False,
+            )
+        assert (
+            train(
+                _cfg("ars", epochs=2),
+                out_dir=tmp_path,
+                resume=True,
+                env_factory=FACTORY,
+                progress=False,
+            )
+            == {}
+        )

@@ -1,0 +1,58 @@
+"""Attack launch, attacker breakpoints, and the re-arming variants."""
+
+import torch
+
+from derbench.der.attacks import IMBALANCE, OSCILLATION, AttackState
+
+ETA = torch.tensor([0.98, 1.01, 1.01, 1.04, 1.07], dtype=torch.float64)
+PHASE = torch.tensor([0, 1, 2, 3])  # a, b, c, three-phase
+
+
+def run_until(att, kind, seconds, v_fn, vo=0.1, vi=0.1, start=20):
+    att.reset(torch.arange(1), torch.tensor([kind]), start, 10_000, torch.ones(1, 4, dtype=torch.float64))
+    changes = []
+    for t in range(seconds):
+        tt = torch.tensor([t])
+        rows, eta = att.step(tt, v_fn(t), torch.tensor([vo]), torch.tensor([vi]), torch.tensor([True]))
+        if eta is not None:
+            changes.append((t, eta[0].clone()))
+    return changes
+
+
+def test_imbalance_attack_shifts_single_phase_curves_at_launch():
+    att = AttackState(1, PHASE, ETA.expand(4, 5))
+    att.reset(torch.arange(1), torch.tensor([IMBALANCE]), 20, 10_000, torch.ones(1, 4, dtype=torch.float64))
+    assert not bool(att.active(torch.tensor([0])))  # nothing happens before the launch
+    changes = run_until(att, IMBALANCE, 40, lambda t: torch.ones(1, 4, dtype=torch.float64))
+    assert len(changes) == 1 and changes[0][0] == 20
+    eta = changes[0][1]
+    assert torch.allclose(eta[0], ETA - 0.1) and torch.allclose(eta[1], ETA + 0.1)
+    assert torch.allclose(eta[2], ETA - 0.1) and torch.allclose(eta[3], ETA)
+    assert bool(att.active(torch.tensor([25])))
+
+
+def test_oscillation_attack_centres_a_steep_curve_on_the_last_10_s():
+    att = AttackState(1, PHASE, ETA.expand(4, 5))
+    v = lambda t: torch.full((1, 4), 0.99 + 0.001 * t, dtype=torch.float64)  # noqa: E731
+    changes = run_until(att, OSCILLATION, 30, v)
+    t, eta = changes[0]
+    assert t == 20
+    centre = 0.99 + 0.001 * (torch.arange(11, 21, dtype=torch.float64).mean())  # seconds 11..20
+    offsets = torch.tensor([-0.001, 0, 0, 0.001, 0.002], dtype=torch.float64)
+    assert torch.allclose(eta, (centre + offsets).expand(4, 5), atol=1e-12)
+
+
+def test_rearming_oscillation_recentres_after_a_quiet_countdown():
+    att = AttackState(1, PHASE, ETA.expand(4, 5), rearm=True, countdown_s=40)
+    changes = run_until(att, OSCILLATION, 150, lambda t: torch.ones(1, 4, dtype=torch.float64), vo=0.0)
+    times = [t for t, _ in changes]
+    assert times[:3] == [20, 60, 100]  # launch, then every 40 quiet seconds
+
+
+def test_rearming_imbalance_rotates_the_shift_pattern():
+    att = AttackState(1, PHASE, ETA.expand(4, 5), rearm=True, countdown_s=40)
+    changes = run_until(att, IMBALANCE, 70, lambda t: torch.ones(1, 4, dtype=torch.float64), vi=0.0)
+    (_, first), (_, second) = changes[:2]
+    assert torch.allclose(first[0], ETA - 0.1)
+    assert torch.allclose(second[0], ETA - 0.1) and torch.allclose(second[1], ETA - 0.1)
+    assert torch.allclose(second[2], ETA + 0.1)  # pattern (-, +, -) rolled to (-, -, +)

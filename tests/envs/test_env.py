@@ -1,0 +1,139 @@
+"""The TorchRL and Gymnasium contracts of FeederEnv."""
+
+import gymnasium
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from tensordict import TensorDict
+from torchrl.envs import check_env_specs
+
+import derbench
+from derbench import make_env
+
+SHORT = dict(episode_s=150, attack_start_s=60, warmup_s=20)  # shorter episodes where length is not the point
+
+
+def actions(steps, batch=(), seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(steps, *batch, 3, generator=g) * 0.2 - 0.1)
+
+
+def run(env, seeds, acts):
+    td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
+    out = [td["observation"].clone()]
+    rewards = []
+    for a in acts:
+        td = env.step(td.set("action", a))["next"]
+        out.append(td["observation"].clone())
+        rewards.append(td["reward"].clone())
+    return torch.stack(out), torch.stack(rewards)
+
+
+@pytest.mark.parametrize("batch_size", [(), (1,), (4,)])
+def test_check_env_specs(batch_size):
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=batch_size, seed=0, **SHORT)
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape == (*batch_size, 9)
+    assert env.action_spec.shape == (*batch_size, 3)
+    assert float(env.action_spec.space.high.max()) == pytest.approx(0.1)
+
+
+def test_gymnasium_registration_passes_the_env_checker():
+    env = gymnasium.make("derbench/IEEE37-Oscillation-v0", **SHORT)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (9,) and "vo_worst" in info
+    assert "derbench/IEEE123-Imbalance-v0" in gymnasium.registry
+
+
+def test_an_episode_is_700_s_in_30_s_decisions():
+    env = make_env(feeder="ieee37", task="oscillation", batch_size=(2,), seed=0)
+    td = env.rollout(100, break_when_any_done=True)
+    assert td.shape == (2, 24)  # ceil(700 / 30)
+    assert td["next", "info", "sim_time"][:, -1].tolist() == [700, 700]
+    assert td["next", "truncated"][:, -1].all() and not td["next", "terminated"].any()
+    assert td["next", "info", "attack_active"][:, 7].all() and not td["next", "info", "attack_active"][:, 5].any()
+
+
+def test_same_seed_same_rollout_other_seed_other_scenario():
+    a = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=7, **SHORT)
+    b = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=7, **SHORT)
+    c = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=8, **SHORT)
+    acts = actions(3, (2,))
+    ta, tb = a.rollout(3, lambda td: td.set("action", acts[0])), b.rollout(3, lambda td: td.set("action", acts[0]))
+    assert torch.equal(ta["next", "observation"], tb["next", "observation"])
+    assert torch.equal(ta["next", "reward"], tb["next", "reward"])
+    c.reset()
+    assert c.sim.scenarios != a.sim.scenarios
+
+
+def test_batched_env_equals_unbatched_runs_with_the_same_scenario_seeds():
+    seeds = torch.tensor([11, 12, 13, 14])
+    acts = actions(4, (4,))  # non-zero offsets: exercises the per-inverter switching delays
+    batched = make_env(feeder="ieee37", task="imbalance", batch_size=(4,), seed=0, **SHORT)
+    obs_b, rew_b = run(batched, seeds, acts)
+    single = make_env(feeder="ieee37", task="imbalance", batch_size=(), seed=0, **SHORT)
+    for i in range(4):
+        obs_1, rew_1 = run(single, seeds[i], acts[:, i])
+        assert torch.allclose(obs_b[:, i], obs_1, atol=1e-6), f"row {i}"
+        assert torch.allclose(rew_b[:, i], rew_1, atol=1e-5)
+
+
+def test_partial_reset_restarts_only_the_masked_rows():
+    env = make_env(feeder="ieee37", task="oscillation", batch_size=(3,), seed=0, **SHORT)
+    td = env.reset()
+    for _ in range(2):
+        td = env.step(td.set("action", torch.zeros(3, 3)))["next"]
+    mask = torch.tensor([[False], [True], [False]])
+    before = env.sim.t.clone()
+    env.reset(TensorDict({"_reset": mask}, batch_size=[3]))
+    assert env.sim.t.tolist() == [before[0].item(), 0, before[2].item()]
+
+
+def test_offsets_out_of_bounds_are_clipped():
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(), seed=0, **SHORT)
+    td = env.reset()
+    td = env.step(td.set("action", torch.tensor([0.5, -0.3, 0.05])))["next"]
+    assert torch.allclose(td["observation"][3:6], torch.tensor([0.1, -0.1, 0.05]))
+
+
+def test_nan_action_is_refused():
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0, **SHORT)
+    td = env.reset()
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(td.set("action", torch.tensor([[0.0, float("nan"), 0.0], [0.0, 0.0, 0.0]])))
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(feeder="ieee99"), ValueError, "unknown feeder 'ieee99'"),
+        (dict(task="blackout"), ValueError, "unknown task 'blackout'"),
+        (dict(attack_share=0.7), ValueError, r"attack share must be in \[0, 0.5\]"),
+        (dict(attack_share=-0.1), ValueError, r"attack share must be in \[0, 0.5\]"),
+        (dict(step_sz=30), TypeError, "unknown environment option 'step_sz'"),
+        (dict(step_s="30"), TypeError, "option 'step_s' expects int"),
+        (dict(backend="matlab"), ValueError, "unknown backend 'matlab'"),
+    ],
+)
+def test_bad_input_names_the_problem(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        make_env(**{"feeder": "ieee37", "task": "imbalance", **kwargs})
+
+
+def test_non_convergence_truncates_with_the_flag_set():
+    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, **SHORT)
+    td = env.reset()
+    # Row 0's solver gets an iteration budget it cannot meet: a real OpenDSS non-convergence.
+    sol = env.sim.backend._contexts[0].solution
+    sol.MaxIterations, sol.Tolerance = 1, 1e-15
+    td = env.step(td.set("action", torch.zeros(2, 3)))["next"]
+    assert td["info", "converged"].tolist() == [False, True]
+    assert td["truncated"].squeeze(-1).tolist() == [True, False]
+    assert torch.isfinite(td["observation"]).all() and torch.isfinite(td["reward"]).all()
+    assert td["reward"][0] < td["reward"][1] - 400  # failing is never cheaper than acting
+
+
+def test_public_names():
+    assert derbench.make_env is make_env
+    assert derbench.EnvConfig().n_steps == 24

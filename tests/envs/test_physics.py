@@ -1,0 +1,74 @@
+"""Attacks and defence on the real IEEE 37 feeder in OpenDSS (no mocks of the physics)."""
+
+import pytest
+import torch
+
+from derbench import make_env
+from derbench.evaluation import evaluate, rollout
+
+
+def constant_policy(offsets):
+    def policy(td):
+        obs = td["observation"]
+        return td.set("action", torch.tensor(offsets, dtype=obs.dtype).expand(*obs.shape[:-1], 3).clone())
+
+    return policy
+
+
+@pytest.fixture(scope="module")
+def oscillation_30():
+    # 8 episodes = the evaluation set's two profile windows (x4 delay seeds), run as one batch
+    return evaluate(None, feeder="ieee37", task="oscillation", attack_share=0.3, episodes=8, seed=0)
+
+
+@pytest.fixture(scope="module")
+def imbalance_30():
+    return evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0)
+
+
+def test_steady_feeder_settles_without_oscillation():
+    env = make_env(feeder="ieee37", task="none", batch_size=(1,), seed=0, freeze_profile=True)
+    ro = rollout(env, None, torch.tensor([3]))
+    v = ro.trace["v"][0]  # [T, channels]
+    step = (v[1:] - v[:-1]).abs().amax(dim=-1)
+    assert step[100:].max() < 1e-5, "voltages keep moving under a constant profile"
+    assert ro.trace["vo_worst"][0].max() < 1e-4
+    assert 0.9 < v.min() and v.max() < 1.1
+
+
+def test_oscillation_attack_makes_voltages_oscillate(oscillation_30):
+    for ep in oscillation_30.episodes:
+        assert ep["vo_attack_max"] >= 10 * ep["vo_pre_max"], ep
+        assert ep["vo_attack_max"] > 1e-3
+    trace = oscillation_30.rollout.trace
+    for row in (0, 4):  # one episode of each profile window
+        t, v = trace["sim_time"][row], trace["v"][row]
+        x = v[:, int(torch.argmax(v[t >= 300].std(dim=0)))]  # the channel that swings most
+        dx, tt = x[1:] - x[:-1], t[1:]
+        swing = x[(t >= 400) & (t < 460)]
+        assert float(swing.max() - swing.min()) > 2e-3, "less than 2 mV peak to peak"
+        assert dx[tt >= 250].std() > 10 * dx[(tt >= 50) & (tt < 200)].std()
+        centred = swing - swing.mean()
+        assert int(((centred[1:] > 0) != (centred[:-1] > 0)).sum()) >= 10, "no sustained oscillation"
+
+
+def test_imbalance_attack_unbalances_the_feeder(imbalance_30):
+    for ep in imbalance_30.episodes:
+        assert ep["vi_attack_max"] >= 0.02, ep  # the paper shows ~3 %
+        assert ep["vi_pre_max"] < 0.01
+
+
+def test_counter_offset_acts_on_the_physics(imbalance_30):
+    # The attack shifts phase a and c down and b up; shifting the defenders the other way
+    # must lower the imbalance: the action channel reaches the power flow.
+    countered = evaluate(
+        constant_policy([0.05, -0.05, 0.05]), feeder="ieee37", task="imbalance",
+        attack_share=0.3, episodes=8, seed=0,
+    )
+    assert countered.summary["vi_attack_max"] < 0.8 * imbalance_30.summary["vi_attack_max"]
+    assert countered.summary["vi_attack_mean"] < 0.7 * imbalance_30.summary["vi_attack_mean"]
+    assert countered.summary["reward"] > imbalance_30.summary["reward"]
+    # offsets move the defenders' curves: on phase b (shifted down) they absorb more VARs
+    q_none = imbalance_30.rollout.trace["q_def"][:, -1]
+    q_ctr = countered.rollout.trace["q_def"][:, -1]
+    assert (q_ctr[:, 1] < q_none[:, 1] - 10.0).all()

@@ -1,0 +1,42 @@
+"""``derbench evaluate`` end to end (in-process, real OpenDSS)."""
+
+import json
+
+import pytest
+
+from derbench.cli import main
+
+
+def test_evaluate_writes_per_episode_and_summary_metrics(tmp_path, capsys):
+    out = tmp_path / "results.json"
+    code = main(["evaluate", "--feeder", "ieee37", "--task", "imbalance", "--attack", "0.3",
+                 "--policy", "none", "--episodes", "2", "--seed", "0", "--out", str(out)])
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert len(data["episodes"]) == 2
+    for key in ("vo_pre_max", "vo_attack_max", "vi_pre_mean", "vi_attack_max", "reward", "converged", "wall_s"):
+        assert key in data["episodes"][0]
+    assert data["summary"]["vi_attack_max"] > data["summary"]["vi_pre_max"]
+    assert data["config"]["attack_share"] == 0.3 and data["config"]["policy"] == "none"
+    assert "VI att max" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--feeder", "ieee99"], "unknown feeder"),
+        (["--attack", "0.9"], "must be in"),
+        (["--policy", "/no/such/run"], "does not exist"),
+    ],
+)
+def test_evaluate_bad_input_is_one_clear_line(args, match, capsys):
+    assert main(["evaluate", "--episodes", "1", *args]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+
+
+def test_unwritable_output_fails_before_the_work(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # a file where a folder would have to be: unwritable even for root
+    assert main(["evaluate", "--episodes", "1", "--out", str(blocker / "r.json")]) == 2
+    assert "cannot write" in capsys.readouterr().err
