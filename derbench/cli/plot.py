@@ -54,11 +54,8 @@ def run_episode(args) -> int:
         for tr, lab in zip(traces, args.label, strict=False):
             tr.label = lab
     else:
-        import rerun as rr
-
         from derbench.cli.view import policy_label, resolve_policy
         from derbench.viz.episode import EpisodeSpec, record_episodes
-        from derbench.viz.recording import APPLICATION_ID
 
         if args.attack is not None and not 0.0 <= args.attack <= 0.5:
             raise ValueError(f"--attack must be in [0, 0.5], got {args.attack}")
@@ -67,10 +64,9 @@ def run_episode(args) -> int:
             raise ValueError(f"--label given {len(args.label)} times for {len(specs)} episodes")
         policies = [resolve_policy(s, feeder=args.feeder, task=args.task) for s in specs]
         labels = args.label or [policy_label(s) for s in specs]
-        silent = rr.RecordingStream(APPLICATION_ID, default_enabled=False)  # nothing is recorded
         overrides = {"episode_s": args.episode_s} if args.episode_s else {}
         traces = record_episodes(
-            silent, [EpisodeSpec(lab, pol, s) for lab, pol, s in zip(labels, policies, specs, strict=True)],
+            None, [EpisodeSpec(lab, pol, s) for lab, pol, s in zip(labels, policies, specs, strict=True)],
             feeder=args.feeder, task=args.task, attack_share=args.attack, seed=args.seed,
             scenarios=args.scenarios, backend=args.backend, with_map=False, **overrides,
         )

@@ -12,7 +12,6 @@ combined with the other two. A viewer that cannot be reached falls back to the f
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from derbench.cli.evaluate import add_env_arguments, load_policy_arg
@@ -82,8 +81,6 @@ def run(args) -> int:
           f"{tr.metrics.get('wall_s', float('nan')):.1f} s (logging {tr.metrics.get('log_s', float('nan')):.2f} s)")
     if res.live:
         print(f"streamed to the viewer at {res.live}")
-    if res.file:
-        print(f"wrote {res.file}" + (" (fallback: the viewer was not reachable)" if res.notes else ""))
-    for note in res.notes:
-        print(f"note: {note}", file=sys.stderr)
+    if res.file:  # the notes (printed as warnings) say why when it is a fallback
+        print(f"wrote {res.file}" + (" (fallback: see the warning above)" if res.notes else ""))
     return 0

@@ -85,11 +85,11 @@ class AttackState:
         """
         slot = t.remainder(self.window_s)
         self.v_hist[self._rows, slot] = torch.where(active.view(-1, 1), v_inv, self.v_hist[self._rows, slot])
-        due = active & ((t >= self.start) & ~self.launched & (self.kind != NONE) | self.launched & (t >= self.end))
-        if not self.rearm and not bool(due.any()):
-            return self._rows[:0], None
-        launch = active & (self.kind != NONE) & ~self.launched & (t >= self.start)
+        window = (t >= self.start) & (t < self.end)
+        launch = active & (self.kind != NONE) & ~self.launched & window
         stop = active & self.launched & (t >= self.end)
+        if not self.rearm and not bool((launch | stop).any()):
+            return self._rows[:0], None
         recentre = torch.zeros_like(launch)
         if self.rearm:
             quiet = torch.where(

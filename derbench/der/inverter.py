@@ -40,8 +40,9 @@ class InverterBank:
         self.n, self.n_inv, self.dt = n, n_inv, dt
         self.meas_filter = LowPass(w_meas, dt)
         z = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
-        # output filter constant per (row, inverter): randomisable per scenario
-        self.w_out = torch.full((n, 1, n_inv), w_out, dtype=dtype, device=device)
+        # output filter constant per (row, part, inverter): randomisable per scenario
+        self.w_out = torch.full((n, 2, n_inv), w_out, dtype=dtype, device=device)
+        self.w_base = self.w_out.clone()  # as set at reset, restored when an attack ends
         self.out_filter = LowPass(self.w_out, dt)
         self.share = z(n, 2, 1)  # capacity fraction of each part
         self.eta = z(n, 2, n_inv, 5)
@@ -65,14 +66,22 @@ class InverterBank:
         share = attacked_share.to(self.share.dtype).view(-1, 1)
         self.share[rows] = torch.stack([1.0 - share, share], dim=1)
         self.eta[rows] = eta
-        if w_out is not None:
-            self.w_out[rows] = w_out.view(-1, 1, self.n_inv)
+        if w_out is not None:  # [len(rows), 2, n_inv] or broadcastable
+            self.w_out[rows] = w_out.to(self.w_out.dtype).expand(len(rows), 2, self.n_inv)
+            self.w_base[rows] = self.w_out[rows]
             self.out_filter = LowPass(self.w_out, self.dt)
         self.v_in[rows] = v
         self.v_hat[rows] = v
         up, uq = self._setpoints(rows, v, p_avail, s_rated)
         self.u_p[rows], self.u_q[rows] = up, uq
         self.p[rows], self.q[rows] = up, uq
+
+    def set_output_filter(self, rows: torch.Tensor, part: int, w: float | None) -> None:
+        """Rewrite the output-filter constant of one part of ``rows`` (an attacker may);
+        ``None`` restores the value set at reset."""
+        if len(rows):
+            self.w_out[rows, part] = self.w_base[rows, part] if w is None else w
+            self.out_filter = LowPass(self.w_out, self.dt)
 
     def _setpoints(self, rows, v_hat, p_avail, s_rated):
         share = self.share[rows]

@@ -68,6 +68,11 @@ class EnvConfig:
     """Output low-pass filter H_o on p and q, rad/s (mean)."""
     w_out_std: float = 0.0
     """Std of w_out drawn per inverter and scenario (PyCIGAR: 0.02; benchmark mode: 0)."""
+    osc_w_out: float | None = 0.3
+    """Output filter (rad/s) the oscillation attack writes into the compromised parts at
+    launch, i.e. it also shortens their response time (IEEE 1547 allows 1-90 s). None keeps
+    w_out, PyCIGAR's literal setting, under which the attack only makes ~5 mV, VO ~0.008
+    oscillations; 0.3 (tau 3.3 s) gives the paper's Fig. 6 magnitude. See docs/model.md."""
     action_max: float = 0.1
     """Bound of the per-phase breakpoint offset (pu)."""
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
-from derbench.der.attacks import KINDS, AttackState
+from derbench.der.attacks import KINDS, OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
 from derbench.der.observers import OscillationObserver, imbalance
 from derbench.envs.config import EnvConfig
@@ -179,11 +179,14 @@ class FeederSimulator:
         eta = self.eta_default.expand(len(rows), 2, -1, -1).clone()
         self.eta_pending[rows] = self.eta_default
         self.switch_at[rows] = 0
-        w_out = None
+        # Output filter constants (+ noise when randomised), the same for both parts until an
+        # oscillation attack rewrites the attacker parts' response time.
+        w_def = torch.full((len(rows), self.n_inv), cfg.w_out, dtype=torch.float64)
         if cfg.w_out_std > 0:
             gens = [torch.Generator().manual_seed(s.seed) for s in scenarios]
-            w_out = torch.stack([cfg.w_out + cfg.w_out_std * torch.randn(self.n_inv, generator=g) for g in gens])
-            w_out = w_out.to(torch.float64).clamp_min(0.01).to(dev)
+            noise = torch.stack([torch.randn(self.n_inv, generator=g, dtype=torch.float64) for g in gens])
+            w_def = (w_def + cfg.w_out_std * noise).clamp_min(0.01)
+        w_out = torch.stack([w_def, w_def], dim=1).to(dev)
 
         # Static operating point: damped fixed point of "power flow -> curves" (undamped, the
         # loop gain of the default curves can exceed 1 on a heavily loaded feeder).
@@ -268,6 +271,11 @@ class FeederSimulator:
             changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
             if eta_att is not None:
                 self.bank.eta[changed, ATTACK] = eta_att
+                if self.cfg.osc_w_out is not None:  # the oscillation attacker's response time
+                    osc = changed[self.attack.kind[changed] == OSCILLATION]
+                    on = self.attack.launched[osc]
+                    self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
+                    self.bank.set_output_filter(osc[~on], ATTACK, None)
             self.bank.step(v_inv, p_avail, self.s_rated, every)
             self._snapshot(every, v_mon, vo, vi_bus, vi_worst, worst_bus, p_avail)
             vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)

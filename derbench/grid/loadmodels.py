@@ -33,9 +33,11 @@ loads hanging on it, e.g. a load and its inverter's PV dummy load — is
 
     y_b = A + B / |U| + C / |U|^2
 
-with complex ``A, B, C`` fixed as long as no load on the branch changes region. The backend
-computes ``(A, B, C)`` and each branch's validity interval ``(lo, hi]`` once per solve
-(:meth:`LoadModels.branch_coefficients`) and again only when a voltage leaves its interval.
+with complex ``A, B, C`` fixed as long as no load on the branch changes region:
+``(A, B, C) = sum_slots T(region) w`` with ``w = (P, -Q) / V_base^2`` the slot's weights and
+``T`` its coefficient table in that region. The backend keeps each scenario's ``T`` (and the
+branches' validity intervals ``(lo, hi]``) from one solve to the next, recomputes ``(A, B, C)``
+once per solve (the weights change) and re-reads ``T`` only when a voltage leaves its interval.
 """
 
 from __future__ import annotations
@@ -103,67 +105,81 @@ def region_tables(loads: LoadTable) -> dict[str, np.ndarray]:
 
 
 class LoadModels:
-    """The load table's models as tensors on ``device`` (see the module docstring)."""
+    """The load table's models as tensors on ``device`` (see the module docstring).
+
+    Elements are laid out per branch in ``[K, Nb]`` slots (``K``: most elements on one branch;
+    empty slots are dummy elements of zero weight, valid in every region), the branch axis
+    innermost: the branch magnitude broadcasts to its slots and branch sums are sums over ``K``.
+    """
 
     def __init__(self, loads: LoadTable, *, device, dtype: torch.dtype = torch.float64):
         tables = region_tables(loads)
-        t = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)  # noqa: E731
-        self.n_elements, self.n_branches = loads.n_elements, loads.n_branches
-        self.branch = torch.as_tensor(loads.branch, device=device)
-        self.t_low, self.t_min, self.t_max = t(tables["t_low"]), t(tables["t_min"]), t(tables["t_max"])
-        E = loads.n_elements
-        # One row per (element, region): 6 coefficients then the validity interval.
-        self.table = t(np.concatenate(
-            [tables["coef"].reshape(E * N_REGIONS, 6), tables["bounds"].reshape(E * N_REGIONS, 2)], axis=1
-        ))
-        self.row_offset = torch.arange(E, device=device) * N_REGIONS
-        # [loads + inverters] kW then kvar -> per element (P, -Q) / V_base^2, interleaved.
-        self.n_power = int(loads.owner.max()) + 1 if E else 0
-        self.owner2 = torch.as_tensor(
-            np.stack([loads.owner, loads.owner + self.n_power], axis=1).reshape(-1), device=device
-        )
-        w = loads.w_per_kw / loads.v_base**2
-        self.scale2 = t(np.stack([w, -w], axis=1))  # [E, 2]
+        Nb, E = loads.n_branches, loads.n_elements
+        K = int(np.bincount(loads.branch, minlength=Nb).max()) if E else 1
+        slot = np.full((K, Nb), -1, dtype=np.int64)  # element in each slot, -1 for none
+        fill = np.zeros(Nb, dtype=np.int64)
+        for e, br in enumerate(loads.branch):
+            slot[fill[br], br] = e
+            fill[br] += 1
+        used, src = slot >= 0, np.where(slot >= 0, slot, 0)
 
-    def weights(self, kw: torch.Tensor, kvar: torch.Tensor) -> torch.Tensor:
-        """``[b, E, 2]``: every element's ``(P, -Q) / V_base^2`` from ``[b, loads+inverters]``."""
-        both = torch.cat([kw, kvar], dim=-1)
-        return both.index_select(1, self.owner2).view(-1, self.n_elements, 2) * self.scale2
+        def pick(x, empty):
+            return np.where(used.reshape(used.shape + (1,) * (x.ndim - 1)), x[src], empty)
+
+        t = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)  # noqa: E731
+        self.n_branches, self.slots, self.slot = Nb, K, slot
+        self.t_low = t(pick(tables["t_low"], -np.inf))
+        self.t_min = t(pick(tables["t_min"], -np.inf))
+        self.t_max = t(pick(tables["t_max"], np.inf))
+        bounds = pick(tables["bounds"], 0.0)
+        bounds[~used] = (-np.inf, np.inf)
+        # One row per (slot, region): 6 coefficients [(1, 1/|U|, 1/|U|^2) x (P, Q)], then the
+        # validity interval (lower, upper].
+        rows = np.concatenate([pick(tables["coef"], 0.0).reshape(K, Nb, N_REGIONS, 6), bounds], axis=-1)
+        self.table = t(rows.reshape(K * Nb * N_REGIONS, 8))
+        self.row_offset = torch.arange(K * Nb, device=device).view(K, Nb) * N_REGIONS
+        # The kW vector [loads..., inverters...] then the kvar one -> per slot (P, -Q)/V_base^2.
+        self.n_power = int(loads.owner.max()) + 1 if E else 0
+        owner = pick(loads.owner, 0)
+        self.owner2 = torch.as_tensor(np.stack([owner, owner + self.n_power], axis=1).reshape(-1), device=device)
+        w = pick(loads.w_per_kw / loads.v_base**2, 0.0)
+        self.scale2 = t(np.stack([w, -w], axis=1))  # [K, 2, Nb]
+
+    def weights(self, power: torch.Tensor) -> torch.Tensor:
+        """``[b, K, 2, Nb]``: every slot's ``(P, -Q) / V_base^2`` from ``power``, the kW of the
+        loads and inverters followed by their kvar (``[b, 2 (loads + inverters)]``)."""
+        b = power.shape[0]
+        return power.index_select(1, self.owner2).view(b, self.slots, 2, self.n_branches) * self.scale2
 
     def regions(self, vm_branch: torch.Tensor) -> torch.Tensor:
-        """Region (0..3, long ``[b, E]``) of every element at branch magnitudes ``vm_branch``."""
-        vm = vm_branch.index_select(1, self.branch)
+        """Region (0..3, long ``[b, K, Nb]``) of every slot at branch magnitudes ``vm_branch``."""
+        vm = vm_branch.unsqueeze(1)
         return (vm > self.t_low).long() + (vm > self.t_min).long() + (vm > self.t_max).long()
 
-    def branch_coefficients(self, vm_branch: torch.Tensor, w: torch.Tensor):
-        """``(abc, lo, hi)`` at branch magnitudes ``vm_branch`` ([b, Nb]) for weights ``w``.
-
-        ``abc``: real ``[b, 3, 2, Nb]``: ``A, B, C`` of ``y = A + B/|U| + C/|U|^2``, each as
-        (real part, imaginary part) planes; ``lo, hi``: ``[b, Nb]``, the interval ``(lo, hi]``
-        of ``|U|`` in which ``abc`` holds.
-        """
-        b = vm_branch.shape[0]
+    def slot_tables(self, vm_branch: torch.Tensor):
+        """``(T, lo, hi)`` at branch magnitudes ``vm_branch`` (``[b, Nb]``): ``T`` the slots'
+        coefficient tables ``[b, K, 3, 2, Nb]`` in their present regions, ``(lo, hi]`` the
+        interval of each branch's ``|U|`` in which they stay valid (``[b, Nb]`` each)."""
+        b, K, Nb = vm_branch.shape[0], self.slots, self.n_branches
         rows = (self.regions(vm_branch) + self.row_offset).view(-1)
-        tab = self.table.index_select(0, rows).view(b, self.n_elements, 8)
-        coef = tab[..., :6].view(b, self.n_elements, 3, 2) * w.unsqueeze(2)
-        coef = torch.view_as_complex(coef)  # [b, E, 3]: P part real, -Q part imaginary
-        abc = torch.zeros(b, self.n_branches, 3, dtype=coef.dtype, device=coef.device)
-        abc.index_add_(1, self.branch, coef)
-        index = self.branch.expand(b, -1)
-        lo = torch.full((b, self.n_branches), -torch.inf, dtype=tab.dtype, device=tab.device)
-        hi = torch.full((b, self.n_branches), torch.inf, dtype=tab.dtype, device=tab.device)
-        lo.scatter_reduce_(1, index, tab[..., 6], "amax")
-        hi.scatter_reduce_(1, index, tab[..., 7], "amin")
-        return torch.view_as_real(abc).permute(0, 2, 3, 1).contiguous(), lo, hi
+        tab = self.table.index_select(0, rows).view(b, K, Nb, 8)
+        lo, hi = tab[..., 6].amax(1), tab[..., 7].amin(1)
+        return tab[..., :6].reshape(b, K, Nb, 3, 2).permute(0, 1, 3, 4, 2).contiguous(), lo, hi
+
+    @staticmethod
+    def coefficients(tables: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``[b, 3, 2, Nb]``: ``A, B, C`` of ``y = A + B/|U| + C/|U|^2`` per branch, each as
+        (real, imaginary) planes, from :meth:`slot_tables`' ``T`` and :meth:`weights`."""
+        return (tables * w.unsqueeze(2)).sum(1)
 
     def element_currents(self, u_branch: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """Reference evaluation, element by element: complex ``[b, E]`` currents drawn by every
-        element (from its branch's first node to its second) at branch voltages ``u_branch``."""
-        u = u_branch.index_select(1, self.branch)
-        vm = u.abs()
-        rows = (self.regions(u_branch.abs()) + self.row_offset).view(-1)
-        coef = self.table.index_select(0, rows)[:, :6].view(*vm.shape, 3, 2)
-        basis = torch.stack([torch.ones_like(vm), 1.0 / vm, 1.0 / vm**2], dim=-1).unsqueeze(-1)
-        f = (coef * basis).sum(-2)  # [b, E, 2]: (f_P, f_Q) scaled to volts
-        y = torch.view_as_complex((f * w).contiguous())
-        return y * u
+        """Reference evaluation, slot by slot: complex ``[b, K, Nb]`` currents drawn by every
+        element (from its branch's first node to its second) at branch voltages ``u_branch``;
+        element ``e`` sits in the slot where ``self.slot == e``."""
+        vm = u_branch.abs()
+        tables, _, _ = self.slot_tables(vm)
+        vm = vm.view(-1, 1, 1, 1, self.n_branches)
+        basis = torch.cat([torch.ones_like(vm), 1.0 / vm, 1.0 / vm**2], dim=2)  # [b, 1, 3, 1, Nb]
+        f = (tables * basis).sum(2)  # [b, K, 2, Nb]: (f_P, f_Q) scaled to volts
+        y = torch.complex((f * w)[:, :, 0], (f * w)[:, :, 1])
+        return y * u_branch.unsqueeze(1)

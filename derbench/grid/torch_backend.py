@@ -93,12 +93,18 @@ class TorchBackend(PowerFlowBackend):
         self._group = torch.full((n,), default, dtype=torch.long, device=self.device)
         self._groups_in_use = {default}
 
-        # State: the last converged solution of every row, initially OpenDSS's base case.
+        # State: the last converged solution of every row (initially OpenDSS's base case) and
+        # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
         v_base = torch.as_tensor(self._extractor.v_base_case, dtype=torch.complex128)
         d = loads.incidence(len(feeder.node_names))
         u_base = torch.as_tensor(d @ self._extractor.v_base_case, dtype=torch.complex128)
         self._v = v_base.to(self.device).expand(n, -1).clone()
-        self._u = u_base.to(self.device).expand(n, -1).clone()
+        self._u = u_base.to(self.device, self.cdtype).expand(n, -1).clone()
+        self._arange = torch.arange(n, device=self.device)
+        self._arange_cpu = torch.arange(n)
+        tables, lo, hi = self.models.slot_tables(self._u[:1].abs())
+        self._tables = tables.expand(n, *tables.shape[1:]).clone()
+        self._lo, self._hi = lo.expand(n, -1).clone(), hi.expand(n, -1).clone()
 
     # -- networks per tap setting ----------------------------------------------------------
     def _network_index(self, taps: tuple[int, ...]) -> int:
@@ -124,16 +130,16 @@ class TorchBackend(PowerFlowBackend):
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
         dev = self.device
-        cast = lambda x: x.to(dev, self.dtype)  # noqa: E731
-        kw = torch.cat([cast(load_kw), cast(inv_kw)], dim=-1)
-        kvar = torch.cat([cast(load_kvar), cast(inv_kvar)], dim=-1)
-        all_rows = rows is None
-        if all_rows:
-            rows = torch.arange(self.n, device=dev)
+        power = torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1).to(dev, self.dtype)
+        if rows is not None and len(rows) == self.n and bool((rows.cpu() == self._arange_cpu).all()):
+            rows = None  # every row, in order: no gathers and scatters
+        every_row = rows is None
+        if every_row:
+            rows = self._arange
         else:
             rows = rows.to(dev)
-            kw, kvar = kw.index_select(0, rows), kvar.index_select(0, rows)
-        w = self.models.weights(kw, kvar)
+            power = power.index_select(0, rows)
+        w = self.models.weights(power)
         converged = torch.ones(self.n, dtype=torch.bool, device=dev)
         self.iterations = 0
         if len(self._groups_in_use) == 1:
@@ -142,69 +148,91 @@ class TorchBackend(PowerFlowBackend):
             group = self._group[rows]
             parts = [(self._networks[g], group == g) for g in group.unique().tolist()]
         for net, mask in parts:
+            whole = every_row and mask is None
             r, ww = (rows, w) if mask is None else (rows[mask], w[mask])
-            u_dev = (self._u.index_select(0, r) - net.u0_64).to(self.cdtype)
-            ok, u_dev, current = self._iterate(net, u_dev, ww)
-            u_new = net.u0_64 + u_dev.to(torch.complex128)
-            v_new = net.v0_64 - (current @ net.xt).to(torch.complex128)
-            if all_rows and mask is None and bool(ok.all()):
-                self._u, self._v = u_new, v_new
-            else:
-                good = r[ok]
-                self._u[good] = u_new[ok]
-                self._v[good] = v_new[ok]
-                converged[r[~ok]] = False
+            state = (self._u, self._tables, self._lo, self._hi)
+            u, tables, lo, hi = state if whole else (x.index_select(0, r) for x in state)
+            ok, u, current, changed = self._iterate(net, u, ww, tables, lo, hi)
+            v = net.v0_64 - (current @ net.xt).to(torch.complex128)
+            if whole and bool(ok.all()):
+                self._u, self._v = u, v
+                continue  # (tables were updated in place)
+            good = r[ok]
+            self._u[good], self._v[good] = u[ok], v[ok]
+            if changed and not whole:
+                self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
+            converged[r[~ok]] = False
         return self._v.clone(), converged
 
-    def _iterate(self, net: _Network, dev: torch.Tensor, w: torch.Tensor):
-        """Z-bus fixed point on the deviations ``dev = U - U0`` (``[b, Nb]``) for element
-        weights ``w``; returns per row ``(converged, U - U0, J)``, the latter two valid where
-        converged (``J``: the branch currents the accepted iterate was computed from)."""
-        models, tol = self.models, self.tolerance
-        b = dev.shape[0]
-        ok = torch.zeros(b, dtype=torch.bool, device=self.device)
-        out_dev, out_j = dev.clone(), torch.zeros_like(dev)
-        idx = None  # rows still iterating (None: all of them)
-        abc = lo = hi = None
-        tol2 = tol * tol
+    def _iterate(self, net: _Network, u, w, tables, lo, hi):
+        """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
+        ``w``, starting with the coefficient ``tables`` valid for ``|u|`` in ``(lo, hi]``.
+
+        Returns ``(converged, U, J, changed)`` per row: the accepted iterate and the branch
+        currents it was computed from (both valid where converged); ``tables``, ``lo``, ``hi``
+        are updated in place where a load changed region (``changed``: whether any did).
+        """
+        models, tol2 = self.models, self.tolerance**2
+        b = u.shape[0]
+        abc = models.coefficients(tables, w)
+        t_sub, lo_sub, hi_sub, w_sub = tables, lo, hi, w
+        idx = None  # the rows still iterating once some have left (None: all of them)
+        ok = out_u = out_j = None
+        changed = False
         it = 0
         while it < self.max_iterations:
             it += 1
-            u = net.u0 + dev
             vm2 = (u * u.conj()).real
-            if abc is None:
-                abc, lo, hi = models.branch_coefficients(vm2.sqrt(), w)
             inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
             y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
             j = torch.complex(y[:, 0], y[:, 1]) * u
-            new = j @ net.neg_zbt
-            step = new - dev
-            err2 = ((step * step.conj()).real * inv.squeeze(1).square()).amax(dim=-1)
-            dev = new
+            new = torch.addmm(net.u0, j, net.neg_zbt)
+            step = new - u
+            err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
+            u_prev, u = u, new
             done = err2 <= tol2
             if not bool(done.any()):
                 if it % 8 == 0 and not bool(torch.isfinite(err2).any()):
                     break  # every row diverged
                 continue
-            # Accept only rows whose loads stayed in the regions the coefficients assume.
+            # Accept a row only if its loads stayed in the regions its coefficients assume;
+            # otherwise re-read its tables at the point J was evaluated and redo that step.
             vm = vm2.sqrt()
-            stale = ((vm <= lo) | (vm > hi)).any(dim=-1)
-            ready = done & ~stale
-            failed = ~torch.isfinite(err2)
-            finished = ready | failed
-            n_fin = int(finished.sum())
+            stale = ((vm <= lo_sub) | (vm > hi_sub)).any(dim=-1)
             if bool(stale.any()):
-                abc = None  # recompute at the next iterate (only when a region changed)
-            if n_fin == 0 or (n_fin < finished.numel() // 2 and abc is not None):
-                continue
-            hit = ready if idx is None else idx[ready]
-            out_dev[hit], out_j[hit], ok[hit] = dev[ready], j[ready], True
+                s = stale.nonzero().flatten()
+                t_new, lo_new, hi_new = models.slot_tables(vm.index_select(0, s))
+                t_sub[s], lo_sub[s], hi_sub[s] = t_new, lo_new, hi_new
+                abc[s] = models.coefficients(t_new, w_sub.index_select(0, s))
+                u[s] = u_prev.index_select(0, s)
+                changed = True
+                ready = done & ~stale
+            else:
+                ready = done
+            finished = ready | ~torch.isfinite(err2)
+            n_fin = int(finished.sum())
+            if idx is None and n_fin == b and bool(ready.all()):
+                self.iterations = max(self.iterations, it)
+                return ready, u, j, changed  # the common case: everyone at once
+            if n_fin == 0 or n_fin < finished.numel() // 2:
+                continue  # keep iterating everyone until half of them can leave
+            if ok is None:
+                ok = torch.zeros(b, dtype=torch.bool, device=self.device)
+                out_u, out_j = u_prev.clone(), torch.zeros_like(j)
+                idx = torch.arange(b, device=self.device)
+            hit = idx[ready]
+            out_u[hit], out_j[hit], ok[hit] = u[ready], j[ready], True
+            if changed and t_sub is not tables:
+                tables[idx], lo[idx], hi[idx] = t_sub, lo_sub, hi_sub
             if n_fin == finished.numel():
                 break
             keep = ~finished
-            idx = keep.nonzero().flatten() if idx is None else idx[keep]
-            dev, w = dev[keep], w[keep]
-            if abc is not None:
-                abc, lo, hi = abc[keep], lo[keep], hi[keep]
+            idx, u, w_sub, abc = idx[keep], u[keep], w_sub[keep], abc[keep]
+            t_sub, lo_sub, hi_sub = t_sub[keep], lo_sub[keep], hi_sub[keep]
+        else:
+            if changed and t_sub is not tables:
+                tables[idx], lo[idx], hi[idx] = t_sub, lo_sub, hi_sub
         self.iterations = max(self.iterations, it)
-        return ok, out_dev, out_j
+        if ok is None:  # nobody could leave: all rows failed
+            return torch.zeros(b, dtype=torch.bool, device=self.device), u, j, changed
+        return ok, out_u, out_j, changed

@@ -118,13 +118,23 @@ def unique_labels(labels: Sequence[str]) -> list[str]:
     return out
 
 
+class _NoRecording:
+    """Stands in for a recording stream when only the traces are wanted."""
+
+    def log(self, *args, **kwargs) -> None:
+        pass
+
+    def send_columns(self, *args, **kwargs) -> None:
+        pass
+
+
 # --------------------------------------------------------------------------------------
 class EpisodeStream:
     """Writes one episode (one row of a batched rollout) under ``/<root>``."""
 
     def __init__(
         self,
-        rec: rr.RecordingStream,
+        rec: rr.RecordingStream | None,
         root: str,
         *,
         label: str,
@@ -138,7 +148,7 @@ class EpisodeStream:
         multi: bool = False,
         with_map: bool = True,
     ):
-        self.rec, self.root, self.label = rec, root, label
+        self.rec, self.root, self.label = rec if rec is not None else _NoRecording(), root, label
         self.fmap, self.feeder, self.task, self.policy = fmap, feeder, task, policy
         self.scenario, self.cfg = scenario, cfg
         self.style, self.multi, self.with_map = style, multi, with_map
@@ -355,8 +365,10 @@ class _BlockHook:
             for row, s in enumerate(self.streams):  # the rows are reset now: scenarios are known
                 s.scenario = json.loads(json.dumps(asdict(sim.scenarios[row])))  # plain data
                 s.log_static(attacker_kva=_attacker_kva(self.env, row))
-        # The simulator emits fresh tensors every second; copying is cheap insurance.
-        self.pending.append([td.get(k).detach().clone() for k in STREAM_KEYS])
+        # The simulator emits fresh tensors every second (its state is replaced, never written
+        # in place), so they are kept as they are.
+        items = dict(td.items())
+        self.pending.append([items[k] for k in STREAM_KEYS])
         if len(self.pending) >= self.flush_every:
             self._flush()
         self.log_s += time.perf_counter() - t0
@@ -385,7 +397,7 @@ class EpisodeSpec:
 
 
 def record_episodes(
-    rec: rr.RecordingStream,
+    rec: rr.RecordingStream | None,
     episodes: Sequence[EpisodeSpec],
     *,
     feeder: str = "ieee37",
@@ -399,7 +411,8 @@ def record_episodes(
     env=None,
     **overrides,
 ) -> list[EpisodeTrace]:
-    """Run ``episodes`` on the same scenario (one batched env) and stream them to ``rec``.
+    """Run ``episodes`` on the same scenario (one batched env) and stream them to ``rec``
+    (None: nothing is logged, only the traces are returned).
 
     The scenario is the one ``derbench evaluate --episodes 1 --seed seed`` runs (scenario
     seed ``seed``). Returns one :class:`EpisodeTrace` per episode, with its metrics; the
@@ -434,7 +447,6 @@ def record_episodes(
         s.log_summary(m)
         tr = s.trace(m)
         traces.append(tr)
-    rec.flush()
     for tr in traces:
         tr.metrics["wall_s"] = ro.wall_s
         tr.metrics["log_s"] = hook.log_s

@@ -85,14 +85,23 @@ class FeederMap:
     def bus_voltage(self, v: np.ndarray) -> np.ndarray:
         """``[T, C]`` channel voltages (pu) -> ``[T, nb]``: each bus's channel farthest from 1 pu."""
         v = np.asarray(v, dtype=np.float64)
-        dev = np.abs(v - 1.0)
-        out = np.full((v.shape[0], self.n_bus), np.nan)
-        best = np.full((v.shape[0], self.n_bus), -1.0)
-        for c, b in enumerate(self.channel_bus):  # C is small (<= a few hundred)
-            better = dev[:, c] > best[:, b]
-            best[:, b] = np.where(better, dev[:, c], best[:, b])
-            out[:, b] = np.where(better, v[:, c], out[:, b])
-        return out
+        idx = self._bus_channel_table()  # [nb, k], -1 padded
+        vals = np.where(idx >= 0, v[:, np.maximum(idx, 0)], np.nan)  # [T, nb, k]
+        dev = np.where(idx >= 0, np.abs(vals - 1.0), -1.0)
+        pick = dev.argmax(axis=-1)[..., None]
+        return np.take_along_axis(vals, pick, axis=-1)[..., 0]
+
+    def _bus_channel_table(self) -> np.ndarray:
+        table = self.__dict__.get("_table")
+        if table is None:
+            counts = np.bincount(self.channel_bus, minlength=self.n_bus)
+            table = np.full((self.n_bus, max(int(counts.max(initial=0)), 1)), -1, dtype=np.int64)
+            fill = np.zeros(self.n_bus, dtype=np.int64)
+            for c, b in enumerate(self.channel_bus):
+                table[b, fill[b]] = c
+                fill[b] += 1
+            object.__setattr__(self, "_table", table)  # cached on the frozen dataclass
+        return table
 
     def bus_max(self, x: np.ndarray) -> np.ndarray:
         """``[T, C]`` per-channel values -> ``[T, nb]`` maximum over each bus's channels."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -56,6 +57,7 @@ class RerunLogger(Logger):
         self._t0 = time.perf_counter()
         self._styled: set[str] = set()
         self._counts: dict[str, int] = {}
+        self._flush_warned = False
         self.recording: Recording | None = None
         super().__init__(exp_name=exp_name, log_dir=str(log_dir) if log_dir is not None else None)
 
@@ -102,9 +104,6 @@ class RerunLogger(Logger):
         self._at(step, name)
         self.experiment.log(path, rr.Scalars(float(value)))
 
-    def log_metrics(self, metrics, step: int | None = None, *, keys_sep: str = "/") -> dict:
-        return super().log_metrics(metrics, step=step, keys_sep=keys_sep)
-
     def log_hparams(self, cfg) -> None:
         if hasattr(cfg, "items"):
             data = {str(k): v for k, v in cfg.items()}
@@ -147,7 +146,13 @@ class RerunLogger(Logger):
 
     # -- lifecycle ------------------------------------------------------------------------
     def flush(self, timeout: float | None = None) -> None:
-        self.experiment.flush()
+        """Flush; a lost viewer never stops training (the file, if any, keeps everything)."""
+        try:
+            self.experiment.flush(timeout_sec=timeout if timeout is not None else 15.0)
+        except Exception as err:  # noqa: BLE001 - rerun raises RuntimeError for a lost viewer
+            if not self._flush_warned:
+                self._flush_warned = True
+                print(f"warning: RerunLogger: {str(err).strip().splitlines()[0]}", file=sys.stderr)
 
     def shutdown(self, timeout: float | None = None) -> None:
         if self._service_shutdown:
@@ -155,7 +160,7 @@ class RerunLogger(Logger):
         if self.recording is not None:
             self.recording.close()
         else:
-            self.experiment.flush()
+            self.flush()
         self._service_shutdown = True
 
     def _checkpoint_state(self) -> dict:

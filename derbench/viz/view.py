@@ -86,7 +86,9 @@ def view_episodes(
     try:
         traces = record_episodes(
             rec.stream, [EpisodeSpec(lab, s.policy, s.policy_name) for lab, s in zip(labels, specs, strict=True)],
-            env=env, seed=seed, with_map=with_map, flush_every=flush_every,
+            env=env, seed=seed, with_map=with_map,
+            # live: a block per agent decision; file only: every 4 decisions (less overhead)
+            flush_every=flush_every or (cfg.step_s if rec.live else 4 * cfg.step_s),
         )
     finally:
         rec.close()

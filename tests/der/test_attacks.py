@@ -56,3 +56,17 @@ def test_rearming_imbalance_rotates_the_shift_pattern():
     assert torch.allclose(first[0], ETA - 0.1)
     assert torch.allclose(second[0], ETA - 0.1) and torch.allclose(second[1], ETA - 0.1)
     assert torch.allclose(second[2], ETA + 0.1)  # pattern (-, +, -) rolled to (-, -, +)
+
+
+def test_attack_ends_at_its_end_time_and_does_not_come_back():
+    att = AttackState(1, PHASE, ETA.expand(4, 5))
+    att.reset(torch.arange(1), torch.tensor([IMBALANCE]), 20, 50, torch.ones(1, 4, dtype=torch.float64))
+    changes = []
+    for t in range(100):
+        rows, eta = att.step(torch.tensor([t]), torch.ones(1, 4, dtype=torch.float64), torch.tensor([0.1]),
+                             torch.tensor([0.1]), torch.tensor([True]))
+        if eta is not None:
+            changes.append((t, eta[0].clone()))
+    assert [t for t, _ in changes] == [20, 50]
+    assert torch.allclose(changes[1][1], ETA.expand(4, 5))  # back to the default curve
+    assert not bool(att.active(torch.tensor([60])))

@@ -74,6 +74,11 @@ def test_no_defence_row_is_the_evaluation_episode(recorded):
     got = res.traces[0].metrics
     for key in ("vi_pre_max", "vi_attack_max", "vo_attack_max", "reward"):
         assert got[key] == pytest.approx(ev.episodes[0][key], rel=1e-9)
+    # and the streamed seconds are the evaluation's trace
+    tr = ev.rollout.trace[0]
+    np.testing.assert_allclose(res.traces[0].vi_worst, tr["vi_worst"].numpy(), rtol=1e-12)
+    np.testing.assert_allclose(res.traces[0].v_worst_bus, tr["v_worst_bus"].numpy(), rtol=1e-12)
+    np.testing.assert_allclose(res.traces[0].q_att, tr["q_att"].numpy(), rtol=1e-12)
 
 
 def test_load_traces_round_trip(recorded):
@@ -153,7 +158,7 @@ def test_connect_to_nothing_falls_back_to_the_file(tmp_path, monkeypatch, capsys
     assert code == 0
     captured = capsys.readouterr()
     assert f"nothing is listening at rerun+http://127.0.0.1:{port}/proxy" in captured.err
-    assert "episode.rrd" in captured.err and "wrote episode.rrd" in captured.out
+    assert str(tmp_path / "episode.rrd") in captured.err and f"wrote {tmp_path / 'episode.rrd'}" in captured.out
     t, _ = read_rrd(tmp_path / "episode.rrd")["/no_defence/vi_worst"].series()
     np.testing.assert_array_equal(t, np.arange(20))  # the data is all there
 
@@ -180,3 +185,51 @@ def test_connect_to_a_listening_viewer_streams_there(tmp_path):
         assert read_rrd(out)["/no_defence/vi_worst"].series()[0].tolist() == [0, 1, 2, 3, 4]
     finally:
         server.disconnect()
+
+
+def test_a_viewer_lost_while_streaming_leaves_the_data_in_the_fallback_file(tmp_path, capsys):
+    """Something listens (the probe passes) but it is no rerun viewer: the stream fails."""
+    import threading
+
+    from derbench.viz.view import view_episodes
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+
+    def accept_and_drop():
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            conn.close()
+
+    threading.Thread(target=accept_and_drop, daemon=True).start()
+    try:
+        fallback = tmp_path / "kept.rrd"
+        res = view_episodes([("no defence", None)], connect=f"127.0.0.1:{srv.getsockname()[1]}",
+                            fallback=fallback, with_map=False, episode_s=12)
+    finally:
+        srv.close()
+    assert res.file == fallback and res.notes and "did not receive everything" in res.notes[-1]
+    assert str(fallback) in capsys.readouterr().err
+    assert read_rrd(fallback)["/no_defence/vi_worst"].series()[0].tolist() == list(range(12))
+    assert not list(tmp_path.glob(".*partial"))  # the spool became the file
+
+
+def test_a_reachable_viewer_leaves_no_spool_behind(tmp_path):
+    import rerun as rr
+
+    from derbench.viz.view import view_episodes
+
+    port = _free_port()
+    server = rr.RecordingStream("derbench-test-server")
+    server.serve_grpc(grpc_port=port)
+    try:
+        res = view_episodes([("no defence", None)], connect=f"127.0.0.1:{port}", fallback=tmp_path / "f.rrd",
+                            with_map=False, episode_s=3)
+    finally:
+        server.disconnect()
+    assert res.file is None and res.live and not res.notes
+    assert not list(tmp_path.iterdir())
