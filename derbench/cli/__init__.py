@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+import torch
 
 # Each module defines ``register(subparsers)`` adding its parser with ``set_defaults(func=...)``.
 COMMANDS = ("evaluate", "train", "leaderboard", "view", "plot", "demo")
@@ -28,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # The per-second tensors are small: intra-op threads only add spinning, and on a loaded
+    # 2-core machine they slowed episodes ~7x (docs/performance.md). DERBENCH_THREADS overrides.
+    torch.set_num_threads(int(os.environ.get("DERBENCH_THREADS", "1")))
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -27,9 +27,11 @@ def load_policy_arg(spec: str, *, feeder: str, task: str):
     if spec == "none":
         return None
     path = Path(spec)
+    if path.is_dir():
+        path = path / "policy.pt"  # a run directory written by `derbench train`
     if not path.exists():
         raise FileNotFoundError(f"policy {spec!r} does not exist")
-    from derbench.algos.policies import load_policy  # the trainers are optional here
+    from derbench.algos import load_policy
 
     policy, _meta = load_policy(path, expect_obs_dim=9, expect_task=task, expect_feeder=feeder)
     return policy

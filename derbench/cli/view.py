@@ -76,8 +76,9 @@ def run(args) -> int:
     print(format_table([(tr.label, tr.metrics) for tr in res.traces]))
     tr = res.traces[0]
     sc = tr.scenario
-    print(f"scenario: {sc.get('attack')} attack on {100 * sc.get('share', 0):.0f} % of every inverter, "
-          f"seed {sc.get('seed')}; {len(res.traces)} episode(s) of {tr.episode_s} s in "
+    attack = ("no attack" if sc.get("attack") == "none" else
+              f"{sc.get('attack')} attack on {100 * sc.get('share', 0):.0f} % of every inverter")
+    print(f"scenario: {attack}, seed {sc.get('seed')}; {len(res.traces)} episode(s) of {tr.episode_s} s in "
           f"{tr.metrics.get('wall_s', float('nan')):.1f} s (logging {tr.metrics.get('log_s', float('nan')):.2f} s)")
     if res.live:
         print(f"streamed to the viewer at {res.live}")

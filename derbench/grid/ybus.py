@@ -17,7 +17,12 @@ the compiled OpenDSS circuit:
   branch-node incidence (``+1`` at the from node, ``-1`` at the to node, ground dropped),
   ``X = Y^-1 D^T`` (sparse LU, one solve per branch), the branch impedance matrix
   ``Zb = D X``, the no-load branch voltages ``U0 = D V0``, and ``X^T`` to rebuild every node
-  voltage from the branch currents: ``V = V0 - X J``.
+  voltage from the branch currents: ``V = V0 - X J``;
+* :func:`tap_update` — a regulator tap setting other than the default as an exact low-rank
+  (Woodbury) correction of the default network: a tap move changes ``Y`` only on the
+  regulators' terminal nodes ``N`` (``Y' = Y + S dY S^T``, ``S`` selecting ``N``), so
+  ``Y'^-1 = Z - (Z S) K (S^T Z)`` with the small ``K = dY (I + S^T Z S dY)^-1``; ``dY`` and
+  the new ``V0`` are re-extracted from OpenDSS at that setting.
 
 See ``docs/powerflow.md`` for the equations and the OpenDSS source they reproduce.
 """
@@ -164,6 +169,7 @@ class NetworkExtractor:
         self.loads = read_loads(ctx, feeder)
         self.v_base_case = _complex(ctx.Circuit.AllBusVolts())
         self.default_taps = tuple(r.tap for r in feeder.regulators)
+        self.regulator_nodes = _terminal_nodes(ctx, [r.transformer for r in feeder.regulators])
         ctx.Text.Command("batchedit load..* enabled=false")
         solution = ctx.to_dss_python().ActiveCircuit.Solution
         solution.Tolerance = 1e-12
@@ -190,24 +196,80 @@ class NetworkExtractor:
         return y, v0
 
 
+def _terminal_nodes(ctx, transformers: list[str]) -> np.ndarray:
+    """Indices (``AllNodeNames`` order) of the non-ground terminal nodes of ``transformers``."""
+    index = {n.lower(): i for i, n in enumerate(ctx.Circuit.AllNodeNames())}
+    nodes = set()
+    for name in transformers:
+        ctx.Transformers.Name(name)
+        buses = [b.split(".")[0].lower() for b in ctx.CktElement.BusNames()]
+        order = list(ctx.CktElement.NodeOrder())
+        per = len(order) // len(buses)
+        for t, bus in enumerate(buses):
+            nodes.update(index[f"{bus}.{k}"] for k in order[t * per : (t + 1) * per] if k)
+    return np.asarray(sorted(nodes), dtype=np.int64)
+
+
 @dataclass(frozen=True)
 class ReducedNetwork:
-    """The branch-space model of one tap setting (numpy, complex128)."""
+    """The branch-space model of the default tap setting (numpy, complex128).
 
-    taps: tuple[int, ...]
+    ``N`` are the regulators' terminal nodes (``m`` of them), ``Z = Y^-1``, ``X = Z D^T``.
+    """
+
+    y: sp.csc_matrix  # [n, n] network admittance (the reference of the tap updates' dY)
     u0: np.ndarray  # [Nb] no-load branch voltages
-    zb: np.ndarray  # [Nb, Nb] branch impedance matrix D Y^-1 D^T
-    xt: np.ndarray  # [Nb, n_nodes] (Y^-1 D^T)^T: node voltage drop per unit branch current
-    v0: np.ndarray  # [n_nodes] no-load node voltages
+    zb: np.ndarray  # [Nb, Nb] branch impedance matrix D Z D^T
+    xt: np.ndarray  # [Nb, n] X^T: node voltage drop per unit branch current
+    v0: np.ndarray  # [n] no-load node voltages
+    nodes: np.ndarray  # [m] N
+    p: np.ndarray  # [Nb, m] D Z S
+    q: np.ndarray  # [m, Nb] S^T Z D^T = X[N]
+    zs: np.ndarray  # [n, m] Z S
+    szs: np.ndarray  # [m, m] S^T Z S
 
 
-def reduce_network(y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, taps=()) -> ReducedNetwork:
-    """Factorise ``Y`` once and reduce it to the load branches (see the module docstring)."""
-    d = loads.incidence(y.shape[0])
-    lu = spla.splu(y.tocsc())
-    x = lu.solve(np.ascontiguousarray(d.T.toarray()))  # [n, Nb]
-    zb = np.asarray(d @ x)
-    return ReducedNetwork(taps=tuple(taps), u0=np.asarray(d @ v0), zb=zb, xt=np.ascontiguousarray(x.T), v0=v0)
+@dataclass(frozen=True)
+class TapUpdate:
+    """A tap setting as a correction of a :class:`ReducedNetwork` (see :func:`tap_update`)."""
+
+    k: np.ndarray  # [m, m]: Zb' = Zb - P K Q and X' = X - (Z S) K Q
+    u0: np.ndarray  # [Nb] no-load branch voltages at this setting
+    v0: np.ndarray  # [n] no-load node voltages at this setting
+
+
+def reduce_network(y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, nodes=()) -> ReducedNetwork:
+    """Factorise ``Y`` once and reduce it to the load branches and the regulator nodes."""
+    n = y.shape[0]
+    nodes = np.asarray(nodes, dtype=np.int64)
+    d = loads.incidence(n)
+    s = sp.csr_matrix((np.ones(len(nodes)), (nodes, np.arange(len(nodes)))), shape=(n, len(nodes)))
+    rhs = np.ascontiguousarray(sp.hstack([d.T, s]).toarray(), dtype=np.complex128)
+    sol = spla.splu(y.tocsc()).solve(rhs)  # Z [D^T S]: one sparse LU, Nb + m solves
+    x, zs = sol[:, : loads.n_branches], sol[:, loads.n_branches :]
+    return ReducedNetwork(
+        y=y.tocsc(), u0=np.asarray(d @ v0), zb=np.asarray(d @ x), xt=np.ascontiguousarray(x.T),
+        v0=v0, nodes=nodes, p=np.asarray(d @ zs), q=np.ascontiguousarray(x[nodes]), zs=zs,
+        szs=zs[nodes],
+    )
+
+
+def tap_update(base: ReducedNetwork, y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable) -> TapUpdate:
+    """The tap setting whose ``(Y, V0)`` OpenDSS gave, as a correction of ``base``."""
+    dy = (y - base.y).tocoo()
+    inside = np.isin(dy.row, base.nodes) & np.isin(dy.col, base.nodes)
+    if np.any(np.abs(dy.data[~inside]) > 1e-12 * np.abs(base.y.data).max()):
+        raise FeederError("a tap move changed Y outside the regulators' terminal nodes")
+    pos = np.searchsorted(base.nodes, np.arange(y.shape[0]))
+    m = len(base.nodes)
+    dys = np.zeros((m, m), dtype=np.complex128)
+    np.add.at(dys, (pos[dy.row[inside]], pos[dy.col[inside]]), dy.data[inside])
+    k = dys @ np.linalg.inv(np.eye(m) + base.szs @ dys)
+    # Check the correction against OpenDSS's own no-load solution at this setting.
+    v0_wood = base.v0 - base.zs @ (k @ base.v0[base.nodes])
+    if np.abs(v0_wood - v0).max() > 1e-8 * np.abs(v0).max():
+        raise FeederError("the low-rank tap update disagrees with OpenDSS's no-load solution")
+    return TapUpdate(k=k, u0=np.asarray(loads.incidence(len(v0)) @ v0), v0=v0)
 
 
 def _complex(flat) -> np.ndarray:

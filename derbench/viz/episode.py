@@ -206,6 +206,7 @@ class EpisodeStream:
             f"## {self.label}",
             f"* policy: `{self.policy}`",
             f"* feeder: **{self.feeder.name}**, task: **{self.task}**",
+            "* attack: none" if sc.get("attack") == "none" else
             f"* attack: **{sc.get('attack')}**, compromised share **{100 * sc.get('share', 0):.0f} %**, "
             f"from {cfg.attack_start_s} s to {end}",
             f"* scenario seed {sc.get('seed')}, profile start {sc.get('profile_start')} s, "

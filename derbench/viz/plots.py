@@ -100,7 +100,7 @@ def plot_episode(traces: Sequence[EpisodeTrace], out: str | os.PathLike, *, titl
             ax.tick_params(labelsize=8)
             ax.set_xlim(*span)
         share = tr.scenario.get("share")
-        share_txt = f", {100 * share:.0f} % compromised" if share is not None else ""
+        share_txt = f", {100 * share:.0f} % compromised" if share is not None and tr.scenario.get("attack") != "none" else ""
         ax_v.set_title(f"{tr.label}{share_txt}", fontsize=10, pad=12)
         ax_s.set_title("Largest network voltage " + ("oscillation" if tr.task == "oscillation" else "imbalance"),
                        fontsize=9)
@@ -246,7 +246,7 @@ def plot_training(
         ax.tick_params(labelsize=8)
         ax.legend(fontsize=8, loc="lower right")
     axes[-1, 0].set_xlabel("epoch", fontsize=9)
-    axes[0, 0].set_title(title or "Training reward: mean +- std over seeds", fontsize=10)
+    axes[0, 0].set_title(title or "Training reward: mean ± std over seeds", fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=DPI)
     plt.close(fig)
