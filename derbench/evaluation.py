@@ -13,10 +13,8 @@ converged, and the scenario.
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -26,6 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from derbench.envs.feeder_env import FeederEnv, make_env
+from derbench.files import write_json_atomic
 
 METRICS = (
     "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean",
@@ -173,22 +172,6 @@ def evaluate(
     summary = summarise(eps)
     summary["wall_s"] = ro.wall_s
     return EvalResult(config=config, episodes=eps, summary=summary, rollout=ro)
-
-
-def write_json_atomic(path: str | os.PathLike, data) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def format_table(rows: list[tuple[str, dict]]) -> str:

@@ -2,39 +2,9 @@
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
+from derbench.cli.common import add_env_arguments, load_policy_arg
 from derbench.evaluation import evaluate, format_table
-
-
-def add_env_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by the commands that run episodes."""
-    p.add_argument("--feeder", default="ieee37", help="feeder name (default: ieee37)")
-    p.add_argument("--task", default="imbalance", choices=("oscillation", "imbalance", "none"))
-    p.add_argument("--attack", type=float, default=None, metavar="P",
-                   help="compromised share in [0, 0.5] (default: the evaluation set's 10-40 %%)")
-    p.add_argument("--policy", default="none",
-                   help="'none' (default curves) or a trained policy file / run directory")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--backend", default="opendss", choices=("opendss", "torch"))
-    p.add_argument("--scenarios", default="eval", choices=("eval", "train"),
-                   help="fixed evaluation set (default) or random training-like scenarios")
-
-
-def load_policy_arg(spec: str, *, feeder: str, task: str):
-    """``'none'`` -> None, else the deterministic policy saved at ``spec`` (file or run dir)."""
-    if spec == "none":
-        return None
-    path = Path(spec)
-    if path.is_dir():
-        path = path / "policy.pt"  # a run directory written by `derbench train`
-    if not path.exists():
-        raise FileNotFoundError(f"policy {spec!r} does not exist")
-    from derbench.algos import load_policy
-
-    policy, _meta = load_policy(path, expect_obs_dim=9, expect_task=task, expect_feeder=feeder)
-    return policy
+from derbench.files import check_writable
 
 
 def register(sub) -> None:
@@ -49,7 +19,7 @@ def run(args) -> int:
     if args.attack is not None and not 0.0 <= args.attack <= 0.5:
         raise ValueError(f"--attack must be in [0, 0.5], got {args.attack}")
     if args.out:
-        _check_writable(Path(args.out))
+        check_writable(args.out)  # fail before the work, not after it
     policy = load_policy_arg(args.policy, feeder=args.feeder, task=args.task)
     result = evaluate(
         policy, feeder=args.feeder, task=args.task, attack_share=args.attack,
@@ -62,14 +32,3 @@ def run(args) -> int:
     if args.out:
         print(f"wrote {result.save(args.out)}")
     return 0
-
-
-def _check_writable(path: Path) -> None:
-    """Fail before the work, not after it, when ``path`` cannot be written."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probe = path.parent / f".{path.name}.probe"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise PermissionError(f"cannot write {path}: {err}") from err

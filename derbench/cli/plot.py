@@ -11,7 +11,7 @@ by the ``algo`` of their ``config.toml``, or by folder name without a ``_s<seed>
 
 from __future__ import annotations
 
-from derbench.cli.evaluate import add_env_arguments
+from derbench.cli.common import add_env_arguments
 
 
 def register(sub) -> None:
@@ -54,7 +54,8 @@ def run_episode(args) -> int:
         for tr, lab in zip(traces, args.label, strict=False):
             tr.label = lab
     else:
-        from derbench.cli.view import policy_label, resolve_policy
+        from derbench.cli.common import load_policy_arg
+        from derbench.cli.view import policy_label
         from derbench.viz.episode import EpisodeSpec, record_episodes
 
         if args.attack is not None and not 0.0 <= args.attack <= 0.5:
@@ -62,7 +63,7 @@ def run_episode(args) -> int:
         specs = [args.policy, *args.compare]
         if args.label and len(args.label) != len(specs):
             raise ValueError(f"--label given {len(args.label)} times for {len(specs)} episodes")
-        policies = [resolve_policy(s, feeder=args.feeder, task=args.task) for s in specs]
+        policies = [load_policy_arg(s, feeder=args.feeder, task=args.task) for s in specs]
         labels = args.label or [policy_label(s) for s in specs]
         overrides = {"episode_s": args.episode_s} if args.episode_s else {}
         traces = record_episodes(

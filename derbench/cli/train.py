@@ -63,6 +63,15 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         help="override one config field (repeatable), e.g. --set directions=16",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--logger",
+        choices=("csv", "rerun"),
+        default="csv",
+        help="where training scalars go besides metrics.csv: torchrl's CSVLogger (DIR/logs) "
+        "or rerun (DIR/train_run.rrd; with --spawn / --connect also live)",
+    )
+    parser.add_argument("--spawn", action="store_true", help="with --logger rerun: start a viewer")
+    parser.add_argument("--connect", metavar="ADDR", help="with --logger rerun: stream to a viewer")
 
 
 def _from_file(path: Path, algo: str, task: str | None) -> TrainConfig:
@@ -127,11 +136,29 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     return cfg, args.out, False
 
 
+def make_logger(args: argparse.Namespace, out_dir: Path):
+    """None (the trainer's CSVLogger) or a rerun-backed torchrl logger."""
+    if getattr(args, "logger", "csv") == "csv":
+        if getattr(args, "spawn", False) or getattr(args, "connect", None):
+            raise ValueError("--spawn / --connect need --logger rerun")
+        return None
+    from derbench.viz.logger import RerunLogger
+
+    return RerunLogger(exp_name="train_run", log_dir=out_dir, spawn=args.spawn, connect=args.connect)
+
+
 def run(args: argparse.Namespace) -> int:
     from derbench.algos.run import train
 
     cfg, out_dir, resume = build_config(args)
-    metrics = train(cfg, out_dir=out_dir, resume=resume, progress=not args.no_progress)
+    logger = make_logger(args, out_dir)
+    try:
+        metrics = train(cfg, out_dir=out_dir, resume=resume, progress=not args.no_progress, logger=logger)
+    finally:
+        if logger is not None:
+            logger.shutdown()  # writes the recording's footer
+    if logger is not None:
+        print(f"training scalars recorded in {out_dir / 'train_run.rrd'} (open with: rerun {out_dir / 'train_run.rrd'})")
     if metrics:
         shown = ", ".join(
             f"{k}={metrics[k]:.4g}" for k in ("train/reward", "eval/reward") if k in metrics

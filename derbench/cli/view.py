@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from derbench.cli.evaluate import add_env_arguments, load_policy_arg
+from derbench.cli.common import add_env_arguments, load_policy_arg
 
 
 def register(sub) -> None:
@@ -43,19 +43,9 @@ def policy_label(spec: str) -> str:
     return (path.parent.name if path.name == "policy.pt" else path.stem if path.is_file() else path.name) or spec
 
 
-def resolve_policy(spec: str, *, feeder: str, task: str):
-    """A policy spec (``none``, a policy file, or a run folder holding ``policy.pt``) -> policy."""
-    if spec != "none" and Path(spec).is_dir():
-        inner = Path(spec) / "policy.pt"
-        if not inner.is_file():
-            raise FileNotFoundError(f"policy folder {spec!r} holds no policy.pt")
-        spec = str(inner)
-    return load_policy_arg(spec, feeder=feeder, task=task)
-
-
 def run(args) -> int:
     from derbench.evaluation import format_table
-    from derbench.viz.recording import check_writable
+    from derbench.files import check_writable
     from derbench.viz.view import view_episodes
 
     if args.attack is not None and not 0.0 <= args.attack <= 0.5:
@@ -65,7 +55,7 @@ def run(args) -> int:
         raise ValueError(f"--label given {len(args.label)} times for {len(specs)} episodes")
     if args.save:
         check_writable(args.save)  # fail before the work, not after it
-    policies = [resolve_policy(s, feeder=args.feeder, task=args.task) for s in specs]
+    policies = [load_policy_arg(s, feeder=args.feeder, task=args.task) for s in specs]
     labels = args.label or [policy_label(s) for s in specs]
     overrides = {"episode_s": args.episode_s} if args.episode_s else {}
     res = view_episodes(

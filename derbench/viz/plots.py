@@ -48,7 +48,7 @@ def _pyplot():
 
 
 def check_png(path: str | os.PathLike) -> Path:
-    from derbench.viz.recording import check_writable
+    from derbench.files import check_writable
 
     path = Path(path)
     if path.suffix.lower() != ".png":

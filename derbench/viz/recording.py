@@ -27,6 +27,8 @@ from urllib.parse import urlsplit
 
 import rerun as rr
 
+from derbench.files import check_writable
+
 APPLICATION_ID = "derbench"
 DEFAULT_PORT = 9876
 FALLBACK_FILE = "episode.rrd"
@@ -59,22 +61,6 @@ def listening(host: str, port: int, timeout: float = 1.0) -> bool:
             return True
     except OSError:
         return False
-
-
-def check_writable(path: str | os.PathLike) -> Path:
-    """Create the parent folder and probe it; a PermissionError names the path."""
-    path = Path(path)
-    if path.is_dir():
-        raise PermissionError(f"cannot write {path}: it is a directory")
-    parent = path.parent if str(path.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        probe = parent / f".{path.name}.probe"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise PermissionError(f"cannot write {path}: {err.strerror or err}") from None
-    return path.absolute()  # rerun's file sink does not follow later changes of the cwd
 
 
 @dataclass

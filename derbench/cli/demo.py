@@ -1,0 +1,99 @@
+"""``derbench demo``: the README's main job on the embedded default (IEEE 37).
+
+1. trains Adam-ARS (the paper's config for the task, a small number of epochs);
+2. evaluates it and no defence on the fixed 8-scenario evaluation set, prints the comparison;
+3. records one attacked episode of both on the same scenario to ``OUT/episode.rrd`` (rerun)
+   and draws it to ``OUT/episode.png``.
+
+Everything lands in ``OUT`` (default ``demo/``): ``run/`` (the training run), ``results.json``,
+``episode.rrd``, ``episode.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from derbench.files import check_writable, write_json_atomic
+
+DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="train Adam-ARS briefly on IEEE 37 and compare it with no defence",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="oscillation", choices=("oscillation", "imbalance"))
+    p.add_argument("--feeder", default="ieee37")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"training epochs (default {DEFAULT_EPOCHS['oscillation']} for oscillation, "
+                        f"{DEFAULT_EPOCHS['imbalance']} for imbalance)")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--eval-seed", type=int, default=1000, help="evaluation seed (not used in training)")
+    p.add_argument("--attack", type=float, default=0.3, help="attacked share of the recorded episode")
+    p.add_argument("--out", type=Path, default=Path("demo"))
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from derbench.algos import load_policy, paper_config, train
+    from derbench.algos.config import apply_overrides
+    from derbench.evaluation import evaluate, format_table
+    from derbench.viz import plot_episode, view_episodes
+
+    out: Path = args.out
+    for name in ("results.json", "episode.rrd", "episode.png"):
+        check_writable(out / name)
+    epochs = args.epochs or DEFAULT_EPOCHS[args.task]
+    t0 = time.perf_counter()
+
+    cfg = apply_overrides(
+        paper_config("adam-ars", args.task),
+        {"feeder": args.feeder, "epochs": epochs, "seed": args.seed, "eval_every": epochs},
+    )
+    print(f"[1/3] training Adam-ARS on {args.feeder} / {args.task} for {epochs} epochs "
+          f"({cfg.directions} directions, {2 * cfg.directions} episodes per epoch)")
+    run_dir = out / "run"
+    train(cfg, out_dir=run_dir, resume=(run_dir / "config.toml").exists() and _same(run_dir, cfg),
+          progress=not args.no_progress)
+    policy, _ = load_policy(run_dir / "policy.pt", expect_obs_dim=9, expect_task=args.task,
+                            expect_feeder=args.feeder)
+    t_train = time.perf_counter() - t0
+
+    print("[2/3] evaluating on the 8-scenario evaluation set (shares 10-40 %, 2 profile windows)")
+    common = dict(feeder=args.feeder, task=args.task, episodes=8, seed=args.eval_seed)
+    none = evaluate(None, **common)
+    trained = evaluate(policy, **common)
+    print(format_table([("no defence", none.summary), ("Adam-ARS", trained.summary)]))
+    key = "vo_attack_mean" if args.task == "oscillation" else "vi_attack_max"
+    cut = 1.0 - trained.summary[key] / none.summary[key]
+    print(f"{key}: {none.summary[key]:.4f} (no defence) -> {trained.summary[key]:.4f} (Adam-ARS), "
+          f"{100 * cut:.0f} % lower" if cut > 0 else f"{key}: Adam-ARS did not lower it ({100 * cut:.0f} %)")
+
+    print(f"[3/3] recording one {args.task} episode at a {args.attack:.0%} attack, both policies")
+    res = view_episodes([("no defence", None), ("Adam-ARS", policy)], feeder=args.feeder, task=args.task,
+                        attack_share=args.attack, seed=args.eval_seed, save=out / "episode.rrd")
+    png = plot_episode(res.traces, out / "episode.png",
+                       title=f"{args.feeder.upper()}, {args.task} attack at {args.attack:.0%}")
+    write_json_atomic(out / "results.json", {
+        "task": args.task, "feeder": args.feeder, "epochs": epochs, "train_seed": args.seed,
+        "eval_seed": args.eval_seed, "train_wall_s": t_train,
+        "no_defence": none.summary, "adam_ars": trained.summary,
+    })
+    print(f"\nwrote {out / 'results.json'}, {png} and {res.file}")
+    print(f"open the recording with:  rerun {res.file}")
+    print(f"total {time.perf_counter() - t0:.0f} s (training {t_train:.0f} s)")
+    return 0
+
+
+def _same(run_dir: Path, cfg) -> bool:
+    """Whether an existing run in ``run_dir`` was started with ``cfg`` (then it is resumed)."""
+    from derbench.algos.config import load_toml, to_dict
+
+    saved = to_dict(load_toml(run_dir / "config.toml"))
+    wanted = to_dict(cfg)
+    saved.pop("epochs", None), wanted.pop("epochs", None)
+    if saved != wanted:
+        raise ValueError(f"{run_dir} holds a run with another config; choose another --out")
+    return True

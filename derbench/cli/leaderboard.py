@@ -1,0 +1,71 @@
+"""``derbench leaderboard``: train every algorithm on every task and tabulate the results.
+
+    derbench leaderboard --feeder ieee37 --budget small --seeds 3 --out runs/leaderboard
+    derbench leaderboard --budget paper --seeds 5 --out runs/lb_paper --algos adam-ars ars
+    derbench leaderboard --budget small --seeds 1 --tasks oscillation --epochs 5 --out /tmp/lb
+
+Trains Adam-ARS, ARS and PPO (the paper's hyperparameters; the budget fixes the epochs) on
+the oscillation and imbalance tasks, one run per seed ``0..K-1`` under ``DIR/runs/``,
+evaluates every final policy and the no-defence baseline on the fixed 8-scenario evaluation
+set, and writes ``DIR/leaderboard.md``, ``DIR/leaderboard.csv`` (one row per algorithm and
+task) and ``DIR/runs.csv`` (one row per run). Running it again reuses finished runs and
+resumes interrupted ones. The columns are defined in ``docs/leaderboard.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from derbench.leaderboard import ALGOS, BUDGETS, EVAL_SEED, TASKS
+
+    p = subparsers.add_parser(
+        "leaderboard",
+        help="train every algorithm on every task and write a leaderboard table",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--feeder", default="ieee37", help="feeder name (default ieee37)")
+    p.add_argument("--budget", choices=sorted(BUDGETS), default="small",
+                   help="training budget: " + "; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()))
+    p.add_argument("--seeds", type=int, default=3, metavar="K", help="seeds 0..K-1 per algorithm and task (default 3)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS), help="algorithms (default: all)")
+    p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+                   help=f"evaluate() seed of the final evaluations (default {EVAL_SEED})")
+    p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field of every run (repeatable)")
+    p.add_argument("--backend", choices=("opendss", "torch"), default="opendss", help="power-flow backend")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: the tensors are small, extra threads only contend)")
+    p.add_argument("--progress", action="store_true", help="a progress bar per run")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from derbench.leaderboard import run_leaderboard
+
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    overrides = list(args.overrides)
+    if args.epochs is not None:
+        if args.epochs < 1:
+            raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
+        overrides.append(f"epochs={args.epochs}")
+    rows, paths = run_leaderboard(
+        feeder=args.feeder, budget=args.budget, seeds=args.seeds, out_dir=args.out,
+        algos=args.algos, tasks=args.tasks, eval_seed=args.eval_seed, backend=args.backend,
+        overrides=overrides, progress=args.progress,
+    )
+    print(paths["md"].read_text())
+    print(f"wrote {paths['md']}, {paths['csv']} and {paths['runs_csv']}")
+    return 0
