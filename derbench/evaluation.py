@@ -89,13 +89,20 @@ def rollout(
 
 def episode_metrics(ro: Rollout, cfg) -> list[dict]:
     """The per-episode metrics of a rollout (see the module docstring)."""
+    if "sim_time" not in ro.trace.keys():  # no second simulated: every first power flow failed
+        n = len(ro.scenarios)
+        ro.trace = TensorDict({"sim_time": torch.zeros(n, 0, dtype=torch.long),
+                               "active": torch.zeros(n, 0, dtype=torch.bool),
+                               "vo_worst": torch.zeros(n, 0), "vi_worst": torch.zeros(n, 0)}, batch_size=[n, 0])
     t = ro.trace["sim_time"]
     active = ro.trace["active"]
     start = cfg.attack_start_s
     end = cfg.attack_end_s if cfg.attack_end_s is not None else math.inf
     pre = active & (t < start)
     attack = active & (t >= start) & (t < end)
-    reward = ro.steps["next", "reward"].squeeze(-1).sum(-1)
+    done = ro.steps["next", "done"].squeeze(-1).long()
+    counted = (done.cumsum(-1) - done) == 0  # steps up to and including the first done
+    reward = (ro.steps["next", "reward"].squeeze(-1) * counted).sum(-1)
     converged = ro.steps["next", "info", "converged"].all(-1)
     out = []
     for i, sc in enumerate(ro.scenarios):

@@ -2,8 +2,11 @@
 
 Run once after changing the upstream data (``python feeders/make_manifests.py``); the
 manifests are committed. For every load of the circuit it lists one PV inverter and its
-phase; regulators with an active RegControl are solved once with controls on, then their taps
-are frozen (``set ControlMode=OFF``) at the solved positions, which the manifest records.
+phase. Regulators with an active RegControl are solved once with controls on, at a
+representative operating point — every PV producing ``PV_SHARE`` of its load's nominal kW,
+the derived profiles' mean sun — then their taps are frozen (``set ControlMode=OFF``) at the
+solved positions, which the manifest records. (Solved without PV, the IEEE 8500 regulators
+boost by up to 10 % and the feeder goes beyond 1.2 pu once the PV is on.)
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ FEEDERS = {
 
 TAP_STEP = 0.00625
 PHASE = {1: "a", 2: "b", 3: "c"}
+PV_SHARE = 0.9  # mean of the derived PV shapes over the 4 h profile
 
 
 def _bus(spec: str) -> tuple[str, list[int]]:
@@ -80,7 +84,19 @@ def manifest_text(name: str, spec: dict) -> str:
             ctx.Transformers.Wdg(2)
             ctx.Transformers.Tap(1 + TAP_STEP * steps)
     else:
+        ctx.Text.Command("set maxiterations=50")
+        ctx.Text.Command("set maxcontroliter=200")
+        names = ctx.Loads.AllNames()
+        for n in names:  # temporary PV at its mean output, as derbench places it
+            ctx.Loads.Name(n)
+            conn = "delta" if ctx.Loads.IsDelta() else "wye"
+            ctx.Text.Command(
+                f"New Load.tmp_pv_{n} Bus1={ctx.CktElement.BusNames()[0]} Phases={ctx.Loads.Phases()} "
+                f"Conn={conn} Model=1 kV={ctx.Loads.kV()} kW={-PV_SHARE * ctx.Loads.kW()} kvar=0"
+            )
         ctx.Solution.Solve()  # controls act: regulators and capacitors settle
+        if not ctx.Solution.Converged():
+            raise RuntimeError(f"{name}: the controlled base case does not converge")
         i = ctx.RegControls.First()
         while i:
             tr = ctx.RegControls.Transformer().lower()
@@ -113,6 +129,9 @@ def manifest_text(name: str, spec: dict) -> str:
         lines += ["[[regulators]]", f'transformer = "{tr}"', "winding = 2", f'phase = "{phase}"', f"tap = {steps}", ""]
     i = ctx.Loads.First()
     while i:
+        if ctx.Loads.Name().startswith("tmp_pv_"):
+            i = ctx.Loads.Next()
+            continue
         bus, nodes = _bus(ctx.CktElement.BusNames()[0])
         phases = ctx.Loads.Phases()
         if phases >= 3:

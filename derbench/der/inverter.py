@@ -76,6 +76,12 @@ class InverterBank:
         self.u_p[rows], self.u_q[rows] = up, uq
         self.p[rows], self.q[rows] = up, uq
 
+    def set_unity_power_factor(self, rows: torch.Tensor, p_avail: torch.Tensor) -> None:
+        """Outputs of ``rows`` at all available PV and no VARs (setpoints and filters alike)."""
+        p = -p_avail.unsqueeze(1) * self.share[rows]
+        self.u_p[rows], self.p[rows] = p, p
+        self.u_q[rows], self.q[rows] = 0.0, 0.0
+
     def set_output_filter(self, rows: torch.Tensor, part: int, w: float | None) -> None:
         """Rewrite the output-filter constant of one part of ``rows`` (an attacker may);
         ``None`` restores the value set at reset."""

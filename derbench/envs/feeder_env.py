@@ -171,7 +171,7 @@ class FeederEnv(EnvBase):
             raise ValueError("action contains NaN or inf; offsets must be finite numbers")
         a = self.cfg.action_max
         action = action.clamp(-a, a)  # out-of-bound actions are clipped to the spec
-        running = self.sim.t < self.cfg.episode_s
+        running = (self.sim.t < self.cfg.episode_s) & ~self.sim.failed  # rows whose episode goes on
         self.sim.apply_action(action, running)
         stats = self.sim.run(running, self.cfg.step_s)
         c = self.cfg
@@ -180,6 +180,7 @@ class FeederEnv(EnvBase):
             c.s_u * stats.vi_end + c.s_y * stats.vo_max + c.s_a * changed
             + c.s_0 * action.abs().sum(-1) + c.s_p * stats.curtail
         ) - c.failure_penalty * (~stats.converged).double()
+        reward = torch.where(running, reward, 0.0)  # a finished episode earns nothing more
         self._prev_action = torch.where(running.view(-1, 1), action.float(), self._prev_action)
         return self._output(stats, reward=reward)
 

@@ -188,21 +188,36 @@ class FeederSimulator:
             w_def = (w_def + cfg.w_out_std * noise).clamp_min(0.01)
         w_out = torch.stack([w_def, w_def], dim=1).to(dev)
 
-        # Static operating point: damped fixed point of "power flow -> curves" (undamped, the
-        # loop gain of the default curves can exceed 1 on a heavily loaded feeder).
+        # Static operating point: from unity power factor, a damped fixed point of "power flow
+        # -> curves" (undamped, the loop gain of the default curves exceeds 1 on a loaded
+        # feeder). Rows where it does not settle (IEEE 8500: the many secondary-side inverters'
+        # aggregate gain makes it diverge) start at unity power factor and let the warm-up's
+        # filtered dynamics find the operating point.
         mask = torch.zeros(self.n, dtype=torch.bool, device=dev)
         mask[rows] = True
         _, _, p_avail = self._inputs(self.t)
-        v_inv = torch.ones(len(rows), self.n_inv, dtype=torch.float64, device=dev)
-        for k in range(INIT_ITERATIONS + 1):
-            self.bank.reset(
-                rows, attacked_share=self.share[rows], eta=eta, v=v_inv,
-                p_avail=p_avail[rows], s_rated=self.s_rated[rows], w_out=w_out,
-            )
-            if k == INIT_ITERATIONS:
-                break
+        ones = torch.ones(len(rows), self.n_inv, dtype=torch.float64, device=dev)
+        def bank_reset(sel, v):  # sel: a bool mask over ``rows``
+            self.bank.reset(rows[sel], attacked_share=self.share[rows[sel]], eta=eta[sel], v=v[sel],
+                            p_avail=p_avail[rows[sel]], s_rated=self.s_rated[rows[sel]], w_out=w_out[sel])
+
+        every = torch.ones(len(rows), dtype=torch.bool, device=dev)
+        bank_reset(every, ones)
+        self.bank.set_unity_power_factor(rows, p_avail[rows])
+        vmag, ok, _ = self._solve(self.t, rows.cpu())
+        v_start = v_inv = (vmag @ self.inverter_average_t)[rows]
+        for _ in range(INIT_ITERATIONS):
+            bank_reset(every, v_inv)
             vmag, ok, _ = self._solve(self.t, rows.cpu())
-            v_inv = 0.5 * v_inv + 0.5 * (vmag @ self.inverter_average_t)[rows]
+            v_new = 0.5 * v_inv + 0.5 * (vmag @ self.inverter_average_t)[rows]
+            step, v_inv = (v_new - v_inv).abs().amax(dim=-1), v_new
+        bank_reset(every, v_inv)
+        unsettled = ~ok[rows] | (step > 1e-3)
+        if unsettled.any():
+            bank_reset(unsettled, v_start)
+            self.bank.set_unity_power_factor(rows[unsettled], p_avail[rows[unsettled]])
+            vmag, ok, _ = self._solve(self.t, rows.cpu())
+            v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
         self.failed[rows] = ~ok[rows]
         v_mon = vmag[:, : self.n_monitored]
         self.vo_obs.reset(rows, v_mon[rows])

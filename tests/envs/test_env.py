@@ -38,6 +38,7 @@ def test_check_env_specs(batch_size):
     assert float(env.action_spec.space.high.max()) == pytest.approx(0.1)
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space .* infinity:UserWarning")
 def test_gymnasium_registration_passes_the_env_checker():
     env = gymnasium.make("derbench/IEEE37-Oscillation-v0", **SHORT)
     check_env(env.unwrapped, skip_render_check=True)
@@ -137,3 +138,11 @@ def test_non_convergence_truncates_with_the_flag_set():
 def test_public_names():
     assert derbench.make_env is make_env
     assert derbench.EnvConfig().n_steps == 24
+
+
+def test_evaluation_reports_a_scenario_whose_first_power_flow_fails():
+    from derbench.evaluation import evaluate
+
+    r = evaluate(None, feeder="ieee37", task="none", episodes=1, max_iterations=1, tolerance=1e-15, **SHORT)
+    assert r.summary["converged"] is False
+    assert r.episodes[0]["reward"] == 0.0 and r.episodes[0]["vo_attack_max"] != r.episodes[0]["vo_attack_max"]  # NaN
