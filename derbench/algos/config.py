@@ -14,11 +14,12 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import tomllib
-import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
+
+from derbench.typed import coerce_value, parse_string
 
 __all__ = [
     "ALGOS",
@@ -277,7 +278,7 @@ def from_dict(cls: type[TrainConfig] | None, data: dict[str, Any]) -> TrainConfi
         if key not in names:
             raise ValueError(_unknown_field(cls, key))
     hints = typing.get_type_hints(cls)
-    kwargs = {key: _coerce_value(key, value, hints[key]) for key, value in data.items()}
+    kwargs = {key: coerce_value(key, value, hints[key]) for key, value in data.items()}
     return cls(**kwargs)
 
 
@@ -295,7 +296,7 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
                 raise ValueError(f"override {text!r} is not of the form field=value")
             if key not in hints or key == "algo":
                 raise ValueError(_unknown_field(type(cfg), key))
-            items[key] = _parse_string(key, raw.strip(), hints[key])
+            items[key] = parse_string(key, raw.strip(), hints[key])
     base = to_dict(cfg)
     base.update(items)
     return from_dict(type(cfg), base)
@@ -336,107 +337,11 @@ def _unknown_field(cls: type, key: str) -> str:
     return f"unknown config field {key!r} for {cls.algo}{hint} (fields: {', '.join(names)})"
 
 
-def _type_name(tp: Any) -> str:
-    if typing.get_origin(tp) is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(tp))
-    if isinstance(tp, type):
-        return tp.__name__
-    return str(tp).replace("typing.", "")
-
-
-def _is_optional(tp: Any) -> tuple[bool, Any]:
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1 and len(typing.get_args(tp)) == 2:
-            return True, args[0]
-    return False, tp
-
-
-def _coerce_value(key: str, value: Any, tp: Any) -> Any:
-    """Check (and lightly convert: int -> float, list -> tuple) a value against a field type."""
-    optional, inner = _is_optional(tp)
-    if value is None:
-        if optional:
-            return None
-        raise ValueError(f"config field {key!r} expects {_type_name(tp)}, got None")
-    tp = inner
-    bad = ValueError(
-        f"config field {key!r} expects {_type_name(tp)}, got {value!r} ({type(value).__name__})"
-    )
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        if value not in typing.get_args(tp) or isinstance(value, bool):
-            raise bad
-        return value
-    if origin is tuple:
-        (elem, _ellipsis) = typing.get_args(tp)
-        if not isinstance(value, list | tuple):
-            raise bad
-        return tuple(_coerce_value(key, v, elem) for v in value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise bad
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise bad
-        return value
-    raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
-
-
-def _parse_string(key: str, raw: str, tp: Any) -> Any:
-    """Parse a command-line string for a field of type ``tp``; raise a clear ValueError."""
-    optional, inner = _is_optional(tp)
-    if optional and raw.lower() in ("none", "null", ""):
-        return None
-    tp = inner
-    bad = ValueError(f"config field {key!r} expects {_type_name(tp)}, got {raw!r}")
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        if raw not in typing.get_args(tp):
-            raise bad
-        return raw
-    if origin is tuple:
-        (elem, _ellipsis) = typing.get_args(tp)
-        body = raw.strip("[]() ")
-        return tuple(
-            _parse_string(key, part.strip(), elem) for part in body.split(",") if part.strip()
-        )
-    if tp is bool:
-        lowered = raw.lower()
-        if lowered in ("true", "1", "yes", "on"):
-            return True
-        if lowered in ("false", "0", "no", "off"):
-            return False
-        raise bad
-    if tp is int:
-        try:
-            return int(raw, 10)
-        except ValueError:
-            raise bad from None
-    if tp is float:
-        try:
-            return float(raw)
-        except ValueError:
-            raise bad from None
-    if tp is str:
-        return raw
-    raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
-
-
 def _check_types(cfg: TrainConfig) -> None:
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        coerced = _coerce_value(f.name, value, hints[f.name])
+        coerced = coerce_value(f.name, value, hints[f.name])
         if coerced is not value:
             object.__setattr__(cfg, f.name, coerced)
 

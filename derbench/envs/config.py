@@ -2,15 +2,18 @@
 
 Defaults are the paper's and its predecessor framework's values (model-facts.md; the paper's
 appendix tables for the reward weights). ``EnvConfig.from_overrides`` turns keyword
-overrides into a checked config: an unknown field or a wrong type is a clear error.
+overrides into a checked config: an unknown field or a wrong type is a clear ValueError.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import typing
 from dataclasses import dataclass, field
+
+from derbench.typed import coerce_value
 
 
 @dataclass(frozen=True)
@@ -143,34 +146,8 @@ class EnvConfig:
         hints = typing.get_type_hints(cls)
         for key, value in overrides.items():
             if key not in fields:
-                raise TypeError(
-                    f"unknown environment option {key!r}; known: {', '.join(sorted(fields))}"
-                )
-            overrides[key] = _coerce(key, value, hints[key])
+                close = difflib.get_close_matches(key, list(fields), n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"unknown environment option {key!r}{hint} (known: {', '.join(sorted(fields))})")
+            overrides[key] = coerce_value(key, value, hints[key])
         return dataclasses.replace(base, **overrides)
-
-
-def _coerce(name: str, value, hint):
-    """Check ``value`` against the field's type; ints are accepted for floats, lists for tuples."""
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        hint = next(a for a in args if a is not type(None))
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise TypeError(f"option {name!r} expects a sequence, got {value!r}")
-        return tuple(_coerce(name, v, args[0]) for v in value)
-    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if hint is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if hint is bool and isinstance(value, bool):
-        return value
-    if hint is str and isinstance(value, str):
-        return value
-    if hint is dict and isinstance(value, dict):
-        return value
-    raise TypeError(f"option {name!r} expects {getattr(hint, '__name__', hint)}, got {value!r}")

@@ -112,8 +112,9 @@ def test_nan_action_is_refused():
         (dict(task="blackout"), ValueError, "unknown task 'blackout'"),
         (dict(attack_share=0.7), ValueError, r"attack share must be in \[0, 0.5\]"),
         (dict(attack_share=-0.1), ValueError, r"attack share must be in \[0, 0.5\]"),
-        (dict(step_sz=30), TypeError, "unknown environment option 'step_sz'"),
-        (dict(step_s="30"), TypeError, "option 'step_s' expects int"),
+        (dict(step_sz=30), ValueError, "unknown environment option 'step_sz'; did you mean 'step_s'"),
+        (dict(step_s="30"), ValueError, "field 'step_s' expects int"),
+        (dict(load_scale=(0.9, 1.0, 1.1)), ValueError, "field 'load_scale' expects"),
         (dict(backend="matlab"), ValueError, "unknown backend 'matlab'"),
     ],
 )

@@ -72,3 +72,21 @@ def test_counter_offset_acts_on_the_physics(imbalance_30):
     q_none = imbalance_30.rollout.trace["q_def"][:, -1]
     q_ctr = countered.rollout.trace["q_def"][:, -1]
     assert (q_ctr[:, 1] < q_none[:, 1] - 10.0).all()
+
+
+@pytest.mark.slow
+def test_ieee8500_runs_and_the_imbalance_attack_unbalances_it():
+    # ~2 minutes on 2 cores: 1177 inverters on split-phase secondaries
+    r = evaluate(None, feeder="ieee8500", task="imbalance", attack_share=0.3, episodes=1, seed=0)
+    ep = r.episodes[0]
+    assert ep["converged"]
+    assert ep["vi_attack_mean"] > 2 * ep["vi_pre_max"]
+
+
+@pytest.mark.parametrize("feeder", ["ieee13", "ieee123"])
+def test_attacks_act_on_the_other_feeders(feeder):
+    osc = evaluate(None, feeder=feeder, task="oscillation", attack_share=0.3, episodes=1, seed=0).episodes[0]
+    imb = evaluate(None, feeder=feeder, task="imbalance", attack_share=0.3, episodes=1, seed=0).episodes[0]
+    assert osc["converged"] and imb["converged"]
+    assert osc["vo_attack_max"] >= 10 * osc["vo_pre_max"]
+    assert imb["vi_attack_max"] >= 1.5 * imb["vi_pre_max"]
