@@ -55,7 +55,9 @@ class TrainConfig:
     seed: int = 0
     """seeds the algorithm's generators, the torch RNG and the training env"""
     attack_share: float | None = None
-    """fixed compromised share in [0, 1]; None draws it per scenario (10..50 %)"""
+    """fixed compromised share in [0, 0.5]; None draws it per scenario (10..50 %)"""
+    backend: Literal["opendss", "torch"] = "opendss"
+    """power-flow backend of the training and evaluation envs"""
     episode_steps: int = 24
     """env steps per episode (700 s / 30 s per agent action); rollout horizon"""
     eval_every: int = 5
@@ -71,8 +73,8 @@ class TrainConfig:
             raise ValueError(f"unknown task {self.task!r}: expected one of {TASKS}")
         _positive(self, "epochs", "episode_steps", "eval_episodes")
         _non_negative(self, "eval_every", "checkpoint_every")
-        if self.attack_share is not None and not 0.0 <= self.attack_share <= 1.0:
-            raise ValueError(f"attack_share must be in [0, 1], got {self.attack_share}")
+        if self.attack_share is not None and not 0.0 <= self.attack_share <= 0.5:
+            raise ValueError(f"attack_share must be in [0, 0.5], got {self.attack_share}")
 
 
 @dataclass(frozen=True)

@@ -64,7 +64,8 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
         if cfg.attack_share is not None:
             kwargs["attack_share"] = cfg.attack_share
         return derbench.make_env(
-            feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed, **kwargs
+            feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed,
+            backend=cfg.backend, **kwargs,
         )
 
     return make

@@ -161,16 +161,33 @@ class LoadModels:
         coefficient tables ``[b, K, 3, 2, Nb]`` in their present regions, ``(lo, hi]`` the
         interval of each branch's ``|U|`` in which they stay valid (``[b, Nb]`` each)."""
         b, K, Nb = vm_branch.shape[0], self.slots, self.n_branches
-        rows = (self.regions(vm_branch) + self.row_offset).view(-1)
+        rows = (self.regions(vm_branch) + self.row_offset).reshape(-1)
         tab = self.table.index_select(0, rows).view(b, K, Nb, 8)
         lo, hi = tab[..., 6].amax(1), tab[..., 7].amin(1)
         return tab[..., :6].reshape(b, K, Nb, 3, 2).permute(0, 1, 3, 4, 2).contiguous(), lo, hi
 
+    def branch_tables(self, vm: torch.Tensor, branch: torch.Tensor):
+        """:meth:`slot_tables` for single (scenario, branch) entries: magnitudes ``vm`` and
+        branch indices ``branch`` (``[e]`` each) -> ``(T [e, K, 3, 2], lo [e], hi [e])``."""
+        K = self.slots
+        offset = self.row_offset[:, branch].T  # [e, K]
+        regions = (
+            (vm[:, None] > self.t_low[:, branch].T).long()
+            + (vm[:, None] > self.t_min[:, branch].T).long()
+            + (vm[:, None] > self.t_max[:, branch].T).long()
+        )
+        tab = self.table.index_select(0, (regions + offset).reshape(-1)).view(-1, K, 8)
+        return tab[..., :6].reshape(-1, K, 3, 2), tab[..., 6].amax(1), tab[..., 7].amin(1)
+
     @staticmethod
     def coefficients(tables: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """``[b, 3, 2, Nb]``: ``A, B, C`` of ``y = A + B/|U| + C/|U|^2`` per branch, each as
-        (real, imaginary) planes, from :meth:`slot_tables`' ``T`` and :meth:`weights`."""
-        return (tables * w.unsqueeze(2)).sum(1)
+        (real, imaginary) planes, from :meth:`slot_tables`' ``T`` and :meth:`weights`
+        (also for :meth:`branch_tables` entries: ``[e, K, 3, 2]`` and ``[e, K, 2]``)."""
+        out = tables[:, 0] * w[:, 0].unsqueeze(1)
+        for k in range(1, tables.shape[1]):  # (K <= 3 slots per branch)
+            out = torch.addcmul(out, tables[:, k], w[:, k].unsqueeze(1))
+        return out
 
     def element_currents(self, u_branch: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """Reference evaluation, slot by slot: complex ``[b, K, Nb]`` currents drawn by every

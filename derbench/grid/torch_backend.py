@@ -10,16 +10,17 @@ the fixed point (Z-bus iteration)
 
 solved for every scenario of the batch at once: a handful of elementwise operations and one
 ``[b, Nb] x [Nb, Nb]`` matmul per iteration (``A, B, C``: the loads' admittance coefficients,
-fixed while no load changes voltage region). A scenario stops when the largest relative change
-of a branch voltage is at most ``tolerance`` (OpenDSS's criterion) *and* its loads are still in
-the regions the coefficients assume; then every node voltage follows as ``V = V0 - X J``
-(``X = Y^-1 D^T``). It warm-starts from each scenario's last converged solution.
+fixed while no load changes voltage region; every iterate is checked and the tables of a load
+that changed region are re-read before the next step). A scenario stops when the largest
+relative change of a branch voltage is at most ``tolerance`` (OpenDSS's criterion); then every
+node voltage follows as ``V = V0 - X J`` (``X = Y^-1 D^T``). It warm-starts from each
+scenario's last converged solution. ``docs/powerflow.md`` has the equations and their sources.
 
 Regulators: taps are fixed inside an episode (``set_taps`` at reset). A scenario whose taps
 differ from the manifest's gets an exact low-rank correction of the default network
-(:func:`derbench.grid.ybus.tap_update`: ``dY`` and ``V0`` re-extracted from OpenDSS once per
-distinct setting, applied per scenario with the Woodbury identity), so scenarios with different
-taps still run in one batch.
+(:func:`derbench.grid.ybus.tap_update`: ``Y`` re-extracted from OpenDSS once per distinct
+setting, the change applied per scenario with the Woodbury identity), so scenarios with
+different taps still run in one batch.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ from derbench.grid.ybus import NetworkExtractor, reduce_network, tap_update
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
+_DAMP_AFTER = 2  # growing steps in a row that halve a row's damping factor (down to 1/8)
+_HOP_AFTER = 6  # region changes in one solve from which each further one halves it too
+_UNDAMP_AFTER = 16  # steps in a row without growth that undo one halving
 
 
 class _Network:
@@ -45,7 +49,10 @@ class _Network:
         self.u0 = c(reduced.u0)
         self.neg_zbt = c(-reduced.zb.T)  # U = U0 + J @ neg_zbt (row vectors)
         self.xt = c(reduced.xt)  # V = V0 - J @ xt
-        self.q_t, self.p_t, self.zs_t = c(reduced.q.T), c(reduced.p.T), c(reduced.zs.T)
+        # The tap corrections stay in complex128: K holds the regulators' large admittances and
+        # P K Q J is a small difference of large terms that complex64 would blur.
+        c128 = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).contiguous()  # noqa: E731
+        self.q_t, self.p_t, self.zs_t = c128(reduced.q.T), c128(reduced.p.T), c128(reduced.zs.T)
 
 
 class TorchBackend(PowerFlowBackend):
@@ -81,6 +88,11 @@ class TorchBackend(PowerFlowBackend):
             raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
         if tolerance <= 0 or max_iterations < 1:
             raise ValueError("tolerance must be > 0 and max_iterations >= 1")
+        if dtype == torch.float32 and tolerance < 1e-6:
+            raise ValueError(
+                f"float32 cannot resolve a relative voltage change of {tolerance:g} "
+                "(its rounding noise is ~1e-7): use tolerance >= 1e-6 or float64"
+            )
         self.device = dev = torch.device(device)
         self.dtype, self.cdtype = dtype, _COMPLEX[dtype]
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
@@ -91,7 +103,8 @@ class TorchBackend(PowerFlowBackend):
         self.models = LoadModels(loads, device=dev, dtype=dtype)
         self.n_branches = loads.n_branches
         y, v0 = ex.network()
-        self._net = net = _Network(reduce_network(y, v0, loads, ex.regulator_nodes), device=dev, cdtype=self.cdtype)
+        reduced = reduce_network(y, v0, loads, ex.regulator_nodes)
+        self._net = _Network(reduced, device=dev, cdtype=self.cdtype)
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
 
@@ -113,12 +126,12 @@ class TorchBackend(PowerFlowBackend):
             net, c = self._net, lambda x: torch.as_tensor(x, device=self.device)  # noqa: E731
             if taps == self._extractor.default_taps:
                 m = len(net.reduced.nodes)
-                k_t = torch.zeros(m, m, dtype=self.cdtype, device=self.device)
+                k_t = torch.zeros(m, m, dtype=torch.complex128, device=self.device)
                 self._updates[taps] = (k_t, net.u0, net.v0_64)
             else:
-                y, v0 = self._extractor.network(taps)
-                up = tap_update(net.reduced, y, v0, self.loads)
-                self._updates[taps] = (c(up.k.T).to(self.cdtype), c(up.u0).to(self.cdtype), c(up.v0))
+                y, _ = self._extractor.network(taps)
+                up = tap_update(net.reduced, y, self.loads)
+                self._updates[taps] = (c(up.k.T), c(up.u0).to(self.cdtype), c(up.v0))
         return self._updates[taps]
 
     def set_taps(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
@@ -136,6 +149,19 @@ class TorchBackend(PowerFlowBackend):
         rows = rows.to(self.device)
         for store, values in zip(self._row_taps, zip(*parts, strict=True), strict=True):
             store[rows] = torch.stack(values)
+
+    def warm_start(self, v_nodes: torch.Tensor, rows: torch.Tensor | None = None) -> None:
+        """Start the next solve of ``rows`` (all when None) from the complex node voltages
+        ``v_nodes`` (``[len(rows), n_nodes]`` volts, e.g. another solver's solution); they are
+        also what those rows report until they next converge."""
+        rows = self._arange if rows is None else rows.to(self.device)
+        v = v_nodes.to(self.device, torch.complex128)
+        d = self.loads.incidence(len(self.feeder.node_names))
+        u = torch.as_tensor((d @ v.cpu().numpy().T).T).to(self.device, self.cdtype)
+        tables, lo, hi = self.models.slot_tables(u.abs())
+        self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
+        self._u[rows], self._v[rows] = u, v
+        self._tables[rows], self._lo[rows], self._hi[rows] = tables, lo, hi
 
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
@@ -159,18 +185,19 @@ class TorchBackend(PowerFlowBackend):
         ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t)
         drop = j @ net.xt
         if k_t is not None:
-            drop = drop - torch.bmm((j @ net.q_t).unsqueeze(1), k_t).squeeze(1) @ net.zs_t
+            drop = drop - self._tap_term(j, k_t, net.zs_t)
         v = v0 - drop.to(torch.complex128)
         converged = torch.ones(self.n, dtype=torch.bool, device=dev)
         if whole and bool(ok.all()):
             self._u, self._v = u, v  # (tables were updated in place)
         else:
             good = self._arange[ok] if whole else rows[ok]
+            self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
             self._u[good], self._v[good] = u[ok], v[ok]
             if changed and not whole:
                 self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
             converged[self._arange[~ok] if whole else rows[~ok]] = False
-        return self._v.clone(), converged
+        return self._v, converged  # (never written in place afterwards)
 
     def _iterate(self, u, w, tables, lo, hi, u0, k_t):
         """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
@@ -178,94 +205,164 @@ class TorchBackend(PowerFlowBackend):
         ``u0``: no-load branch voltages (``[Nb]``, or ``[b, Nb]`` with per-row taps), ``k_t``:
         the per-row tap corrections (``[b, m, m]``) or None.
 
-        A row whose step grows (the undamped map is not contracting there, e.g. heavily loaded
-        feeders whose loads have turned into impedances below ``vminpu``) is damped from then
-        on, ``U <- U + beta (G(U) - U)`` with ``beta`` halved each time, down to 1/8.
+        Every iterate is checked against its rows' validity intervals; where a load changed
+        region, that row's tables are re-read at the new iterate before the next step, so each
+        step is taken with the exact load models of its starting point. A row whose step grows
+        twice in a row (the map is not contracting there, e.g. heavily loaded feeders whose
+        loads have turned into impedances below ``vminpu``) or whose loads keep changing
+        region is damped, ``U <- U + beta (G(U) - U)``: ``beta`` is halved, down to 1/8, and
+        doubled back after ``_UNDAMP_AFTER`` shrinking steps in a row.
 
         Returns ``(converged, U, J, changed)`` per row: the accepted iterate and the branch
         currents it was computed from (both valid where converged); ``tables``, ``lo``, ``hi``
         are updated in place where a load changed region (``changed``: whether any did).
         """
-        models, net, tol2 = self.models, self._net, self.tolerance**2
+        net, tol2 = self._net, self.tolerance**2
         b = u.shape[0]
         # Per-row iteration state, compacted together when rows leave.
-        st = {"u": u, "w": w, "tables": tables, "lo": lo, "hi": hi, "abc": models.coefficients(tables, w)}
+        st = {"u": u, "w": w, "tables": tables, "lo": lo, "hi": hi, "abc": self.models.coefficients(tables, w),
+              "lo2": lo * lo.abs(), "hi2": hi * hi}  # (lo |lo| keeps lo's sign: -1 stays below 0)
         if u0.dim() == 2:
             st["u0"] = u0
         if k_t is not None:
             st["k_t"] = k_t
         idx = None  # the rows still iterating once some have left (None: all of them)
-        ok = out_u = out_j = None
-        changed = False
+        acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
-        beta = None  # damping factors [rows, 1], once a row needs them
+        damp = _Damping(b, self.dtype, self.device)
+        vm2 = (u * u.conj()).real
+        stale = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])
+        changed = bool(stale.any())
+        if changed:  # (a row that failed last time keeps tables of another iterate)
+            self._refresh(st, stale, vm2)
         it = 0
         while it < self.max_iterations:
             it += 1
             u, abc = st["u"], st["abc"]
-            vm2 = (u * u.conj()).real
             inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
             y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
             j = torch.complex(y[:, 0], y[:, 1]) * u
             new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
             if k_t is not None:  # + P K Q J, row-wise
-                kq = torch.bmm((j @ net.q_t).unsqueeze(1), st["k_t"]).squeeze(1)
-                new = torch.addmm(new, kq, net.p_t)
+                new = new + self._tap_term(j, st["k_t"], net.p_t)
             step = new - u
             err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
-            done = err2 <= tol2
-            grow = err2 > prev
-            any_done, any_grow = torch.stack([done.any(), grow.any()]).tolist()
+            done, grow = err2 <= tol2, err2 > prev
+            nxt = new if damp.beta is None else torch.addcmul(u, step, damp.beta.to(u.dtype))
+            vm2 = (nxt * nxt.conj()).real
+            stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
+            any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
             prev = err2
-            if any_grow:
-                if beta is None:
-                    beta = torch.ones(len(err2), 1, dtype=self.dtype, device=self.device)
-                beta = torch.where(grow.unsqueeze(1), (beta * 0.5).clamp_min(0.125), beta)
-            st["u"] = new if beta is None else torch.addcmul(u, step, beta.to(u.dtype))
+            st["u"] = nxt
+            stale = None
+            if any_stale:  # new regions: new tables at the new iterate; not a growth sign
+                self._refresh(st, stale_at, vm2)
+                stale = stale_at.any(-1)
+                prev = torch.where(stale, torch.inf, prev)
+                changed = True
+                if any_grow:
+                    grow = grow & ~stale
+            damp.update(grow if any_grow else None, stale)
             if not any_done:
                 if it % 8 == 0 and not bool(torch.isfinite(err2).any()):
                     break  # every row diverged
                 continue
-            # Accept a row only if its loads stayed in the regions its coefficients assume;
-            # otherwise re-read its tables at the point J was evaluated and redo that step.
-            vm = vm2.sqrt()
-            stale = ((vm <= st["lo"]) | (vm > st["hi"])).any(dim=-1)
-            if bool(stale.any()):
-                sel = stale.nonzero().flatten()
-                t_new, lo_new, hi_new = models.slot_tables(vm.index_select(0, sel))
-                st["tables"][sel], st["lo"][sel], st["hi"][sel] = t_new, lo_new, hi_new
-                st["abc"][sel] = models.coefficients(t_new, st["w"].index_select(0, sel))
-                st["u"][sel] = u.index_select(0, sel)
-                prev = prev.index_fill(0, sel, torch.inf)  # (prev is err2: no in-place write)
-                changed = True
-                ready = done & ~stale
+            # Accepted rows (a row that goes on iterating may be accepted again, later).
+            if acc is None:
+                acc = [done, new, j]
             else:
-                ready = done
-            finished = ready | ~torch.isfinite(err2)
-            n_fin = int(finished.sum())
-            if idx is None and n_fin == b and bool(ready.all()):
-                self.iterations = it
-                return ready, new, j, changed  # the common case: every row at once
-            if n_fin == 0 or n_fin < finished.numel() // 2:
-                continue  # keep iterating everyone until half of them can leave
-            if ok is None:
-                ok = torch.zeros(b, dtype=torch.bool, device=self.device)
-                out_u, out_j = u.clone(), torch.zeros_like(j)
-                idx = torch.arange(b, device=self.device)
-            hit = idx[ready]
-            out_u[hit], out_j[hit], ok[hit] = new[ready], j[ready], True
-            if changed and st["tables"] is not tables:
-                tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
-            if n_fin == finished.numel():
+                acc = [acc[0] | done, torch.where(done[:, None], new, acc[1]), torch.where(done[:, None], j, acc[2])]
+            finished = acc[0] | ~torch.isfinite(err2)
+            n_fin, n_rows = int(finished.sum()), finished.numel()
+            if n_fin == n_rows:
                 break
-            keep = ~finished
-            idx, prev = idx[keep], prev[keep]
-            beta = None if beta is None else beta[keep]
-            st = {k: v[keep] for k, v in st.items()}
-        else:
+            if n_rows < 64 or n_fin < n_rows // 2:
+                continue  # keep iterating everyone until half of a large batch can leave
+            # Compaction: finished rows leave the batch.
+            if out is None:
+                out = [torch.zeros(b, dtype=torch.bool, device=self.device), torch.zeros_like(new), torch.zeros_like(j)]
+                idx = torch.arange(b, device=self.device)
+            self._scatter(out, idx, acc, finished)
             if changed and st["tables"] is not tables:
                 tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
+            keep = ~finished
+            idx, prev, vm2 = idx[keep], prev[keep], vm2[keep]
+            acc = [x[keep] for x in acc]
+            damp.keep(keep)
+            st = {k: v[keep] for k, v in st.items()}
         self.iterations = it
-        if ok is None:  # nobody could leave: every row failed
-            return torch.zeros(b, dtype=torch.bool, device=self.device), u, j, changed
-        return ok, out_u, out_j, changed
+        if acc is None:  # nobody converged
+            acc = [torch.zeros(len(st["u"]), dtype=torch.bool, device=self.device), st["u"], j]
+        if out is None:
+            return acc[0], acc[1], acc[2], changed
+        self._scatter(out, idx, acc, acc[0])
+        if changed and st["tables"] is not tables:
+            tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
+        return out[0], out[1], out[2], changed
+
+    @staticmethod
+    def _scatter(out, idx, acc, rows) -> None:
+        """Write the accepted values of the local ``rows`` into the batch-wide ``out``."""
+        hit = idx[rows]
+        out[0][hit] = acc[0][rows]
+        out[1][hit], out[2][hit] = acc[1][rows], acc[2][rows]
+
+    def _tap_term(self, j, k_t, right):
+        """``((J Q^T) K^T) right`` per row, in complex128 (see ``_Network``)."""
+        kq = torch.bmm((j.to(torch.complex128) @ self._net.q_t).unsqueeze(1), k_t).squeeze(1)
+        return (kq @ right).to(j.dtype)
+
+    def _refresh(self, st, stale, vm2) -> None:
+        """Re-read the tables (and coefficients) of the ``stale`` (scenario, branch) entries at
+        the magnitudes ``vm2``."""
+        r, br = stale.nonzero().unbind(1)
+        t_new, lo_new, hi_new = self.models.branch_tables(vm2[r, br].sqrt(), br)
+        st["tables"][r, :, :, :, br] = t_new
+        st["lo"][r, br], st["hi"][r, br] = lo_new, hi_new
+        st["lo2"][r, br], st["hi2"][r, br] = lo_new * lo_new.abs(), hi_new * hi_new
+        st["abc"][r, :, :, br] = self.models.coefficients(t_new, st["w"][r, :, :, br])
+
+
+class _Damping:
+    """Per-row damping factors of the fixed-point iteration (allocated when first needed)."""
+
+    def __init__(self, b: int, dtype, device):
+        self.b, self.dtype, self.device = b, dtype, device
+        self.beta = self.calm = self.n_grow = self.n_refresh = None
+
+    def _halve(self, rows) -> None:
+        if self.beta is None:
+            self.beta = torch.ones(self.b, 1, dtype=self.dtype, device=self.device)
+            self.calm = torch.zeros(self.b, dtype=torch.long, device=self.device)
+        self.beta = torch.where(rows.unsqueeze(1), (self.beta * 0.5).clamp_min(0.125), self.beta)
+
+    def update(self, grow, refreshed) -> None:
+        """``grow``: rows whose step grew (None: none); ``refreshed``: rows whose loads changed
+        region at this iterate (None: none)."""
+        if grow is not None:
+            self.n_grow = grow.long() if self.n_grow is None else torch.where(grow, self.n_grow + 1, 0)
+            hit = self.n_grow >= _DAMP_AFTER
+            if bool(hit.any()):
+                self._halve(hit)
+                self.n_grow = torch.where(hit, 0, self.n_grow)
+        else:
+            self.n_grow = None
+        if refreshed is not None:  # loads that keep changing region hop across an edge
+            r = refreshed.long()
+            self.n_refresh = r if self.n_refresh is None else self.n_refresh + r
+            hop = refreshed & (self.n_refresh >= _HOP_AFTER)
+            if bool(hop.any()):
+                self._halve(hop)
+        if self.beta is not None:
+            quiet = ~grow if grow is not None else torch.ones(self.b, dtype=torch.bool, device=self.device)
+            self.calm = torch.where(quiet, self.calm + 1, 0)
+            back = self.calm >= _UNDAMP_AFTER
+            self.beta = torch.where(back.unsqueeze(1), (self.beta * 2.0).clamp_max(1.0), self.beta)
+            self.calm = torch.where(back, 0, self.calm)
+
+    def keep(self, keep) -> None:
+        self.b = int(keep.sum())
+        for name in ("beta", "calm", "n_grow", "n_refresh"):
+            x = getattr(self, name)
+            if x is not None:
+                setattr(self, name, x[keep])

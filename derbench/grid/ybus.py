@@ -15,14 +15,15 @@ the compiled OpenDSS circuit:
   ``V0 = Y^-1 I_source`` (the Vsource stays in ``Y`` as its Norton equivalent);
 * :func:`reduce_network` — the branch-space reduction the iteration runs on: with ``D`` the
   branch-node incidence (``+1`` at the from node, ``-1`` at the to node, ground dropped),
-  ``X = Y^-1 D^T`` (sparse LU, one solve per branch), the branch impedance matrix
+  ``X = Y^-1 D^T`` (one sparse LU, one solve per branch), the branch impedance matrix
   ``Zb = D X``, the no-load branch voltages ``U0 = D V0``, and ``X^T`` to rebuild every node
   voltage from the branch currents: ``V = V0 - X J``;
 * :func:`tap_update` — a regulator tap setting other than the default as an exact low-rank
   (Woodbury) correction of the default network: a tap move changes ``Y`` only on the
   regulators' terminal nodes ``N`` (``Y' = Y + S dY S^T``, ``S`` selecting ``N``), so
-  ``Y'^-1 = Z - (Z S) K (S^T Z)`` with the small ``K = dY (I + S^T Z S dY)^-1``; ``dY`` and
-  the new ``V0`` are re-extracted from OpenDSS at that setting.
+  ``Y'^-1 = Z - (Z S) K (S^T Z)`` with the small ``K = dY (I + S^T Z S dY)^-1``; ``Y'`` is
+  re-extracted from OpenDSS at that setting, the new ``V0`` follows from the same identity and
+  is checked to solve ``Y' V0 = I_source``.
 
 See ``docs/powerflow.md`` for the equations and the OpenDSS source they reproduce.
 """
@@ -188,6 +189,9 @@ class NetworkExtractor:
             raise FeederError(f"feeder {feeder.name}: the no-load network does not solve")
         ynodes = [n.lower() for n in ctx.Circuit.YNodeOrder()]
         index = {n: i for i, n in enumerate(ynodes)}
+        lost = [n for n in feeder.node_names if n not in index]
+        if lost:  # a bus reached only through loads has no network node of its own
+            raise FeederError(f"feeder {feeder.name}: nodes only loads connect: {lost[:5]}")
         perm = np.asarray([index[n] for n in feeder.node_names])
         data, indices, indptr = ctx.YMatrix.getYsparse(False)
         y = sp.csc_matrix((data, indices, indptr), shape=(len(ynodes), len(ynodes)))
@@ -214,14 +218,15 @@ def _terminal_nodes(ctx, transformers: list[str]) -> np.ndarray:
 class ReducedNetwork:
     """The branch-space model of the default tap setting (numpy, complex128).
 
-    ``N`` are the regulators' terminal nodes (``m`` of them), ``Z = Y^-1``, ``X = Z D^T``.
+    ``Z = Y^-1``, ``X = Z D^T``; ``N`` are the regulators' terminal nodes (``m`` of them).
     """
 
     y: sp.csc_matrix  # [n, n] network admittance (the reference of the tap updates' dY)
-    u0: np.ndarray  # [Nb] no-load branch voltages
+    i_src: np.ndarray  # [n] the source's Norton injection, Y V0
+    u0: np.ndarray  # [Nb] no-load branch voltages D V0
     zb: np.ndarray  # [Nb, Nb] branch impedance matrix D Z D^T
     xt: np.ndarray  # [Nb, n] X^T: node voltage drop per unit branch current
-    v0: np.ndarray  # [n] no-load node voltages
+    v0: np.ndarray  # [n] no-load node voltages Z I_src
     nodes: np.ndarray  # [m] N
     p: np.ndarray  # [Nb, m] D Z S
     q: np.ndarray  # [m, Nb] S^T Z D^T = X[N]
@@ -238,24 +243,43 @@ class TapUpdate:
     v0: np.ndarray  # [n] no-load node voltages at this setting
 
 
+def _d_rows(loads: LoadTable, a: np.ndarray) -> np.ndarray:
+    """``D a`` for an array whose first axis is the nodes."""
+    out = a[loads.from_node].copy()
+    grounded = loads.to_node < 0
+    out[~grounded] -= a[loads.to_node[~grounded]]
+    return out
+
+
 def reduce_network(y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, nodes=()) -> ReducedNetwork:
-    """Factorise ``Y`` once and reduce it to the load branches and the regulator nodes."""
-    n = y.shape[0]
+    """Factorise ``Y`` once and reduce it to the load branches and the regulator nodes.
+
+    ``v0`` (OpenDSS's no-load solution) only fixes the source injection ``I_src = Y v0``;
+    the no-load voltages are then re-solved with the same factors as everything else."""
+    n, nb = y.shape[0], loads.n_branches
     nodes = np.asarray(nodes, dtype=np.int64)
     d = loads.incidence(n)
+    y = y.tocsc()
+    i_src = y @ v0
+    i_src[np.abs(i_src) < 1e-9 * np.abs(i_src).max()] = 0.0  # (rounding at non-source nodes)
     s = sp.csr_matrix((np.ones(len(nodes)), (nodes, np.arange(len(nodes)))), shape=(n, len(nodes)))
-    rhs = np.ascontiguousarray(sp.hstack([d.T, s]).toarray(), dtype=np.complex128)
-    sol = spla.splu(y.tocsc()).solve(rhs)  # Z [D^T S]: one sparse LU, Nb + m solves
-    x, zs = sol[:, : loads.n_branches], sol[:, loads.n_branches :]
+    rhs = sp.hstack([d.T, s, sp.csc_matrix(i_src[:, None])]).tocsc()
+    lu = spla.splu(y, permc_spec="MMD_AT_PLUS_A")  # Y's pattern is symmetric
+    sol_t = np.empty((rhs.shape[1], n), dtype=np.complex128)  # (Z [D^T S I_src])^T
+    for k in range(0, rhs.shape[1], 16):  # SuperLU is fastest on small Fortran blocks
+        block = np.asfortranarray(rhs[:, k : k + 16].toarray(), dtype=np.complex128)
+        sol_t[k : k + 16] = lu.solve(block).T
+    xt, zs_t, v0 = sol_t[:nb], sol_t[nb:-1], sol_t[-1].copy()
     return ReducedNetwork(
-        y=y.tocsc(), u0=np.asarray(d @ v0), zb=np.asarray(d @ x), xt=np.ascontiguousarray(x.T),
-        v0=v0, nodes=nodes, p=np.asarray(d @ zs), q=np.ascontiguousarray(x[nodes]), zs=zs,
-        szs=zs[nodes],
+        y=y, i_src=i_src, u0=_d_rows(loads, v0), zb=_d_rows(loads, xt.T), xt=xt, v0=v0, nodes=nodes, p=_d_rows(loads, zs_t.T), q=np.ascontiguousarray(xt[:, nodes].T),
+        zs=zs_t.T, szs=zs_t[:, nodes].T.copy(),
     )
 
 
-def tap_update(base: ReducedNetwork, y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable) -> TapUpdate:
-    """The tap setting whose ``(Y, V0)`` OpenDSS gave, as a correction of ``base``."""
+def tap_update(base: ReducedNetwork, y: sp.csc_matrix, loads: LoadTable) -> TapUpdate:
+    """The tap setting whose network admittance OpenDSS gave as ``y``, as a correction of
+    ``base``: ``dY = y - base.y`` must live on the regulator nodes; ``K`` and the new
+    ``V0' = V0 - (Z S) K V0[N]`` follow from the Woodbury identity."""
     dy = (y - base.y).tocoo()
     inside = np.isin(dy.row, base.nodes) & np.isin(dy.col, base.nodes)
     if np.any(np.abs(dy.data[~inside]) > 1e-12 * np.abs(base.y.data).max()):
@@ -265,11 +289,12 @@ def tap_update(base: ReducedNetwork, y: sp.csc_matrix, v0: np.ndarray, loads: Lo
     dys = np.zeros((m, m), dtype=np.complex128)
     np.add.at(dys, (pos[dy.row[inside]], pos[dy.col[inside]]), dy.data[inside])
     k = dys @ np.linalg.inv(np.eye(m) + base.szs @ dys)
-    # Check the correction against OpenDSS's own no-load solution at this setting.
-    v0_wood = base.v0 - base.zs @ (k @ base.v0[base.nodes])
-    if np.abs(v0_wood - v0).max() > 1e-8 * np.abs(v0).max():
-        raise FeederError("the low-rank tap update disagrees with OpenDSS's no-load solution")
-    return TapUpdate(k=k, u0=np.asarray(loads.incidence(len(v0)) @ v0), v0=v0)
+    v0 = base.v0 - base.zs @ (k @ base.v0[base.nodes])
+    # Check: the corrected no-load voltages solve the network at this setting.
+    residual = y @ v0 - base.i_src
+    if np.abs(residual).max() > 1e-6 * np.abs(base.i_src).max():
+        raise FeederError("the low-rank tap update does not solve the network at that setting")
+    return TapUpdate(k=k, u0=_d_rows(loads, v0), v0=v0)
 
 
 def _complex(flat) -> np.ndarray:
