@@ -120,6 +120,9 @@ class ARS:
         betas, eps: Adam's parameters.
         normalize_states: ARS-V2 (``True``) or V1 (``False``: the normaliser stays the identity).
         scenarios_per_direction: ``S``, scenarios each +/- pair is evaluated on (mean reward).
+        shared_scenarios: every direction of an iteration sees the same ``S`` scenarios, not
+            only the two policies of a pair, so the top-``b`` ranking by ``max(r+, r-)``
+            compares directions rather than how hard their scenarios were.
         max_steps: rollout horizon (env steps); the episode ends earlier at ``done``.
         reward_shift: subtracted from every step's reward in training (the reference's
             ``--shift``); evaluation is unshifted.
@@ -142,6 +145,7 @@ class ARS:
         eps: float = 1e-8,
         normalize_states: bool = True,
         scenarios_per_direction: int = 1,
+        shared_scenarios: bool = False,
         max_steps: int,
         reward_shift: float = 0.0,
         seed: int = 0,
@@ -171,6 +175,7 @@ class ARS:
         self.b = int(b)
         self.noise = float(noise)
         self.scenarios = int(scenarios_per_direction)
+        self.shared_scenarios = bool(shared_scenarios)
         self.normalize_states = bool(normalize_states)
         self.max_steps = int(max_steps)
         self.reward_shift = float(reward_shift)
@@ -199,15 +204,16 @@ class ARS:
         return (theta + self.noise * signs * deltas.unsqueeze(1)).reshape(-1, theta.numel())
 
     def scenario_seeds(self) -> Tensor:
-        """``[2N * S]`` int64 seeds: fresh per iteration, shared by the two rows of a +/- pair."""
+        """``[2N * S]`` int64 seeds: fresh per iteration, shared by the two rows of a +/- pair
+        (and by every direction with ``shared_scenarios``)."""
         seeds = torch.randint(
             0,
             2**31 - 1,
-            (self.directions, 1, self.scenarios),
+            (1 if self.shared_scenarios else self.directions, 1, self.scenarios),
             generator=self.generator,
             dtype=torch.int64,
         )
-        return seeds.expand(-1, 2, -1).reshape(-1)
+        return seeds.expand(self.directions, 2, -1).reshape(-1)
 
     def step(self) -> dict[str, float]:
         """Run one ARS iteration; return its training metrics."""

@@ -101,6 +101,8 @@ class ARSConfig(TrainConfig):
     """b: best directions used in the update (1..N); None uses all N"""
     scenarios_per_direction: int = 1
     """S: scenarios each +/- pair is evaluated on (its reward is their mean)"""
+    shared_scenarios: bool = False
+    """all directions of an iteration see the same S scenarios (not only the +/- pair)"""
     normalize_states: bool = True
     """ARS-V2 running mean/std state normalisation (False: V1, no normalisation)"""
     std_floor: float = 1e-7

@@ -37,9 +37,11 @@ from derbench.algos.policies import make_policy, policy_arch
 from derbench.algos.ppo import PPO
 from derbench.algos.rollout import evaluate_policy
 from derbench.algos.trainer import Trainer
+from derbench.files import atomic_write
 
 __all__ = [
     "EnvFactory",
+    "build_run",
     "feeder_env_factory",
     "make_algorithm",
     "make_evaluator",
@@ -101,6 +103,7 @@ def make_algorithm(cfg: TrainConfig, env_factory: EnvFactory) -> ARS | PPO:
             eps=cfg.adam_eps if adam else 1e-8,
             normalize_states=cfg.normalize_states,
             scenarios_per_direction=cfg.scenarios_per_direction,
+            shared_scenarios=cfg.shared_scenarios,
             max_steps=cfg.episode_steps,
             reward_shift=cfg.reward_shift,
             seed=cfg.seed,
@@ -192,9 +195,30 @@ def train(
         raise ValueError(
             f"{out_dir} already holds a run; pass resume to continue it or pick another folder"
         )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _write_text(out_dir / "config.toml", to_toml(cfg))
+    trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
+                        progress=progress)
+    if resume:
+        trainer.load_state_dict(load_file(checkpoint))
+    return trainer.train()
 
+
+def build_run(
+    cfg: TrainConfig,
+    *,
+    out_dir: str | Path,
+    env_factory: EnvFactory | None = None,
+    logger: Logger | None = None,
+    progress: bool = True,
+) -> tuple[Trainer, Callable[[TensorDictModule], dict[str, float]] | None]:
+    """Write ``out_dir/config.toml``, seed, and build the algorithm, its hooked trainer and the
+    trainer's evaluation function (``None`` when ``cfg.eval_every`` is 0).
+
+    The trainer is not run: :func:`train` and the leaderboard (which first evaluates the
+    initial policy, ``trainer.algorithm``) call ``trainer.train()`` themselves.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / "config.toml", lambda f: f.write(to_toml(cfg)))
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
     env_factory = env_factory or feeder_env_factory(cfg)
@@ -205,9 +229,7 @@ def train(
     trainer = make_trainer(
         cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress
     )
-    if resume:
-        trainer.load_state_dict(load_file(checkpoint))
-    return trainer.train()
+    return trainer, evaluate_fn
 
 
 def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
@@ -218,9 +240,3 @@ def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
         raise ValueError(
             f"a resumed run must keep its config (only epochs may change); changed: {changes}"
         )
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)

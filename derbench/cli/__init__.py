@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 
-import torch
+from derbench.cli.common import set_torch_threads
 
 # Each module defines ``register(subparsers)`` adding its parser with ``set_defaults(func=...)``.
 COMMANDS = ("evaluate", "train", "leaderboard", "view", "plot", "demo")
@@ -31,12 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # The per-second tensors are small: intra-op threads only add spinning, and on a loaded
-    # 2-core machine they slowed episodes ~7x (docs/performance.md). DERBENCH_THREADS overrides.
-    torch.set_num_threads(int(os.environ.get("DERBENCH_THREADS", "1")))
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        set_torch_threads()
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, PermissionError, KeyError) as err:
         # Bad input: one clear line, no traceback.

@@ -3,7 +3,27 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
+
+
+def set_torch_threads() -> int:
+    """One torch intra-op thread unless ``$DERBENCH_THREADS`` says otherwise.
+
+    The per-second tensors are small: extra threads only add spinning, and on a loaded 2-core
+    machine they slowed episodes ~7x (docs/performance.md).
+    """
+    import torch
+
+    raw = os.environ.get("DERBENCH_THREADS", "1")
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"DERBENCH_THREADS must be a positive integer, got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"DERBENCH_THREADS must be a positive integer, got {raw!r}")
+    torch.set_num_threads(n)
+    return n
 
 
 def add_env_arguments(p: argparse.ArgumentParser) -> None:

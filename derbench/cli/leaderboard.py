@@ -40,8 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of every run (repeatable)")
     p.add_argument("--backend", choices=("opendss", "torch"), default="opendss", help="power-flow backend")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch intra-op threads (default 1: the tensors are small, extra threads only contend)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")
     p.set_defaults(func=run)
 
@@ -53,9 +53,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     overrides = list(args.overrides)
     if args.epochs is not None:
         if args.epochs < 1:

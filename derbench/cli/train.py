@@ -26,6 +26,7 @@ from derbench.algos.config import (
     load_toml,
     paper_config,
 )
+from derbench.cli.common import set_torch_threads
 
 __all__ = ["add_arguments", "build_config", "recipe_main", "register", "run"]
 
@@ -206,6 +207,7 @@ def recipe_main(
     ):
         args.config = Path(config_dir) / f"{args.task}.toml"
     try:
+        set_torch_threads()
         return run(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"{parser.prog}: error: {err}", file=sys.stderr)

@@ -162,6 +162,22 @@ class TestUpdate:
         assert pairs[:, 0].unique().numel() == 3 * s  # distinct scenarios across directions
         assert not torch.equal(first, second)
 
+    def test_shared_scenarios_give_every_direction_the_same_scenarios(self):
+        s = 2
+        env = BanditEnv(batch_size=(2 * 3 * s,))
+        policy = make_policy(
+            policy_arch(kind="linear", obs_dim=2, action_low=[-10.0] * 3, action_high=[10.0] * 3)
+        )
+        ars = ARS(env=env, policy=policy, directions=3, noise=0.1, step_size=0.1, max_steps=1,
+                  scenarios_per_direction=s, shared_scenarios=True, seed=0)
+        ars.step()
+        ars.step()
+        first, second = env.seen_seeds
+        grid = first.reshape(3, 2, s)  # [direction, sign, scenario]
+        assert torch.equal(grid, grid[:1, :1].expand(3, 2, s))
+        assert grid[0, 0].unique().numel() == s  # S distinct scenarios, shared by all
+        assert not torch.equal(first, second)
+
     def test_normaliser_updates_from_training_rollouts_and_applies_next_iteration(self):
         env = LQREnv(batch_size=(8,), horizon=5, obs_offset=2.0, obs_scale=3.0)
         policy = make_policy(

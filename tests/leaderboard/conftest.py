@@ -1,0 +1,24 @@
+"""Shared fixtures of the leaderboard tests (tests/conftest.py already sets one torch thread)."""
+
+import pytest
+
+from derbench.leaderboard import no_defense
+
+#: ``evaluate(seed=...)`` of every evaluation in these tests: scenario seeds 7000..7007 (the 8
+#: fixed evaluation scenarios with inverter delays no training run drew; training draws random
+#: 'train' scenarios, whose profile windows the evaluation windows lie between, and the
+#: trainer's own evaluation is switched off here).
+TEST_EVAL_SEED = 875
+
+
+@pytest.fixture(scope="session")
+def baseline():
+    """``baseline(task)``: the no-defence summary on the test evaluation episodes (cached)."""
+    cache: dict[str, dict] = {}
+
+    def get(task: str) -> dict:
+        if task not in cache:
+            cache[task] = no_defense("ieee37", task, eval_seed=TEST_EVAL_SEED)
+        return cache[task]
+
+    return get

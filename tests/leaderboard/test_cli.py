@@ -1,0 +1,44 @@
+"""``derbench leaderboard`` end to end with a tiny budget (real feeder, a few seconds)."""
+
+import csv
+
+import pytest
+
+from derbench.cli import main
+
+TINY = ["--tasks", "oscillation", "--algos", "adam-ars", "--seeds", "1", "--epochs", "2",
+        "--set", "directions=2", "--set", "top_directions=1", "--set", "episode_steps=4",
+        "--set", "eval_episodes=2"]
+
+
+def test_leaderboard_command_writes_the_tables_and_reuses_finished_runs(tmp_path, capsys):
+    out = tmp_path / "lb"
+    assert main(["leaderboard", *TINY, "--out", str(out)]) == 0
+    md = (out / "leaderboard.md").read_text()
+    assert "| oscillation | no defense |" in md and "| oscillation | adam-ars |" in md
+    assert "load average" in md and "machine" in md
+    with (out / "leaderboard.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["algorithm"] for r in rows] == ["no defense", "adam-ars"]
+    assert rows[1]["epochs"] == "2" and int(rows[1]["env_steps"]) == 2 * 4 * 4
+    run = out / "runs" / "adam-ars_oscillation_s0"
+    for name in ("config.toml", "metrics.csv", "policy.pt", "record.json", "initial.json"):
+        assert (run / name).is_file(), name
+    first = (out / "runs.csv").read_text()
+    capsys.readouterr()
+
+    # a second call reuses the finished run: the same numbers, no training
+    mtime = (run / "policy.pt").stat().st_mtime_ns
+    assert main(["leaderboard", *TINY, "--out", str(out)]) == 0
+    assert (run / "policy.pt").stat().st_mtime_ns == mtime
+    assert (out / "runs.csv").read_text().splitlines()[1].split(",")[:4] == first.splitlines()[1].split(",")[:4]
+
+    # a changed config may not silently reuse (or overwrite) the folder
+    assert main(["leaderboard", *TINY[:-2], "--set", "eval_episodes=3", "--out", str(out)]) == 2
+    assert "different run" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, match", [(["--seeds", "0"], "--seeds"), (["--epochs", "0"], "--epochs")])
+def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
+    assert main(["leaderboard", *args, "--out", str(tmp_path)]) == 2
+    assert match in capsys.readouterr().err
