@@ -55,7 +55,8 @@ import torch
 from derbench.algos.checkpoint import load_file
 from derbench.algos.config import TrainConfig, apply_overrides, paper_config, to_dict, to_toml
 from derbench.algos.run import build_run, feeder_env_factory
-from derbench.evaluation import evaluate, write_json_atomic
+from derbench.evaluation import evaluate
+from derbench.files import atomic_write, write_json_atomic
 
 __all__ = [
     "ALGOS",
@@ -456,10 +457,7 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
 def _write_text(path: str | os.PathLike, text: str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda f: f.write(text))
 
 
 def machine_description() -> str:
