@@ -137,25 +137,23 @@ class TestUpdate:
             parameters_to_vector(ars.policy.net.parameters()).detach(), theta, rtol=1e-5, atol=1e-6
         )
 
-    def test_antithetic_pairs_share_scenarios_and_seeds_change_every_iteration(self):
-        s = 2
+    @staticmethod
+    def _seeds_of_two_iterations(s: int, **kw) -> tuple[torch.Tensor, torch.Tensor]:
+        """The scenario seeds the env saw in two ARS iterations of 3 directions x ``s``."""
         env = BanditEnv(batch_size=(2 * 3 * s,))
         policy = make_policy(
             policy_arch(kind="linear", obs_dim=2, action_low=[-10.0] * 3, action_high=[10.0] * 3)
         )
-        ars = ARS(
-            env=env,
-            policy=policy,
-            directions=3,
-            noise=0.1,
-            step_size=0.1,
-            max_steps=1,
-            scenarios_per_direction=s,
-            seed=0,
-        )
+        ars = ARS(env=env, policy=policy, directions=3, noise=0.1, step_size=0.1, max_steps=1,
+                  scenarios_per_direction=s, seed=0, **kw)
         ars.step()
         ars.step()
         first, second = env.seen_seeds
+        return first, second
+
+    def test_antithetic_pairs_share_scenarios_and_seeds_change_every_iteration(self):
+        s = 2
+        first, second = self._seeds_of_two_iterations(s)
         assert first.dtype == torch.int64 and first.shape == (12,)
         pairs = first.reshape(3, 2, s)  # [direction, sign, scenario]
         assert torch.equal(pairs[:, 0], pairs[:, 1])
@@ -164,15 +162,7 @@ class TestUpdate:
 
     def test_shared_scenarios_give_every_direction_the_same_scenarios(self):
         s = 2
-        env = BanditEnv(batch_size=(2 * 3 * s,))
-        policy = make_policy(
-            policy_arch(kind="linear", obs_dim=2, action_low=[-10.0] * 3, action_high=[10.0] * 3)
-        )
-        ars = ARS(env=env, policy=policy, directions=3, noise=0.1, step_size=0.1, max_steps=1,
-                  scenarios_per_direction=s, shared_scenarios=True, seed=0)
-        ars.step()
-        ars.step()
-        first, second = env.seen_seeds
+        first, second = self._seeds_of_two_iterations(s, shared_scenarios=True)
         grid = first.reshape(3, 2, s)  # [direction, sign, scenario]
         assert torch.equal(grid, grid[:1, :1].expand(3, 2, s))
         assert grid[0, 0].unique().numel() == s  # S distinct scenarios, shared by all
