@@ -6,13 +6,24 @@ that is evaluation scenario ``(seed * episodes + k) % 8`` (shares 10/20/30/40 % 
 windows), the seed itself only drawing the inverters' switching delays.
 
 Metrics per episode, from the per-second worst VO / VI of the feeder:
-``{vo,vi}_{pre,attack}_{max,mean}`` before the attack (controlled seconds [0, start)) and
-inside the attack window ([start, end)), the total reward, whether every power flow
+``{vo,vi}_{pre,attack,steady}_{max,mean}`` before the attack (controlled seconds [0, start)),
+inside the attack window ([start, end)) and in its steady state ([start + 40 s, end): the
+launch falls between two decisions, so the first seconds show a transient no defence can
+act on; pycigar-audit.md, "Attack timing"), the total reward, whether every power flow
 converged, and the scenario.
+
+A row whose power flow fails keeps its scenario (rows are never reset mid-rollout): its
+metrics cover its valid seconds, ``failed`` is true and ``failed_at_s`` is the controlled
+second of the failure (negative: during the reset's warm-up; ``-warmup_s``: at its static
+operating point; such an episode costs ``failure_penalty`` like any failure).
+``{pre,attack,steady}_s`` count each window's valid seconds; a window without one has
+``null`` metrics (files are strict JSON: never NaN) and summaries average over the episodes
+that have a value.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -23,13 +34,16 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from derbench.algos.rollout import EpisodeBatch, step_episodes
 from derbench.envs.feeder_env import FeederEnv, make_env
-from derbench.files import write_json_atomic
+from derbench.files import atomic_write
 
 METRICS = (
-    "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean",
-    "vi_pre_max", "vi_pre_mean", "vi_attack_max", "vi_attack_mean", "reward",
+    "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean", "vo_steady_max", "vo_steady_mean",
+    "vi_pre_max", "vi_pre_mean", "vi_attack_max", "vi_attack_mean", "vi_steady_max", "vi_steady_mean",
+    "reward",
 )
+STEADY_AFTER_S = 40  # the steady-state window starts this long after the launch
 TRACE_KEYS = (
     "sim_time", "active", "v", "vo_worst", "vi_worst", "worst_bus", "v_worst_bus", "offsets",
     "p_def", "q_def", "p_att", "q_att", "attack_active",
@@ -77,9 +91,7 @@ def rollout(
     try:
         td = env.reset(TensorDict({"scenario_seed": scenario_seeds}, batch_size=env.batch_size))
         with torch.no_grad():
-            steps = env.rollout(
-                env.cfg.n_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
-            )
+            steps = step_episodes(env, policy, td, max_steps=env.cfg.n_steps)
     finally:
         env.sim.second_hooks.remove(hook)
     wall = time.perf_counter() - t0
@@ -100,20 +112,26 @@ def episode_metrics(ro: Rollout, cfg) -> list[dict]:
     end = cfg.attack_end_s if cfg.attack_end_s is not None else math.inf
     pre = active & (t < start)
     attack = active & (t >= start) & (t < end)
-    done = ro.steps["next", "done"].squeeze(-1).long()
-    counted = (done.cumsum(-1) - done) == 0  # steps up to and including the first done
-    reward = (ro.steps["next", "reward"].squeeze(-1) * counted).sum(-1)
-    converged = ro.steps["next", "info", "converged"].all(-1)
+    steady = attack & (t >= start + STEADY_AFTER_S)
+    reward = EpisodeBatch(ro.steps).returns  # up to and including the first done
+    ok = ro.steps["next", "info", "converged"]
+    converged = ok.all(-1)
+    # A row's clock stops at the second whose power flow failed: the first failed step's time.
+    first_bad = (~ok).long().argmax(-1, keepdim=True)
+    failed_at = ro.steps["next", "info", "sim_time"].gather(-1, first_bad).squeeze(-1)
     out = []
     for i, sc in enumerate(ro.scenarios):
         row = {"episode": i, **asdict(sc)}
         for name, series in (("vo", ro.trace["vo_worst"][i]), ("vi", ro.trace["vi_worst"][i])):
-            for window, m in (("pre", pre[i]), ("attack", attack[i])):
+            for window, m in (("pre", pre[i]), ("attack", attack[i]), ("steady", steady[i])):
                 vals = series[m]
-                row[f"{name}_{window}_max"] = float(vals.max()) if vals.numel() else float("nan")
-                row[f"{name}_{window}_mean"] = float(vals.mean()) if vals.numel() else float("nan")
+                row[f"{window}_s"] = int(m.sum())
+                row[f"{name}_{window}_max"] = float(vals.max()) if vals.numel() else None
+                row[f"{name}_{window}_mean"] = float(vals.mean()) if vals.numel() else None
         row["reward"] = float(reward[i])
         row["converged"] = bool(converged[i])
+        row["failed"] = not row["converged"]
+        row["failed_at_s"] = int(failed_at[i]) if row["failed"] else None
         row["wall_s"] = ro.wall_s / len(ro.scenarios)  # the batch ran together
         out.append(row)
     return out
@@ -130,17 +148,20 @@ class EvalResult:
         return {"config": self.config, "episodes": self.episodes, "summary": self.summary}
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the results as JSON atomically (a crash never leaves half a file)."""
-        return write_json_atomic(path, self.to_json())
+        """Write the results as strict JSON (no NaN; a missing value is ``null``) atomically
+        (a crash never leaves half a file)."""
+        data = self.to_json()
+        return atomic_write(path, lambda f: json.dump(data, f, indent=2, allow_nan=False))
 
 
 def summarise(episodes: list[dict]) -> dict:
     summary = {}
-    for key in METRICS:
-        vals = torch.tensor([e[key] for e in episodes], dtype=torch.float64)
-        summary[key] = float(vals.mean())
+    for key in METRICS:  # over the episodes that have the value (see the module docstring)
+        vals = torch.tensor([e[key] for e in episodes if e[key] is not None], dtype=torch.float64)
+        summary[key] = float(vals.mean()) if len(vals) else None
         summary[f"{key}_std"] = float(vals.std(unbiased=False)) if len(vals) > 1 else 0.0
     summary["converged"] = all(e["converged"] for e in episodes)
+    summary["failed"] = sum(e["failed"] for e in episodes)
     summary["episodes"] = len(episodes)
     return summary
 
@@ -186,12 +207,15 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     cols = [
         ("reward", "reward", "{:9.2f}"), ("VO pre max", "vo_pre_max", "{:10.4f}"),
         ("VO att max", "vo_attack_max", "{:10.4f}"), ("VO att mean", "vo_attack_mean", "{:11.4f}"),
+        ("VO ss max", "vo_steady_max", "{:10.4f}"),
         ("VI pre max", "vi_pre_max", "{:10.4f}"), ("VI att max", "vi_attack_max", "{:10.4f}"),
-        ("VI att mean", "vi_attack_mean", "{:11.4f}"),
+        ("VI att mean", "vi_attack_mean", "{:11.4f}"), ("VI ss max", "vi_steady_max", "{:10.4f}"),
     ]
     width = max([len(label) for label, _ in rows] + [6])
     head = f"{'policy':<{width}} " + " ".join(f"{c[0]:>{len(c[2].format(0.0))}}" for c in cols)
     lines = [head, "-" * len(head)]
     for label, s in rows:
-        lines.append(f"{label:<{width}} " + " ".join(c[2].format(s[c[1]]) for c in cols))
+        lines.append(f"{label:<{width}} " + " ".join(
+            c[2].format(s[c[1]]) if s[c[1]] is not None else f"{'n/a':>{len(c[2].format(0.0))}}" for c in cols
+        ))
     return "\n".join(lines)

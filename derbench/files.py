@@ -1,48 +1,105 @@
 """Writing files so that a crash never leaves half of one, and failing early when we cannot.
 
-``atomic_write`` writes to a temporary file in the target's folder, fsyncs it, ``os.replace``-s
-it over the target and fsyncs the folder: readers see the old file or the new one, never a
-torn one. ``check_writable`` probes an output path before long work starts.
+``atomic_write`` is derbench's one atomic writer: it writes to a temporary file in the target's
+folder, fsyncs it, ``os.replace``-s it over the target and fsyncs the folder, so readers see
+the old file or the new one, never a torn one. The file gets the mode a plain ``open`` would
+give it (``0o666`` less the umask). Temporary files are named ``.<name>.<pid>.<random>.tmp``:
+a process killed mid-write leaves one that :func:`clean_stale_temps` recognises (its pid is
+gone) and removes. ``check_writable`` probes an output path before long work starts.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import re
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
+
+__all__ = [
+    "atomic_write",
+    "check_writable",
+    "clean_stale_temps",
+    "pid_alive",
+    "temp_path",
+    "write_json_atomic",
+    "write_text_atomic",
+]
+
+# .<target name>.<pid>.<token>.tmp; older derbench versions wrote .<name>.<token>.tmp
+_TEMP = re.compile(r"^\.(?P<name>.+?)\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$")
+_LEGACY_TEMP = re.compile(r"^(\..+\.[A-Za-z0-9_]{8}\.tmp|.+\.csv\.tmp)$")
+
+
+def temp_path(path: Path) -> Path:
+    """A fresh temporary name beside ``path`` that names the writing process."""
+    return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], Any], *, binary: bool = False) -> Path:
     """Call ``write(file)`` on a temporary file, then move it over ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temp_path(path)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies
     try:
-        with os.fdopen(fd, "wb" if binary else "w") as f:
+        with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return path
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    _fsync_dir(path.parent)  # make the rename itself durable
     return path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """``text`` at ``path``, atomically."""
+    return atomic_write(path, lambda f: f.write(text))
 
 
 def write_json_atomic(path: str | os.PathLike, data) -> Path:
     """``data`` as indented JSON at ``path``, atomically."""
     return atomic_write(path, lambda f: json.dump(data, f, indent=2))
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def clean_stale_temps(folder: str | os.PathLike, *, owned: bool = False) -> list[Path]:
+    """Remove the temporary files of writers that died in ``folder``; return them.
+
+    A temp file whose pid is not running on this machine is stale. With ``owned`` (the caller
+    holds the folder's run lock) the pid-less names of older derbench versions go too.
+    """
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _TEMP.match(entry.name)
+        stale = (m is not None and not pid_alive(int(m["pid"]))) or (
+            m is None and owned and _LEGACY_TEMP.match(entry.name) is not None
+        )
+        if stale and entry.is_file():
+            entry.unlink(missing_ok=True)
+            removed.append(entry)
+    return removed
 
 
 def check_writable(path: str | os.PathLike) -> Path:
@@ -52,9 +109,20 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise PermissionError(f"cannot write {path}: it is a directory")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        probe = path.parent / f".{path.name}.probe"
+        probe = temp_path(path)
         probe.write_text("")
         probe.unlink()
     except OSError as err:
         raise PermissionError(f"cannot write {path}: {err.strerror or err}") from None
     return path.absolute()
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        dir_fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)

@@ -52,11 +52,12 @@ from typing import Any
 
 import torch
 
-from derbench.algos.checkpoint import load_file
 from derbench.algos.config import TrainConfig, apply_overrides, paper_config, to_dict, to_toml
-from derbench.algos.run import build_run, feeder_env_factory
+from derbench.algos.run import build_run, feeder_env_factory, restore, resume_state
+from derbench.errors import DerbenchError
 from derbench.evaluation import evaluate
-from derbench.files import atomic_write, write_json_atomic
+from derbench.files import write_json_atomic, write_text_atomic
+from derbench.rundir import RESULT_NAMES, RunFolderLock, clear_results, prepare_folder, results_in
 
 __all__ = [
     "ALGOS",
@@ -80,8 +81,19 @@ TASKS = ("oscillation", "imbalance")
 EVAL_SEED = 1000
 """``evaluate(seed=...)`` of the final evaluations: scenario seeds 8000..8007, never drawn in
 training (random 'train' scenarios) nor by the trainer's curve evaluation (seeds 0..7)."""
-METRIC_KEYS = ("vo_attack_max", "vo_attack_mean", "vi_attack_max", "vi_attack_mean")
-RECORD_VERSION = 1
+GEN_SEED = 2000
+"""``evaluate(seed=...)`` of the generalisation suite: 16 fresh training-like scenarios (random
+window, load, PV, regulator) at the shares 25 / 35 / 45 % that the evaluation set does not
+hold; scenario seeds 32000..32015, never drawn in training."""
+GEN_EPISODES = 16
+METRIC_KEYS = (
+    "vo_attack_max", "vo_attack_mean", "vo_steady_max", "vo_steady_mean",
+    "vi_attack_max", "vi_attack_mean", "vi_steady_max", "vi_steady_mean",
+)
+SUITES = ("share30", "generalisation")
+"""Evaluations beside the fixed set: 'share30' (its 8 scenarios, every share 30 %, the
+paper's figures) and 'generalisation' (see :data:`GEN_SEED`)."""
+RECORD_VERSION = 2  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites
 
 
 @dataclass(frozen=True)
@@ -165,6 +177,8 @@ class RunRecord:
     out_dir: str
     version: int = RECORD_VERSION
     extra: dict = field(default_factory=dict)
+    suites: dict = field(default_factory=dict)  # final policy: SUITES name -> summary
+    initial_suites: dict = field(default_factory=dict)
 
     @property
     def final_reward(self) -> float:
@@ -205,7 +219,8 @@ def convergence(
 
 def _summary(result) -> dict:
     keep = ("reward", "reward_std", *METRIC_KEYS, *(f"{k}_std" for k in METRIC_KEYS))
-    out = {k: float(result.summary[k]) for k in keep}
+    # a metric no episode has a value for (every row failed) stays None (strict JSON null)
+    out = {k: None if result.summary[k] is None else float(result.summary[k]) for k in keep}
     out["converged"] = bool(result.summary["converged"])
     out["episodes"] = int(result.summary["episodes"])
     return out
@@ -214,10 +229,24 @@ def _summary(result) -> dict:
 def no_defense(
     feeder: str, task: str, *, eval_seed: int = EVAL_SEED, backend: str = "opendss"
 ) -> dict:
-    """The no-defence baseline's summary on the evaluation episodes of ``eval_seed``."""
-    return _summary(
+    """The no-defence baseline's summary on the evaluation episodes of ``eval_seed``, with
+    the :data:`SUITES` summaries under ``"suites"``."""
+    out = _summary(
         evaluate(None, feeder=feeder, task=task, episodes=8, seed=eval_seed, backend=backend)
     )
+    out["suites"] = suite_summaries(None, feeder=feeder, task=task, eval_seed=eval_seed, backend=backend)
+    return out
+
+
+def suite_summaries(policy, *, feeder: str, task: str, eval_seed: int, backend: str) -> dict:
+    """``policy`` (None: no defence) on every suite of :data:`SUITES`."""
+    common = dict(feeder=feeder, task=task, backend=backend)
+    return {
+        "share30": _summary(evaluate(policy, episodes=8, seed=eval_seed, attack_share=0.3, **common)),
+        "generalisation": _summary(evaluate(
+            policy, episodes=GEN_EPISODES, seed=GEN_SEED, scenarios="generalisation", **common
+        )),
+    }
 
 
 def train_and_evaluate(
@@ -227,34 +256,71 @@ def train_and_evaluate(
     eval_seed: int = EVAL_SEED,
     progress: bool = False,
     logger=None,
+    force: bool = False,
 ) -> RunRecord:
     """Train ``cfg`` into ``out_dir`` (resuming an interrupted run there), then evaluate it.
 
     Reuses ``out_dir/record.json`` when it belongs to the same config and evaluation seed.
+    The folder is locked meanwhile. A run of this config interrupted before its first
+    checkpoint starts again; a folder holding other results is refused unless ``force``
+    (which clears them, and takes over a stale lock).
     """
-    out_dir = Path(out_dir)
+    out_dir = prepare_folder(out_dir)
+    with RunFolderLock(folder=out_dir, force=force):
+        return _train_and_evaluate(cfg, out_dir, eval_seed=eval_seed, progress=progress,
+                                   logger=logger, force=force)
+
+
+#: What a leaderboard run leaves in its folder.
+RUN_FILES = (*RESULT_NAMES, "initial.json", "record.json")
+
+
+def _train_and_evaluate(
+    cfg: TrainConfig, out_dir: Path, *, eval_seed: int, progress: bool, logger, force: bool
+) -> RunRecord:
     record_path = out_dir / "record.json"
+    if force and record_path.is_file() and _reusable(record_path, cfg, eval_seed) is None:
+        clear_results(out_dir, RUN_FILES)  # --force: retrain what cannot be reused
     if record_path.is_file():
         try:
             rec = RunRecord.from_json(json.loads(record_path.read_text()))
-        except (json.JSONDecodeError, TypeError):
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
             rec = None
+        if rec is not None and rec.version != RECORD_VERSION:
+            raise DerbenchError(
+                f"{out_dir} holds a run of an older model (record version {rec.version}, now "
+                f"{RECORD_VERSION}); its numbers no longer hold: use another folder"
+            )
         if rec is not None and rec.config == to_dict(cfg) and rec.eval_seed == eval_seed:
             return rec
-        raise ValueError(
-            f"{out_dir} holds a different run (config or evaluation seed); use another folder"
+        raise DerbenchError(
+            f"{out_dir} holds a different run (config or evaluation seed); use another folder "
+            "or pass --force to retrain it"
         )
     t_run = time.perf_counter()
     factory = feeder_env_factory(cfg)  # cfg.backend's power flow
     checkpoint = out_dir / "checkpoint.pt"
     initial_path = out_dir / "initial.json"
-    resume = checkpoint.is_file() and initial_path.is_file()
-    if checkpoint.exists() and not resume:
-        raise ValueError(f"{out_dir} holds a run this leaderboard did not start; use another folder")
-    if resume and (out_dir / "config.toml").read_text() != to_toml(cfg):
-        raise ValueError(f"{out_dir} holds a run with another config; use another folder")
+    config_path = out_dir / "config.toml"
+    # ours: this leaderboard started this config here (it wrote initial.json)
+    ours = (
+        isinstance(_read_json(initial_path), dict)
+        and config_path.is_file()
+        and config_path.read_text() == to_toml(cfg)
+    )
+    resume = ours and checkpoint.is_file()
+    if not resume:
+        found = [*results_in(out_dir), *(["initial.json"] if initial_path.exists() else [])]
+        if found and not ours and not force:
+            raise DerbenchError(
+                f"{out_dir} holds a run this leaderboard cannot continue ({', '.join(found)}); "
+                "use another folder or pass --force to retrain it"
+            )
+        clear_results(out_dir, RUN_FILES)  # or ours without a checkpoint: nothing to continue
+    else:
+        _, state = resume_state(cfg, out_dir)  # the same config, a checkpoint of this run
     trainer, curve_eval = build_run(cfg, out_dir=out_dir, env_factory=factory, logger=logger,
-                                    progress=progress)
+                                    progress=progress, write_config=not resume)
     algorithm = trainer.algorithm
     if resume:
         initial = json.loads(initial_path.read_text())
@@ -263,10 +329,11 @@ def train_and_evaluate(
         initial = {
             "curve_reward": curve_eval(policy)["eval/reward"] if curve_eval else None,
             "final": _summary(_evaluate(policy, cfg, eval_seed)),
+            "suites": _suites(policy, cfg, eval_seed),
         }
         write_json_atomic(initial_path, initial)
     if resume:
-        trainer.load_state_dict(load_file(checkpoint))
+        restore(trainer, state, checkpoint)
     trainer.train()
 
     rows = _read_metrics(out_dir / "metrics.csv")
@@ -281,6 +348,7 @@ def train_and_evaluate(
             rewards.append(float(row["eval/reward"]))
             walls.append(wall)
     final = _summary(_evaluate(algorithm.policy_module(), cfg, eval_seed))
+    suites = _suites(algorithm.policy_module(), cfg, eval_seed)
     rec = RunRecord(
         algo=cfg.algo,
         task=cfg.task,
@@ -300,6 +368,8 @@ def train_and_evaluate(
         out_dir=str(out_dir),
         extra={"torch_threads": torch.get_num_threads(), "backend": cfg.backend,
                "loadavg_end": list(os.getloadavg())},
+        suites=suites,
+        initial_suites=initial.get("suites", {}),
     )
     write_json_atomic(record_path, rec.to_json())
     return rec
@@ -311,6 +381,31 @@ def _evaluate(policy, cfg: TrainConfig, eval_seed: int):
         policy, feeder=cfg.feeder, task=cfg.task, episodes=8, seed=eval_seed,
         backend=cfg.backend, **kwargs,
     )
+
+
+def _suites(policy, cfg: TrainConfig, eval_seed: int) -> dict:
+    return suite_summaries(policy, feeder=cfg.feeder, task=cfg.task, eval_seed=eval_seed,
+                           backend=cfg.backend)
+
+
+def _reusable(record_path: Path, cfg: TrainConfig, eval_seed: int) -> RunRecord | None:
+    """The record at ``record_path`` when it is this model's run of ``cfg`` at ``eval_seed``."""
+    data = _read_json(record_path)
+    try:
+        rec = RunRecord.from_json(data) if isinstance(data, dict) else None
+    except TypeError:
+        return None
+    ok = (rec is not None and rec.version == RECORD_VERSION and rec.config == to_dict(cfg)
+          and rec.eval_seed == eval_seed)
+    return rec if ok else None
+
+
+def _read_json(path: Path):
+    """The JSON in ``path``, or None when it is missing or unreadable (torn, foreign)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
 
 
 def _read_metrics(path: Path) -> list[dict[str, str]]:
@@ -345,6 +440,10 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                    "reward_mean": base["reward"], "reward_std": 0.0}
             for key in METRIC_KEYS:
                 row[f"{key}_mean"], row[f"{key}_std"], row[f"{key}_cut_pct"] = base[key], 0.0, 0.0
+            for suite, summary in base.get("suites", {}).items():
+                for key in SUITE_KEYS:
+                    row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = summary[key], 0.0
+                    row[f"{suite}_{key}_cut_pct"] = 0.0
             rows.append(row)
         for algo in ALGOS:
             group = [r for r in records if r.task == task and r.algo == algo]
@@ -357,6 +456,18 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                 row[f"{key}_mean"], row[f"{key}_std"] = mean, std
                 base = baselines.get(task, {}).get(key)
                 row[f"{key}_cut_pct"] = _cut(mean, base) if base is not None else float("nan")
+            for suite in SUITES:
+                for key in SUITE_KEYS:
+                    mean, std, _ = _mean_std(r.suites.get(suite, {}).get(key) for r in group)
+                    row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = mean, std
+                    base = baselines.get(task, {}).get("suites", {}).get(suite, {}).get(key)
+                    row[f"{suite}_{key}_cut_pct"] = _cut(mean, base) if base is not None else float("nan")
+                # per-seed cuts: how many seeds reach a cut (the claims are over seeds)
+                base = baselines.get(task, {}).get("suites", {}).get(suite, {})
+                for key in ("vo_attack_mean", "vi_attack_mean"):
+                    cuts = [_cut(r.suites[suite][key], base[key]) for r in group
+                            if suite in r.suites and key in base]
+                    row[f"{suite}_{key}_cut_min_pct"] = min(cuts) if cuts else float("nan")
             conv = [r.convergence() for r in group]
             row["epochs_to_95_mean"], row["epochs_to_95_std"], n = _mean_std(c[0] for c in conv)
             row["wall_to_95_s_mean"], row["wall_to_95_s_std"], _ = _mean_std(c[1] for c in conv)
@@ -373,9 +484,11 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
     return rows
 
 
+SUITE_KEYS = ("vo_attack_mean", "vo_steady_max", "vi_attack_mean", "vi_steady_max")
 CSV_COLUMNS = (
     "task", "algorithm", "seeds", "reward_mean", "reward_std",
     *(f"{k}_{s}" for k in METRIC_KEYS for s in ("mean", "std", "cut_pct")),
+    *(f"{suite}_{k}_{s}" for suite in SUITES for k in SUITE_KEYS for s in ("mean", "std", "cut_pct")),
     "epochs_to_95_mean", "epochs_to_95_std", "wall_to_95_s_mean", "wall_to_95_s_std",
     "converged_runs", "epochs", "env_steps", "train_wall_s_mean", "train_wall_s_std",
 )
@@ -388,7 +501,7 @@ def write_csv(rows: Sequence[dict], path: str | os.PathLike) -> Path:
     writer.writeheader()
     for row in rows:
         writer.writerow({k: _csv_value(row.get(k)) for k in CSV_COLUMNS})
-    return _write_text(path, buf.getvalue())
+    return write_text_atomic(path, buf.getvalue())
 
 
 def _csv_value(v):
@@ -406,6 +519,8 @@ def _pm(mean: float, std: float, fmt: str, seeds: int) -> str:
 
 
 def _metric_cell(row: dict, key: str, scale: float, fmt: str) -> str:
+    if f"{key}_mean" not in row:
+        return "—"
     mean, std, seeds = row[f"{key}_mean"], row[f"{key}_std"], row["seeds"]
     cell = _pm(mean * scale, std * scale, fmt, seeds)
     if row["algorithm"] != "no defense" and math.isfinite(row[f"{key}_cut_pct"]):
@@ -422,8 +537,10 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
     if meta:
         lines.append("")
     head = (
-        "| task | algorithm | final eval reward | VO max (cut) | VO mean (cut) | VI max % (cut) "
-        "| VI mean % (cut) | epochs to 95 % | wall to 95 % (s) | epochs | env steps | train wall (s) |"
+        "| task | algorithm | final eval reward | VO max (cut) | VO mean (cut) | VO steady max (cut) "
+        "| VI max % (cut) | VI mean % (cut) | VI steady max % at 30 % (cut) "
+        "| generalisation VO mean (cut) | generalisation VI mean % (cut) "
+        "| epochs to 95 % | wall to 95 % (s) | epochs | env steps | train wall (s) |"
     )
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for row in rows:
@@ -434,8 +551,12 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
             _pm(row["reward_mean"], row["reward_std"], ".1f", seeds),
             _metric_cell(row, "vo_attack_max", 1.0, ".3f"),
             _metric_cell(row, "vo_attack_mean", 1.0, ".3f"),
+            _metric_cell(row, "vo_steady_max", 1.0, ".3f"),
             _metric_cell(row, "vi_attack_max", 100.0, ".2f"),
             _metric_cell(row, "vi_attack_mean", 100.0, ".2f"),
+            _metric_cell(row, "share30_vi_steady_max", 100.0, ".2f"),
+            _metric_cell(row, "generalisation_vo_attack_mean", 1.0, ".3f"),
+            _metric_cell(row, "generalisation_vi_attack_mean", 100.0, ".2f"),
         ]
         if row["algorithm"] == "no defense":
             cells += ["—"] * 5
@@ -452,12 +573,6 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
             ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _write_text(path: str | os.PathLike, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda f: f.write(text))
 
 
 def machine_description() -> str:
@@ -486,8 +601,12 @@ def run_leaderboard(
     overrides: Sequence[str] | None = None,
     progress: bool = False,
     log: Callable[[str], None] | None = print,
+    force: bool = False,
 ) -> tuple[list[dict], dict[str, Path]]:
     """Train and evaluate every (algorithm, task, seed); write ``leaderboard.md`` / ``.csv``.
+
+    ``out_dir`` is locked while it runs; ``force`` takes over stale locks and retrains run
+    folders that cannot be reused.
 
     Returns the summary rows and the written paths (``md``, ``csv``, ``runs_csv``).
     """
@@ -501,23 +620,34 @@ def run_leaderboard(
             raise ValueError(f"unknown task {t!r}; choose from {TASKS}")
     if not seed_list:
         raise ValueError("at least one seed is needed")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_folder(out_dir)
+    with RunFolderLock(folder=out_dir, force=force):
+        return _run_leaderboard(
+            feeder=feeder, budget=budget, seed_list=seed_list, out_dir=out_dir, algos=algos,
+            tasks=tasks, eval_seed=eval_seed, backend=backend, overrides=overrides,
+            progress=progress, log=log, force=force,
+        )
+
+
+def _run_leaderboard(
+    *, feeder, budget: Budget, seed_list, out_dir: Path, algos, tasks, eval_seed, backend,
+    overrides, progress, log, force,
+) -> tuple[list[dict], dict[str, Path]]:
     say = log or (lambda _msg: None)
     t0 = time.perf_counter()
     load_start = os.getloadavg()
     baselines: dict[str, dict] = {}
     for task in tasks:
         path = out_dir / f"baseline_{task}.json"
-        cached = json.loads(path.read_text()) if path.is_file() else None
-        if cached and (cached.get("eval_seed"), cached.get("feeder"), cached.get("backend")) == (
-            eval_seed, feeder, backend
-        ):
+        cached = _read_json(path) if path.is_file() else None
+        cached = cached if isinstance(cached, dict) else None  # torn or foreign: recompute
+        key = (cached.get("eval_seed"), cached.get("feeder"), cached.get("backend"), cached.get("version")) if cached else None
+        if key == (eval_seed, feeder, backend, RECORD_VERSION):
             baselines[task] = cached["summary"]
         else:
             baselines[task] = no_defense(feeder, task, eval_seed=eval_seed, backend=backend)
             write_json_atomic(path, {"feeder": feeder, "eval_seed": eval_seed, "backend": backend,
-                                     "summary": baselines[task]})
+                                     "version": RECORD_VERSION, "summary": baselines[task]})
         say(f"no defense {task}: reward {baselines[task]['reward']:.1f}")
     records: list[RunRecord] = []
     for task in tasks:
@@ -526,7 +656,8 @@ def run_leaderboard(
                 cfg = budget_config(algo, task, budget, seed=seed, feeder=feeder, backend=backend,
                                     overrides=overrides)
                 run_dir = out_dir / "runs" / f"{algo}_{task}_s{seed}"
-                rec = train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed, progress=progress)
+                rec = train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed,
+                                         progress=progress, force=force)
                 records.append(rec)
                 ep, wall = rec.convergence()
                 say(
@@ -539,7 +670,11 @@ def run_leaderboard(
         "feeder": feeder,
         "budget": f"{budget.name} ({budget.description})" if budget.description else budget.name,
         "seeds": ", ".join(str(s) for s in seed_list),
-        "evaluation": f"8 fixed evaluation scenarios, evaluate(seed={eval_seed}); no-defence baseline on the same episodes",
+        "evaluation": (
+            f"8 fixed evaluation scenarios, evaluate(seed={eval_seed}); the same at a 30 % share; "
+            f"generalisation: {GEN_EPISODES} fresh training-like scenarios at 25/35/45 %, "
+            f"evaluate(scenarios='generalisation', seed={GEN_SEED}); no-defence baseline on the same episodes"
+        ),
         "machine": machine_description(),
         "torch": f"{torch.__version__}, {torch.get_num_threads()} thread(s), backend {backend}",
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
@@ -547,7 +682,7 @@ def run_leaderboard(
         "leaderboard wall time": f"{time.perf_counter() - t0:.0f} s (reused runs count 0)",
     }
     paths = {
-        "md": _write_text(out_dir / "leaderboard.md", format_markdown(rows, meta=meta)),
+        "md": write_text_atomic(out_dir / "leaderboard.md", format_markdown(rows, meta=meta)),
         "csv": write_csv(rows, out_dir / "leaderboard.csv"),
         "runs_csv": _write_runs_csv(records, out_dir / "runs.csv"),
     }
@@ -572,4 +707,4 @@ def _write_runs_csv(records: Sequence[RunRecord], path: Path) -> Path:
             *(_csv_value(r.final[k]) for k in METRIC_KEYS), ep if ep is not None else "",
             _csv_value(wall), r.epochs, r.env_steps, _csv_value(r.train_wall_s), _csv_value(r.run_wall_s),
         ])
-    return _write_text(path, buf.getvalue())
+    return write_text_atomic(path, buf.getvalue())

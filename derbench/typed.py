@@ -2,14 +2,24 @@
 
 Used by the environment's and the trainers' configs: ``coerce_value`` checks a Python value
 (ints are accepted for floats, lists for tuples), ``parse_string`` reads a command-line
-``field=value`` string. Both raise ``ValueError`` naming the field and the expected type.
+``field=value`` string. Both raise ``DerbenchError`` (a ``ValueError``) naming the field and
+the expected type.
+``check_ranges`` checks every numeric field of a dataclass instance: finite, and inside its
+interval from a per-config table (``{"step_size": "(0, inf)", "gamma": "[0, 1]"}``); it raises
+:class:`~derbench.errors.DerbenchError` naming the field.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
+import numbers
 import types
 import typing
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
+
+from derbench.errors import DerbenchError
 
 
 def type_name(tp: Any) -> str:
@@ -34,9 +44,9 @@ def coerce_value(key: str, value: Any, tp: Any) -> Any:
     if value is None:
         if optional:
             return None
-        raise ValueError(f"config field {key!r} expects {type_name(tp)}, got None")
+        raise DerbenchError(f"config field {key!r} expects {type_name(tp)}, got None")
     tp = inner
-    bad = ValueError(
+    bad = DerbenchError(
         f"config field {key!r} expects {type_name(tp)}, got {value!r} ({type(value).__name__})"
     )
     origin = typing.get_origin(tp)
@@ -77,12 +87,12 @@ def coerce_value(key: str, value: Any, tp: Any) -> Any:
 
 
 def parse_string(key: str, raw: str, tp: Any) -> Any:
-    """Parse a command-line string for a field of type ``tp``; raise a clear ValueError."""
+    """Parse a command-line string for a field of type ``tp``; raise a clear DerbenchError."""
     optional, inner = is_optional(tp)
     if optional and raw.lower() in ("none", "null", ""):
         return None
     tp = inner
-    bad = ValueError(f"config field {key!r} expects {type_name(tp)}, got {raw!r}")
+    bad = DerbenchError(f"config field {key!r} expects {type_name(tp)}, got {raw!r}")
     origin = typing.get_origin(tp)
     if origin is Literal:
         if raw not in typing.get_args(tp):
@@ -115,3 +125,78 @@ def parse_string(key: str, raw: str, tp: Any) -> Any:
     if tp is str:
         return raw
     raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
+
+
+# ------------------------------------------------------------------------- ranges
+class Interval(NamedTuple):
+    """``lo``..``hi`` with open or closed ends; ``inf`` ends are unbounded."""
+
+    lo: float
+    hi: float
+    lo_open: bool
+    hi_open: bool
+    text: str
+
+    def __contains__(self, x: float) -> bool:
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return above and below
+
+    def describe(self) -> str:
+        if (self.lo, self.lo_open, self.hi) == (0, True, math.inf):
+            return "positive"
+        if (self.lo, self.lo_open, self.hi) == (0, False, math.inf):
+            return ">= 0"
+        return f"in {self.text}"
+
+
+@functools.cache
+def interval(text: str) -> Interval:
+    """Parse interval notation: ``"[0, 1)"``, ``"(0, inf)"``, ``"[1, 16]"``."""
+    body = text.strip()
+    if len(body) < 5 or body[0] not in "[(" or body[-1] not in "])" or "," not in body:
+        raise ValueError(f"bad interval {text!r}: expected e.g. '[0, 1)'")
+    lo, hi = (float(part) for part in body[1:-1].split(","))
+    return Interval(lo, hi, body[0] == "(", body[-1] == ")", body)
+
+
+def check_ranges(obj: Any, ranges: dict[str, str], *, what: str = "config field") -> None:
+    """Check every numeric field of the dataclass instance ``obj``.
+
+    Every int/float field, and every number inside a tuple/list field, must be finite; the
+    fields named in ``ranges`` must also lie in their interval (for a tuple, every element).
+    ``None`` passes where the field's type allows it. Fields missing from ``ranges`` are only
+    checked for finiteness; names in ``ranges`` that are not fields are ignored.
+    """
+    hints = _hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if value is None:
+            if f.name in hints and not is_optional(hints[f.name])[0] and _numeric_type(hints[f.name]):
+                raise DerbenchError(f"{what} {f.name} may not be None")
+            continue
+        rng = interval(ranges[f.name]) if f.name in ranges else None
+        if isinstance(value, list | tuple):
+            for k, x in enumerate(value):
+                _check_number(f"{f.name}[{k}]", x, rng, what)
+        else:
+            _check_number(f.name, value, rng, what)
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _numeric_type(tp: Any) -> bool:
+    inner = is_optional(tp)[1]
+    return inner in (int, float) or typing.get_origin(inner) is tuple
+
+
+def _check_number(name: str, x: Any, rng: Interval | None, what: str) -> None:
+    if isinstance(x, bool) or not isinstance(x, numbers.Real):
+        return  # not a number: the type check's business
+    if not math.isfinite(x):
+        raise DerbenchError(f"{what} {name} must be a finite number, got {x!r}")
+    if rng is not None and x not in rng:
+        raise DerbenchError(f"{what} {name} must be {rng.describe()}, got {x!r}")

@@ -31,7 +31,7 @@ FEEDERS = {
         title="IEEE 37-node test feeder, PyCIGAR variant (3-wire delta, regulator control off, fixed taps)",
         master="pycigar/ieee37busdata/ieee37.dss",
         bus_coords="electricdss-tst/37Bus/IEEE37_BusXY.csv",
-        voltage="ll",
+        voltage="ln",  # PyCIGAR reads node-to-ground magnitudes (pycigar-audit.md, item 1)
         exclude=["sourcebus"],
         source_pu=1.02,  # PyCIGAR's slack setting (model-facts.md, "Data and feeders")
     ),
@@ -118,6 +118,7 @@ def manifest_text(name: str, spec: dict) -> str:
         f'master = "{spec["master"]}"',
         f'bus_coords = "{spec["bus_coords"]}"',
         f'voltage = "{spec["voltage"]}"  # monitored voltages: "ll" line-to-line, "ln" line-to-neutral',
+        'sensing = "mean"  # inverters sense the mean node-to-ground magnitude of their terminals (PyCIGAR)',
         "exclude_buses = [" + ", ".join(f'"{b}"' for b in spec["exclude"]) + "]",
     ]
     if spec["source_pu"] is not None:

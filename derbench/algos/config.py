@@ -7,19 +7,27 @@
 * :func:`apply_overrides` takes ``field=value`` strings (the CLI's ``--set``), :func:`from_dict`
   takes TOML tables; both type-check every value and reject unknown fields with a suggestion.
 * :func:`to_toml` / :func:`load_toml` write and read a config file.
+* Every numeric field is checked (finite, inside the interval of the class's ``RANGES``
+  table) by :func:`derbench.typed.check_ranges`; errors are :class:`DerbenchError` naming the
+  field.
+* :func:`run_identity` names a run (algorithm, task, feeder, seed, config digest) for its
+  checkpoints and policy files.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
+import json
 import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from derbench.typed import coerce_value, parse_string
+from derbench.errors import DerbenchError
+from derbench.typed import check_ranges, coerce_value, parse_string
 
 __all__ = [
     "ALGOS",
@@ -33,11 +41,16 @@ __all__ = [
     "from_dict",
     "load_toml",
     "paper_config",
+    "read_toml",
+    "run_identity",
     "to_dict",
     "to_toml",
 ]
 
 TASKS = ("oscillation", "imbalance")
+SEED_MAX = 2**32 - 1
+"""Largest seed: numpy's and torch's generators take it, and ``seed * episodes`` stays far
+from int64's limit."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +58,16 @@ class TrainConfig:
     """Fields shared by every algorithm."""
 
     algo: ClassVar[str] = ""
+    #: interval of every numeric field (tuples: of each element); see derbench.typed.interval
+    RANGES: ClassVar[dict[str, str]] = {
+        "epochs": "(0, inf)",
+        "seed": f"[0, {SEED_MAX}]",
+        "attack_share": "[0, 0.5]",
+        "episode_steps": "(0, inf)",
+        "eval_every": "[0, inf)",
+        "eval_episodes": "(0, inf)",
+        "checkpoint_every": "[0, inf)",
+    }
 
     task: Literal["oscillation", "imbalance"] = "oscillation"
     """attack to defend against: 'oscillation' (VO) or 'imbalance' (VI)"""
@@ -70,11 +93,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         _check_types(self)
         if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}: expected one of {TASKS}")
-        _positive(self, "epochs", "episode_steps", "eval_episodes")
-        _non_negative(self, "eval_every", "checkpoint_every")
-        if self.attack_share is not None and not 0.0 <= self.attack_share <= 0.5:
-            raise ValueError(f"attack_share must be in [0, 0.5], got {self.attack_share}")
+            raise DerbenchError(f"unknown task {self.task!r}: expected one of {TASKS}")
+        check_ranges(self, self.RANGES)
 
 
 @dataclass(frozen=True)
@@ -82,6 +102,18 @@ class ARSConfig(TrainConfig):
     """Augmented Random Search (Mania et al. 2018): plain ascent on the ARS gradient estimate."""
 
     algo: ClassVar[str] = "ars"
+    RANGES: ClassVar[dict[str, str]] = {
+        **TrainConfig.RANGES,
+        "hidden": "(0, inf)",
+        "step_size": "(0, inf)",
+        "noise": "(0, inf)",
+        "directions": "(0, inf)",
+        "top_directions": "(0, inf)",
+        "scenarios_per_direction": "(0, inf)",
+        "std_floor": "[0, inf)",
+        "std_min": "[0, inf)",
+        "reward_shift": "(-inf, inf)",
+    }
 
     policy: Literal["linear", "mlp"] = "linear"
     """policy network: 'linear' (a = M x, no bias) or 'mlp' (zero-initialised)"""
@@ -106,21 +138,22 @@ class ARSConfig(TrainConfig):
     normalize_states: bool = True
     """ARS-V2 running mean/std state normalisation (False: V1, no normalisation)"""
     std_floor: float = 1e-7
-    """state features whose std is below this are zeroed by the normaliser"""
+    """state features whose std is below this are zeroed by the normaliser (when std_min is below it)"""
+    std_min: float = 0.1
+    """the normaliser divides by max(std, std_min); PyCIGAR's ARS code: 0.1 (variance >= 1e-2); 0: off"""
     reward_shift: float = 0.0
     """subtracted from every training step's reward (the reference code's --shift)"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _positive(self, "step_size", "noise", "directions", "scenarios_per_direction")
         if self.top_directions is not None and not 1 <= self.top_directions <= self.directions:
-            raise ValueError(
+            raise DerbenchError(
                 f"top_directions must be in 1..directions={self.directions}, got {self.top_directions}"
             )
         if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
-            raise ValueError(f"hidden must be a list of positive sizes, got {self.hidden}")
-        if self.std_floor < 0:
-            raise ValueError(f"std_floor must be >= 0, got {self.std_floor}")
+            raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
+        if self.std_floor < 0 or self.std_min < 0:
+            raise DerbenchError(f"std_floor and std_min must be >= 0, got {self.std_floor}, {self.std_min}")
 
     @property
     def optimizer(self) -> str:
@@ -132,6 +165,12 @@ class AdamARSConfig(ARSConfig):
     """Adam-ARS (the paper's Algorithm 2): the ARS gradient estimate fed to torch.optim.Adam."""
 
     algo: ClassVar[str] = "adam-ars"
+    RANGES: ClassVar[dict[str, str]] = {
+        **ARSConfig.RANGES,
+        "adam_beta1": "[0, 1)",
+        "adam_beta2": "[0, 1)",
+        "adam_eps": "(0, inf)",
+    }
 
     adam_beta1: float = 0.9
     """Adam's first-moment decay (beta_0 in the paper's tables)"""
@@ -139,13 +178,6 @@ class AdamARSConfig(ARSConfig):
     """Adam's second-moment decay (beta_1 in the paper's tables)"""
     adam_eps: float = 1e-8
     """Adam's epsilon (lambda_ADAM)"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        for name in ("adam_beta1", "adam_beta2"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        _positive(self, "adam_eps")
 
     @property
     def optimizer(self) -> str:
@@ -157,6 +189,21 @@ class PPOConfig(TrainConfig):
     """PPO (clipped objective) with TorchRL's Collector, GAE and ClipPPOLoss."""
 
     algo: ClassVar[str] = "ppo"
+    RANGES: ClassVar[dict[str, str]] = {
+        **TrainConfig.RANGES,
+        "hidden": "(0, inf)",
+        "lr": "(0, inf)",
+        "gamma": "[0, 1]",
+        "lmbda": "[0, 1]",
+        "clip_epsilon": "(0, inf)",
+        "episodes_per_epoch": "(0, inf)",
+        "update_epochs": "(0, inf)",
+        "minibatch_size": "(0, inf)",
+        "entropy_coeff": "[0, inf)",
+        "critic_coeff": "[0, inf)",
+        "max_grad_norm": "[0, inf)",
+        "init_log_std": "[-20, 2]",
+    }
 
     hidden: tuple[int, ...] = (16, 16)
     """hidden layer sizes of the actor and the critic"""
@@ -187,15 +234,8 @@ class PPOConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _positive(
-            self, "lr", "episodes_per_epoch", "update_epochs", "minibatch_size", "clip_epsilon"
-        )
-        for name in ("gamma", "lmbda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        _non_negative(self, "entropy_coeff", "critic_coeff", "max_grad_norm")
         if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise ValueError(f"hidden must be a list of positive sizes, got {self.hidden}")
+            raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
 
 
 ALGOS: dict[str, type[TrainConfig]] = {
@@ -243,14 +283,14 @@ def config_class(algo: str) -> type[TrainConfig]:
     try:
         return ALGOS[algo]
     except KeyError:
-        raise ValueError(f"unknown algorithm {algo!r}: expected one of {sorted(ALGOS)}") from None
+        raise DerbenchError(f"unknown algorithm {algo!r}: expected one of {sorted(ALGOS)}") from None
 
 
 def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
     """The paper's hyperparameters for ``algo`` on ``task``, with keyword overrides."""
     cls = config_class(algo)
     if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}: expected one of {TASKS}")
+        raise DerbenchError(f"unknown task {task!r}: expected one of {TASKS}")
     return from_dict(cls, {"task": task, **_PAPER[(algo, task)], **overrides})
 
 
@@ -273,14 +313,14 @@ def from_dict(cls: type[TrainConfig] | None, data: dict[str, Any]) -> TrainConfi
     algo = data.pop("algo", None)
     if cls is None:
         if algo is None:
-            raise ValueError("the config does not say which algorithm it is for (no 'algo' field)")
+            raise DerbenchError("the config does not say which algorithm it is for (no 'algo' field)")
         cls = config_class(str(algo))
     elif algo is not None and algo != cls.algo:
-        raise ValueError(f"config is for algorithm {algo!r}, expected {cls.algo!r}")
+        raise DerbenchError(f"config is for algorithm {algo!r}, expected {cls.algo!r}")
     names = {f.name for f in dataclasses.fields(cls)}
     for key in data:
         if key not in names:
-            raise ValueError(_unknown_field(cls, key))
+            raise DerbenchError(_unknown_field(cls, key))
     hints = typing.get_type_hints(cls)
     kwargs = {key: coerce_value(key, value, hints[key]) for key, value in data.items()}
     return cls(**kwargs)
@@ -297,9 +337,9 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
             key, sep, raw = text.partition("=")
             key = key.strip()
             if not sep or not key:
-                raise ValueError(f"override {text!r} is not of the form field=value")
+                raise DerbenchError(f"override {text!r} is not of the form field=value")
             if key not in hints or key == "algo":
-                raise ValueError(_unknown_field(type(cfg), key))
+                raise DerbenchError(_unknown_field(type(cfg), key))
             items[key] = parse_string(key, raw.strip(), hints[key])
     base = to_dict(cfg)
     base.update(items)
@@ -320,17 +360,45 @@ def load_toml(
 ) -> TrainConfig:
     """Read a config file: a flat file written by :func:`to_toml`, or one ``[section]`` of it."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path)
     if section is not None:
         if section not in data or not isinstance(data[section], dict):
-            raise ValueError(f"{path}: no [{section}] table (tables: {sorted(data)})")
+            raise DerbenchError(f"{path}: no [{section}] table (tables: {sorted(data)})")
         data = data[section]
     if algo is not None:
         data.setdefault("algo", algo)
     return from_dict(None, data)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML file; a missing, unreadable or invalid file is one DerbenchError."""
+    path = Path(path)
+    if path.is_dir():
+        raise DerbenchError(f"{path} is a folder, not a TOML file")
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise DerbenchError(f"cannot read {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise DerbenchError(f"{path} is not a text file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise DerbenchError(f"{path}: not valid TOML: {str(err).splitlines()[0]}") from None
+
+
+def run_identity(cfg: TrainConfig) -> dict[str, Any]:
+    """What names a run: algorithm, task, feeder, seed and a digest of the whole config.
+
+    ``epochs`` is left out of the digest: a resumed run may raise it.
+    """
+    fields = {k: v for k, v in to_dict(cfg).items() if k != "epochs"}
+    text = json.dumps(fields, sort_keys=True, separators=(",", ":"))
+    return {
+        "algo": cfg.algo,
+        "task": cfg.task,
+        "feeder": cfg.feeder,
+        "seed": cfg.seed,
+        "config_sha256": hashlib.sha256(text.encode()).hexdigest(),
+    }
 
 
 # ---------------------------------------------------------------------- type checking
@@ -350,16 +418,12 @@ def _check_types(cfg: TrainConfig) -> None:
             object.__setattr__(cfg, f.name, coerced)
 
 
-def _positive(cfg: TrainConfig, *names: str) -> None:
-    for name in names:
-        if getattr(cfg, name) <= 0:
-            raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
-
-
-def _non_negative(cfg: TrainConfig, *names: str) -> None:
-    for name in names:
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+def _toml_char(c: str) -> str:
+    if c in '"\\':
+        return "\\" + c
+    if ord(c) < 0x20 or ord(c) == 0x7F:
+        return f"\\u{ord(c):04x}"
+    return c
 
 
 def _toml_value(value: Any) -> str:
@@ -369,8 +433,8 @@ def _toml_value(value: Any) -> str:
         return str(value)
     if isinstance(value, float):
         return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, str):  # a TOML basic string: escape quotes, backslashes, controls
+        return '"' + "".join(_toml_char(c) for c in value) + '"'
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} to TOML")  # pragma: no cover

@@ -12,17 +12,19 @@ transitions, rows x steps), plus algorithm-specific extras.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from tensordict.nn import TensorDictModule
-from torchrl.record.loggers import Logger
+from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import TrainerHookBase
 
-from derbench.algos.checkpoint import atomic_save, save_policy
+from derbench.algos.checkpoint import save_checkpoint, save_policy
 from derbench.algos.trainer import Trainer
+from derbench.files import write_text_atomic
 
 __all__ = ["CheckpointHook", "EvaluationHook", "LogHook", "METRIC_COLUMNS", "ProgressHook"]
 
@@ -83,7 +85,8 @@ class LogHook(_Hook):
         logger: any :class:`torchrl.record.loggers.Logger` (``CSVLogger`` by default in the
             training builder; a rerun-backed logger plugs in the same way), or ``None``.
         csv_path: the wide per-epoch CSV (one row per epoch, columns :data:`METRIC_COLUMNS` and
-            the algorithm's extras); on resume, rows after the checkpoint's epoch are dropped.
+            the algorithm's extras); on resume, rows after the checkpoint's epoch are dropped,
+            and so are those of a ``CSVLogger``'s scalar files (one ``step,value`` per line).
     """
 
     def __init__(self, logger: Logger | None = None, csv_path: str | Path | None = None) -> None:
@@ -97,25 +100,26 @@ class LogHook(_Hook):
 
     def setup(self) -> None:
         """Keep the rows of epochs already done (a resumed run), drop any later ones."""
+        epoch = self.trainer.epoch
+        if isinstance(self.logger, CSVLogger):  # before it opens its files (it appends)
+            _trim_scalar_files(Path(self.logger.experiment.log_dir) / "scalars", epoch)
         if self.csv_path is None or not self.csv_path.exists():
             return
-        if self.trainer.epoch == 0:
+        if epoch == 0:
             self.csv_path.unlink()
             return
         with self.csv_path.open(newline="") as f:
             reader = csv.DictReader(f)
             self.columns = list(reader.fieldnames or [])
-            rows = [
-                row
-                for row in reader
-                if row.get("epoch") and int(row["epoch"]) <= self.trainer.epoch
-            ]
-        tmp = self.csv_path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.columns)
-            writer.writeheader()
-            writer.writerows(rows)
-        tmp.replace(self.csv_path)
+            rows = {}  # by epoch: a row repeated by an older resume counts once
+            for row in reader:
+                if _int(row.get("epoch")) is not None and _int(row["epoch"]) <= epoch:
+                    rows[_int(row["epoch"])] = row
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=self.columns)
+        writer.writeheader()
+        writer.writerows(rows[k] for k in sorted(rows))
+        write_text_atomic(self.csv_path, buf.getvalue())
 
     def post_epoch(self) -> None:
         metrics = self.trainer.metrics
@@ -141,16 +145,23 @@ class LogHook(_Hook):
 class CheckpointHook(_Hook):
     """Every ``every`` epochs (0: only after the last), write ``checkpoint.pt`` and ``policy.pt``.
 
-    Both are written atomically (:func:`~derbench.algos.checkpoint.atomic_save`); ``policy.pt``
-    carries ``metadata`` (algo, task, feeder, config) plus the epoch.
+    Both are written atomically and sealed with a digest (:mod:`derbench.algos.checkpoint`);
+    ``checkpoint.pt`` carries the run's ``identity`` (``run_identity(cfg)``), ``policy.pt``
+    ``metadata`` (algo, task, feeder, seed, identity, config) plus the epoch.
     """
 
     def __init__(
-        self, directory: str | Path, *, every: int = 1, metadata: dict[str, Any] | None = None
+        self,
+        directory: str | Path,
+        *,
+        every: int = 1,
+        metadata: dict[str, Any] | None = None,
+        identity: dict[str, Any] | None = None,
     ) -> None:
         self.directory = Path(directory)
         self.every = int(every)
         self.metadata = dict(metadata or {})
+        self.identity = dict(identity or self.metadata.get("identity") or {})
 
     @property
     def checkpoint_path(self) -> Path:
@@ -163,7 +174,7 @@ class CheckpointHook(_Hook):
     def post_epoch(self) -> None:
         if not (self.trainer.due(self.every) or self.trainer.is_last_epoch):
             return
-        atomic_save(self.trainer.state_dict(), self.checkpoint_path)
+        save_checkpoint(self.checkpoint_path, self.trainer.state_dict(), identity=self.identity)
         meta = {**self.metadata, "epoch": self.trainer.epoch}
         save_policy(self.policy_path, self.trainer.algorithm.policy, meta)
 
@@ -208,6 +219,29 @@ class ProgressHook(_Hook):
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+def _int(text: Any) -> int | None:
+    try:
+        return int(float(text))
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def _trim_scalar_files(folder: Path, epoch: int) -> None:
+    """Drop the ``step,value`` lines after ``epoch`` (all of them at epoch 0), once per step."""
+    if not folder.is_dir():
+        return
+    for path in sorted(folder.rglob("*.csv")):
+        if epoch == 0:
+            path.unlink()
+            continue
+        kept: dict[int, str] = {}
+        for line in path.read_text().splitlines():
+            step = _int(line.split(",", 1)[0])
+            if step is not None and step <= epoch:
+                kept[step] = line
+        write_text_atomic(path, "".join(kept[k] + "\n" for k in sorted(kept)))
 
 
 def _finite_number(value: Any) -> bool:

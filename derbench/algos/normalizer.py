@@ -12,8 +12,11 @@ The normaliser keeps two things:
   reference code's one-iteration lag).
 
 Before any sync the normaliser is the identity (``mu_0 = 0, Sigma_0 = I`` in the paper's
-Algorithm 2). A feature whose standard deviation is below ``std_floor`` is mapped to 0, as the
-reference code does by setting its std to infinity.
+Algorithm 2). The applied std is at least ``std_min`` (PyCIGAR's ARS code floors the state
+variance at 1e-2, i.e. std >= 0.1, ``notebooks/ARS_nn_randomization.py``): a feature that barely
+varies in training, such as VO on the imbalance task, is then not multiplied enormously. With
+``std_min=0`` a feature whose std is below ``std_floor`` is mapped to 0, as the ARS reference
+code does by setting its std to infinity.
 """
 
 from __future__ import annotations
@@ -29,7 +32,9 @@ class RunningNorm(nn.Module):
 
     Args:
         dim: size of the last axis of the states.
-        std_floor: features whose std is below this value are zeroed after normalisation.
+        std_floor: features whose std is below this value are zeroed after normalisation
+            (only reached when ``std_min`` is below it).
+        std_min: the applied std is ``max(std, std_min)``.
 
     Examples:
         >>> norm = RunningNorm(2)
@@ -45,12 +50,15 @@ class RunningNorm(nn.Module):
     loc: Tensor
     inv_std: Tensor
 
-    def __init__(self, dim: int, *, std_floor: float = 1e-7) -> None:
+    def __init__(self, dim: int, *, std_floor: float = 1e-7, std_min: float = 0.0) -> None:
         super().__init__()
         if dim <= 0:
             raise ValueError(f"RunningNorm needs a positive dimension, got {dim}")
         self.dim = int(dim)
         self.std_floor = float(std_floor)
+        self.std_min = float(std_min)
+        if not (self.std_min >= 0 and self.std_floor >= 0):
+            raise ValueError(f"std_floor and std_min must be >= 0, got {std_floor}, {std_min}")
         # Accumulated statistics of every state seen so far (float64, Welford).
         self.register_buffer("count", torch.zeros((), dtype=torch.float64))
         self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
@@ -111,7 +119,7 @@ class RunningNorm(nn.Module):
         """Apply the accumulated statistics from now on (identity while fewer than 2 states)."""
         if self.count < 2:
             return
-        std = self.std
+        std = self.std.clamp_min(self.std_min)
         inv = torch.where(std < self.std_floor, torch.zeros_like(std), 1.0 / std)
         self.loc.copy_(self.mean.to(self.loc.dtype))
         self.inv_std.copy_(inv.to(self.inv_std.dtype))
@@ -120,4 +128,5 @@ class RunningNorm(nn.Module):
         return (x - self.loc) * self.inv_std
 
     def extra_repr(self) -> str:
-        return f"dim={self.dim}, count={int(self.count.item())}, std_floor={self.std_floor:g}"
+        return (f"dim={self.dim}, count={int(self.count.item())}, std_floor={self.std_floor:g}, "
+                f"std_min={self.std_min:g}")

@@ -151,6 +151,7 @@ def policy_arch(
     bias: bool | None = None,
     squash: str = "tanh",
     std_floor: float = 1e-7,
+    std_min: float = 0.0,
 ) -> dict[str, Any]:
     """The plain-data description of a policy, stored next to its weights."""
     low = [float(v) for v in torch.as_tensor(action_low).flatten().tolist()]
@@ -166,6 +167,7 @@ def policy_arch(
         "action_low": low,
         "action_high": high,
         "std_floor": float(std_floor),
+        "std_min": float(std_min),
     }
 
 
@@ -180,7 +182,8 @@ def make_policy(arch: dict[str, Any], *, zero_init: bool = True) -> Deterministi
         bias=arch["bias"],
         zero_init=zero_init,
     )
-    norm = RunningNorm(arch["obs_dim"], std_floor=arch["std_floor"])
+    # Policies saved before std_min existed applied no minimum.
+    norm = RunningNorm(arch["obs_dim"], std_floor=arch["std_floor"], std_min=arch.get("std_min", 0.0))
     squash = ActionSquash(
         torch.tensor(arch["action_low"]), torch.tensor(arch["action_high"]), arch["squash"]
     )

@@ -3,6 +3,10 @@
 All algorithms here run whole episodes on a natively batched TorchRL env. A row's scenario is
 picked by the ``"scenario_seed"`` entry of the reset TensorDict (see the env contract); the
 episode of a row ends at its first ``done``. Rewards after that step are ignored.
+
+Rows are never reset mid-rollout (:func:`step_episodes`): TorchRL's ``env.rollout`` resets a
+done row to a new scenario, which would replace the scenario a failed row reports and spend
+simulation on an episode nobody counts.
 """
 
 from __future__ import annotations
@@ -12,9 +16,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-__all__ = ["EpisodeBatch", "evaluate_policy", "run_episodes"]
+__all__ = ["EpisodeBatch", "evaluate_policy", "run_episodes", "step_episodes"]
 
 #: Diagnostics reported as ``eval/<name>_max`` when the env writes them (max over rows and steps).
 INFO_MAXIMA = {"vo_max": ("next", "info", "vo_worst"), "vi_max": ("next", "info", "vi_worst")}
@@ -31,7 +35,9 @@ class EpisodeBatch:
         # [B, T]: steps up to and including the row's first done (none if done straight after reset)
         self.alive: Tensor = (seen == 0) & ~done_at_start
         reward = rollout["next", "reward"].reshape(*rollout.shape[:2], -1).sum(-1)
-        self.returns: Tensor = (reward * self.alive).sum(-1)  # [B]
+        # A row done straight after reset still earns its first step's reward: the env charges
+        # a failed reset there, so such an episode is not a free 0.
+        self.returns: Tensor = (reward * (seen == 0)).sum(-1)  # [B]
         self.steps: Tensor = self.alive.sum(-1)  # [B]
 
     @property
@@ -52,6 +58,28 @@ class EpisodeBatch:
         return float(value[self.alive].max())
 
 
+def step_episodes(
+    env: EnvBase,
+    policy,
+    tensordict: TensorDictBase,
+    *,
+    max_steps: int,
+    break_when_all_done: bool = True,
+) -> TensorDictBase:
+    """Step ``env`` from ``tensordict`` (a reset's output) with ``policy`` for up to
+    ``max_steps`` steps, like ``env.rollout`` but never resetting a row: a done row keeps its
+    scenario and is stepped on (the env simulates nothing for it). Stops early once every
+    row is done when ``break_when_all_done``. Returns the stacked steps, ``[*B, T]``."""
+    steps, td = [], tensordict
+    for _ in range(max_steps):
+        td = env.step(td.update(policy(td)))
+        steps.append(td)
+        if break_when_all_done and bool(td["next", "done"].all()):
+            break
+        td = step_mdp(td, keep_other=True, exclude_action=True)
+    return torch.stack(steps, dim=len(env.batch_size))
+
+
 @torch.no_grad()
 def run_episodes(
     env: EnvBase,
@@ -64,7 +92,8 @@ def run_episodes(
 
     ``env`` must have a one-dimensional batch size ``[B]``; ``scenario_seeds`` is int64 ``[B]``.
     The rollout stops at ``max_steps`` or when every row is done; a row that is done earlier
-    (e.g. a failed power flow) keeps being stepped but its later steps are masked out.
+    (e.g. a failed power flow) keeps being stepped, never reset, and its later steps are
+    masked out.
     """
     if len(env.batch_size) != 1:
         raise ValueError(
@@ -75,15 +104,7 @@ def run_episodes(
     else:
         seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64).reshape(env.batch_size)
         td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
-    rollout = env.rollout(
-        max_steps,
-        policy,
-        auto_reset=False,
-        tensordict=td,
-        break_when_any_done=False,
-        break_when_all_done=True,
-    )
-    return EpisodeBatch(rollout)
+    return EpisodeBatch(step_episodes(env, policy, td, max_steps=max_steps))
 
 
 @torch.no_grad()

@@ -7,7 +7,9 @@ which env is trained on; by default it is :func:`derbench.make_env` on the confi
 task (:func:`feeder_env_factory`), and tests pass small stand-in envs.
 
 A run folder holds ``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt`` and
-``logs/`` (the TorchRL ``CSVLogger``'s files).
+``logs/`` (the TorchRL ``CSVLogger``'s files). :func:`train` owns it while it runs
+(``derbench.lock``, :mod:`derbench.rundir`), never starts a fresh run over results unless
+``force``, and resumes only from a checkpoint of the same run (its identity and digest).
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ from torchrl.envs import EnvBase
 from torchrl.record.loggers import CSVLogger, Logger
 
 from derbench.algos.ars import ARS
-from derbench.algos.checkpoint import load_file
+from derbench.algos.checkpoint import load_checkpoint
 from derbench.algos.config import (
     AdamARSConfig,
     ARSConfig,
     PPOConfig,
     TrainConfig,
     load_toml,
+    run_identity,
     to_dict,
     to_toml,
 )
@@ -37,7 +40,9 @@ from derbench.algos.policies import make_policy, policy_arch
 from derbench.algos.ppo import PPO
 from derbench.algos.rollout import evaluate_policy
 from derbench.algos.trainer import Trainer
-from derbench.files import atomic_write
+from derbench.errors import DerbenchError
+from derbench.files import write_text_atomic
+from derbench.rundir import RunFolderLock, clear_results, guard_results, prepare_folder
 
 __all__ = [
     "EnvFactory",
@@ -47,6 +52,8 @@ __all__ = [
     "make_evaluator",
     "make_trainer",
     "policy_metadata",
+    "restore",
+    "resume_state",
     "train",
 ]
 
@@ -89,6 +96,7 @@ def make_algorithm(cfg: TrainConfig, env_factory: EnvFactory) -> ARS | PPO:
             activation=cfg.activation,
             squash=cfg.squash,
             std_floor=cfg.std_floor,
+            std_min=cfg.std_min,
         )
         adam = isinstance(cfg, AdamARSConfig)
         return ARS(
@@ -144,7 +152,14 @@ def make_evaluator(
 
 def policy_metadata(cfg: TrainConfig) -> dict[str, Any]:
     """What ``policy.pt`` records about its run."""
-    return {"algo": cfg.algo, "task": cfg.task, "feeder": cfg.feeder, "config": to_dict(cfg)}
+    return {
+        "algo": cfg.algo,
+        "task": cfg.task,
+        "feeder": cfg.feeder,
+        "seed": cfg.seed,
+        "identity": run_identity(cfg),
+        "config": to_dict(cfg),
+    }
 
 
 def make_trainer(
@@ -162,9 +177,10 @@ def make_trainer(
     if evaluate_fn is not None and cfg.eval_every > 0:
         EvaluationHook(evaluate_fn, every=cfg.eval_every).register(trainer, "evaluation")
     LogHook(logger, out_dir / "metrics.csv").register(trainer, "log")
-    CheckpointHook(out_dir, every=cfg.checkpoint_every, metadata=policy_metadata(cfg)).register(
-        trainer, "checkpoint"
-    )
+    CheckpointHook(
+        out_dir, every=cfg.checkpoint_every, metadata=policy_metadata(cfg),
+        identity=run_identity(cfg),
+    ).register(trainer, "checkpoint")
     ProgressHook(desc=f"{cfg.algo} {cfg.task}", disable=not progress).register(trainer, "progress")
     return trainer
 
@@ -174,32 +190,62 @@ def train(
     *,
     out_dir: str | Path,
     resume: bool = False,
+    force: bool = False,
     env_factory: EnvFactory | None = None,
     logger: Logger | None = None,
     progress: bool = True,
 ) -> dict[str, float]:
     """Train ``cfg`` into ``out_dir`` (or continue the run there with ``resume=True``).
 
-    A resumed run must use the saved config (only ``epochs`` may change); it continues from
-    ``checkpoint.pt`` and ends with the same policy as an uninterrupted run with the same seed.
+    The folder is locked for the duration (a second process is refused with the owner's
+    pid). A fresh run refuses a folder holding results; ``force`` clears them first and also
+    takes over a stale lock. A fresh run that fails before its first epoch leaves no results.
+
+    A resumed run must use the saved config (only ``epochs`` may change; ``config.toml`` is
+    rewritten only when they grow); it continues from ``checkpoint.pt``, which must belong to
+    this run, and ends with the same policy as an uninterrupted run with the same seed.
     Returns the last epoch's metrics (empty when there was nothing left to do).
     """
+    out_dir = prepare_folder(out_dir)
+    with RunFolderLock(folder=out_dir, force=force):
+        if not resume:
+            guard_results(out_dir, force=force)
+            trainer = None
+            try:
+                trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory,
+                                       logger=logger, progress=progress)
+                return trainer.train()
+            except BaseException:
+                if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
+                    clear_results(out_dir)
+                raise
+        saved, state = resume_state(cfg, out_dir)
+        if state["epoch"] >= cfg.epochs:
+            return {}
+        trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
+                               progress=progress, write_config=cfg.epochs > saved.epochs)
+        restore(trainer, state, out_dir / "checkpoint.pt")
+        return trainer.train()
+
+
+def resume_state(cfg: TrainConfig, out_dir: str | Path) -> tuple[TrainConfig, dict[str, Any]]:
+    """``(saved config, verified checkpoint)`` of the run in ``out_dir`` that ``cfg`` resumes."""
     out_dir = Path(out_dir)
     checkpoint = out_dir / "checkpoint.pt"
-    if resume:
-        if not checkpoint.is_file():
-            raise FileNotFoundError(f"cannot resume: {checkpoint} does not exist")
-        saved = load_toml(out_dir / "config.toml")
-        _check_same_run(saved, cfg)
-    elif checkpoint.exists():
-        raise ValueError(
-            f"{out_dir} already holds a run; pass resume to continue it or pick another folder"
-        )
-    trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
-                        progress=progress)
-    if resume:
-        trainer.load_state_dict(load_file(checkpoint))
-    return trainer.train()
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"cannot resume: {checkpoint} does not exist")
+    saved = load_toml(out_dir / "config.toml")
+    _check_same_run(saved, cfg)
+    return saved, load_checkpoint(checkpoint, expect_identity=run_identity(cfg))
+
+
+def restore(trainer: Trainer, state: dict[str, Any], path: str | Path) -> None:
+    """``trainer.load_state_dict(state)``; a state that does not fit is one DerbenchError."""
+    try:
+        trainer.load_state_dict(state)
+    except Exception as err:  # whatever a foreign state makes torch or the optimiser raise
+        first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+        raise DerbenchError(f"{path} does not fit this run ({first})") from None
 
 
 def build_run(
@@ -209,21 +255,24 @@ def build_run(
     env_factory: EnvFactory | None = None,
     logger: Logger | None = None,
     progress: bool = True,
+    write_config: bool = True,
 ) -> tuple[Trainer, Callable[[TensorDictModule], dict[str, float]] | None]:
-    """Write ``out_dir/config.toml``, seed, and build the algorithm, its hooked trainer and the
-    trainer's evaluation function (``None`` when ``cfg.eval_every`` is 0).
+    """Seed, build the algorithm, its hooked trainer and the trainer's evaluation function
+    (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
+    are built (so a feeder that fails to load leaves no config behind).
 
     The trainer is not run: :func:`train` and the leaderboard (which first evaluates the
-    initial policy, ``trainer.algorithm``) call ``trainer.train()`` themselves.
+    initial policy, ``trainer.algorithm``) call ``trainer.train()`` themselves. The caller
+    owns the folder (:class:`~derbench.rundir.RunFolderLock`).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "config.toml", lambda f: f.write(to_toml(cfg)))
+    out_dir = prepare_folder(out_dir)
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
     env_factory = env_factory or feeder_env_factory(cfg)
     algorithm = make_algorithm(cfg, env_factory)
     evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
+    if write_config:
+        write_text_atomic(out_dir / "config.toml", to_toml(cfg))
     if logger is None:
         logger = CSVLogger(exp_name="logs", log_dir=str(out_dir))
     trainer = make_trainer(
@@ -237,6 +286,6 @@ def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
     diff = [k for k in sorted(set(a) | set(b)) if k != "epochs" and a.get(k) != b.get(k)]
     if diff:
         changes = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
-        raise ValueError(
+        raise DerbenchError(
             f"a resumed run must keep its config (only epochs may change); changed: {changes}"
         )

@@ -6,14 +6,15 @@ import argparse
 import importlib
 import sys
 
-from derbench.cli.common import set_torch_threads
+from derbench.cli.common import OneLineParser, error_line, exit_on_sigterm, set_torch_threads
+from derbench.errors import DerbenchError
 
 # Each module defines ``register(subparsers)`` adding its parser with ``set_defaults(func=...)``.
 COMMANDS = ("evaluate", "train", "leaderboard", "view", "plot", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="derbench",
         description="Defend a distribution feeder against hijacked smart inverters.",
     )
@@ -32,12 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    exit_on_sigterm()  # a terminated run still releases its folder
     try:
         set_torch_threads()
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, PermissionError, KeyError) as err:
-        # Bad input: one clear line, no traceback.
-        print(f"derbench {args.command}: error: {err}", file=sys.stderr)
+    except (DerbenchError, ValueError, OSError, KeyError) as err:
+        # Bad input, a bad file or a busy folder: one clear line, no traceback.
+        print(f"derbench {args.command}: error: {error_line(err)}", file=sys.stderr)
         return 2
 
 

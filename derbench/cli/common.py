@@ -1,10 +1,69 @@
-"""Options and helpers shared by the sub-commands that run episodes."""
+"""Options and helpers shared by the sub-commands: argument types that name their option,
+a parser whose errors are one line, and the options of the commands that run episodes."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
+import sys
+from collections.abc import Callable
 from pathlib import Path
+
+from derbench.algos.config import SEED_MAX
+from derbench.errors import DerbenchError
+
+#: Most episodes one command runs as a batch (memory runs out long before; it also keeps
+#: ``seed * episodes`` far inside int64).
+EPISODES_MAX = 100_000
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr, like derbench's own errors."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer in ``lo..hi``; argparse names the option in the error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            value = None
+        if value is None or value < lo or (hi is not None and value > hi):
+            bound = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+seed_arg = int_in(0, SEED_MAX)
+positive_int = int_in(1)
+episodes_arg = int_in(1, EPISODES_MAX)
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit so that run-folder locks and temp files are cleaned up."""
+    try:
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    except ValueError:  # not the main thread: leave the default
+        pass
+
+
+def error_line(err: BaseException) -> str:
+    """One line for an error a command reports (no traceback)."""
+    if isinstance(err, KeyError) and err.args:
+        text = str(err.args[0])
+    elif isinstance(err, OSError) and err.strerror and err.filename:
+        text = f"{err.filename}: {err.strerror}"
+    else:
+        text = str(err)
+    return " ".join(text.split()) or type(err).__name__
 
 
 def set_torch_threads() -> int:
@@ -34,7 +93,7 @@ def add_env_arguments(p: argparse.ArgumentParser) -> None:
                    help="compromised share in [0, 0.5] (default: the evaluation set's 10-40 %%)")
     p.add_argument("--policy", default="none",
                    help="'none' (default curves) or a trained policy file / run directory")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0, help=f"seed, 0..{SEED_MAX} (default 0)")
     p.add_argument("--backend", default="opendss", choices=("opendss", "torch"))
     p.add_argument("--scenarios", default="eval", choices=("eval", "train"),
                    help="fixed evaluation set (default) or random training-like scenarios")
@@ -44,6 +103,8 @@ def load_policy_arg(spec: str, *, feeder: str, task: str):
     """``'none'`` -> None, else the deterministic policy saved at ``spec`` (file or run dir)."""
     if spec == "none":
         return None
+    if not spec.strip() or "\0" in spec:
+        raise DerbenchError(f"--policy {spec!r} is not a file or run folder")
     path = Path(spec)
     if path.is_dir():  # a run directory written by `derbench train`
         path = path / "policy.pt"

@@ -15,6 +15,8 @@ import argparse
 import time
 from pathlib import Path
 
+from derbench.cli.common import positive_int, seed_arg
+from derbench.errors import DerbenchError
 from derbench.files import check_writable, write_json_atomic
 
 DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
@@ -25,13 +27,15 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="oscillation", choices=("oscillation", "imbalance"))
     p.add_argument("--feeder", default="ieee37")
-    p.add_argument("--epochs", type=int, default=None,
+    p.add_argument("--epochs", type=positive_int, default=None,
                    help=f"training epochs (default {DEFAULT_EPOCHS['oscillation']} for oscillation, "
                         f"{DEFAULT_EPOCHS['imbalance']} for imbalance)")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
-    p.add_argument("--eval-seed", type=int, default=1000, help="evaluation seed (not used in training)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="training seed")
+    p.add_argument("--eval-seed", type=seed_arg, default=1000, help="evaluation seed (not used in training)")
     p.add_argument("--attack", type=float, default=0.3, help="attacked share of the recorded episode")
     p.add_argument("--out", type=Path, default=Path("demo"))
+    p.add_argument("--force", action="store_true",
+                   help="retrain OUT/run when it holds results of another kind; take over a stale lock")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -55,8 +59,8 @@ def run(args) -> int:
     print(f"[1/3] training Adam-ARS on {args.feeder} / {args.task} for {epochs} epochs "
           f"({cfg.directions} directions, {2 * cfg.directions} episodes per epoch)")
     run_dir = out / "run"
-    train(cfg, out_dir=run_dir, resume=(run_dir / "config.toml").exists() and _same(run_dir, cfg),
-          progress=not args.no_progress)
+    resume = (run_dir / "checkpoint.pt").exists() and _same(run_dir, cfg, force=args.force)
+    train(cfg, out_dir=run_dir, resume=resume, force=args.force, progress=not args.no_progress)
     policy, _ = load_policy(run_dir / "policy.pt", expect_obs_dim=9, expect_task=args.task,
                             expect_feeder=args.feeder)
     t_train = time.perf_counter() - t0
@@ -87,13 +91,22 @@ def run(args) -> int:
     return 0
 
 
-def _same(run_dir: Path, cfg) -> bool:
-    """Whether an existing run in ``run_dir`` was started with ``cfg`` (then it is resumed)."""
+def _same(run_dir: Path, cfg, *, force: bool = False) -> bool:
+    """Whether the run in ``run_dir`` was started with ``cfg`` (then it is resumed); another
+    run is an error, or (``force``) False: it is trained afresh over it."""
     from derbench.algos.config import load_toml, to_dict
 
-    saved = to_dict(load_toml(run_dir / "config.toml"))
+    try:
+        saved = to_dict(load_toml(run_dir / "config.toml"))
+    except ValueError:
+        saved = None
     wanted = to_dict(cfg)
-    saved.pop("epochs", None), wanted.pop("epochs", None)
-    if saved != wanted:
-        raise ValueError(f"{run_dir} holds a run with another config; choose another --out")
-    return True
+    if saved is not None:
+        saved.pop("epochs", None), wanted.pop("epochs", None)
+    if saved == wanted:
+        return True
+    if force:
+        return False
+    raise DerbenchError(
+        f"{run_dir} holds a run with another config; choose another --out or pass --force"
+    )

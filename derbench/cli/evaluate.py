@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from derbench.cli.common import add_env_arguments, load_policy_arg
+from derbench.cli.common import EPISODES_MAX, add_env_arguments, episodes_arg, load_policy_arg
 from derbench.evaluation import evaluate, format_table
 from derbench.files import check_writable
 
@@ -10,7 +10,8 @@ from derbench.files import check_writable
 def register(sub) -> None:
     p = sub.add_parser("evaluate", help="evaluate a policy (or no defence) on a batch of episodes")
     add_env_arguments(p)
-    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--episodes", type=episodes_arg, default=8,
+                   help=f"episodes, run as one batch (1..{EPISODES_MAX}, default 8)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.set_defaults(func=run)
 

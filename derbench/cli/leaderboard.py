@@ -10,12 +10,17 @@ evaluates every final policy and the no-defence baseline on the fixed 8-scenario
 set, and writes ``DIR/leaderboard.md``, ``DIR/leaderboard.csv`` (one row per algorithm and
 task) and ``DIR/runs.csv`` (one row per run). Running it again reuses finished runs and
 resumes interrupted ones. The columns are defined in ``docs/leaderboard.md``.
+
+DIR and every run folder are locked while in use (``derbench.lock``); ``--force`` takes over
+a stale lock left by a killed leaderboard and retrains a run folder it cannot reuse.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from derbench.cli.common import seed_arg
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS), help="algorithms (default: all)")
     p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
-    p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+    p.add_argument("--eval-seed", type=seed_arg, default=EVAL_SEED,
                    help=f"evaluate() seed of the final evaluations (default {EVAL_SEED})")
     p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
@@ -43,6 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")
+    p.add_argument("--force", action="store_true",
+                   help="take over stale locks; retrain run folders that cannot be reused")
     p.set_defaults(func=run)
 
 
@@ -65,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     rows, paths = run_leaderboard(
         feeder=args.feeder, budget=args.budget, seeds=args.seeds, out_dir=args.out,
         algos=args.algos, tasks=args.tasks, eval_seed=args.eval_seed, backend=args.backend,
-        overrides=overrides, progress=args.progress,
+        overrides=overrides, progress=args.progress, force=args.force,
     )
     print(paths["md"].read_text())
     print(f"wrote {paths['md']}, {paths['csv']} and {paths['runs_csv']}")

@@ -4,6 +4,11 @@
         --out runs/adam_ars_osc [--set noise=0.02 --set directions=16] [--config FILE]
     derbench train --resume runs/adam_ars_osc [--epochs 150]
 
+The run folder is locked while the run lasts (DIR/derbench.lock; a second process is refused
+with the owner's pid). A fresh run refuses a folder that already holds results; --force
+overwrites them, and also takes over a stale lock left by a killed run (with --resume:
+continue it).
+
 The config starts from the paper's values for the algorithm and task
 (:func:`derbench.algos.config.paper_config`, the same as ``recipes/configs/<task>.toml``) or
 from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set field=value`` are
@@ -14,7 +19,6 @@ may change. The recipe scripts in ``recipes/`` use these same functions.
 from __future__ import annotations
 
 import argparse
-import tomllib
 from pathlib import Path
 
 from derbench.algos.config import (
@@ -25,8 +29,18 @@ from derbench.algos.config import (
     from_dict,
     load_toml,
     paper_config,
+    read_toml,
 )
-from derbench.cli.common import set_torch_threads
+from derbench.cli.common import (
+    OneLineParser,
+    error_line,
+    exit_on_sigterm,
+    positive_int,
+    seed_arg,
+    set_torch_threads,
+)
+from derbench.errors import DerbenchError
+from derbench.rundir import RunFolderLock, guard_results, prepare_folder
 
 __all__ = ["add_arguments", "build_config", "recipe_main", "register", "run"]
 
@@ -41,8 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         "--task", choices=TASKS, help="attack to defend against (required unless --resume)"
     )
     parser.add_argument("--feeder", help="feeder name (default: ieee37)")
-    parser.add_argument("--epochs", type=int, help="number of epochs (a resumed run may raise it)")
-    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument(
+        "--epochs", type=positive_int, help="number of epochs (a resumed run may raise it)"
+    )
+    parser.add_argument("--seed", type=seed_arg, help="random seed, 0..2**32-1 (default 0)")
     parser.add_argument(
         "--out", type=Path, help="run folder: config.toml, metrics.csv, checkpoint.pt, policy.pt"
     )
@@ -63,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         metavar="FIELD=VALUE",
         help="override one config field (repeatable), e.g. --set directions=16",
     )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite a run folder that holds results; take over a stale lock",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--logger",
@@ -76,15 +97,12 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
 
 
 def _from_file(path: Path, algo: str, task: str | None) -> TrainConfig:
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path)
     if isinstance(data.get(algo), dict):
         data = dict(data[algo])
     elif any(isinstance(v, dict) for v in data.values()):
         tables = sorted(k for k, v in data.items() if isinstance(v, dict))
-        raise ValueError(f"{path} has no [{algo}] table (tables: {tables})")
+        raise DerbenchError(f"{path} has no [{algo}] table (tables: {tables})")
     data.setdefault("algo", algo)
     if task is not None:
         data["task"] = task
@@ -95,19 +113,19 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     """``(config, out_dir, resume)`` from the parsed options; bad input raises ValueError."""
     if args.resume is not None:
         if args.out is not None and args.out.resolve() != args.resume.resolve():
-            raise ValueError(f"--out {args.out} and --resume {args.resume} name different folders")
+            raise DerbenchError(f"--out {args.out} and --resume {args.resume} name different folders")
         saved = args.resume / "config.toml"
         if not saved.is_file():
             raise FileNotFoundError(f"cannot resume: {saved} does not exist")
         cfg = load_toml(saved)
         if args.algo is not None and args.algo != cfg.algo:
-            raise ValueError(
+            raise DerbenchError(
                 f"--algo {args.algo} does not match the run in {args.resume} ({cfg.algo})"
             )
         given = {"task": args.task, "feeder": args.feeder, "seed": args.seed}
         changed = {k: v for k, v in given.items() if v is not None and v != getattr(cfg, k)}
         if changed or args.overrides or args.config is not None:
-            raise ValueError(
+            raise DerbenchError(
                 "a resumed run keeps its config; only --epochs may be given "
                 f"(got {', '.join([*(f'--{k}' for k in changed), *(['--set'] if args.overrides else []), *(['--config'] if args.config else [])])})"
             )
@@ -116,14 +134,14 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
         return cfg, args.resume, True
 
     if args.algo is None:
-        raise ValueError("--algo is required (adam-ars, ars or ppo)")
+        raise DerbenchError("--algo is required (adam-ars, ars or ppo)")
     if args.out is None:
-        raise ValueError("--out DIR is required")
+        raise DerbenchError("--out DIR is required")
     if args.config is not None:
         cfg = _from_file(args.config, args.algo, args.task)
     else:
         if args.task is None:
-            raise ValueError("--task is required (oscillation or imbalance)")
+            raise DerbenchError("--task is required (oscillation or imbalance)")
         cfg = paper_config(args.algo, args.task)
     direct = {
         k: v
@@ -141,7 +159,7 @@ def make_logger(args: argparse.Namespace, out_dir: Path):
     """None (the trainer's CSVLogger) or a rerun-backed torchrl logger."""
     if getattr(args, "logger", "csv") == "csv":
         if getattr(args, "spawn", False) or getattr(args, "connect", None):
-            raise ValueError("--spawn / --connect need --logger rerun")
+            raise DerbenchError("--spawn / --connect need --logger rerun")
         return None
     from derbench.viz.logger import RerunLogger
 
@@ -152,12 +170,19 @@ def run(args: argparse.Namespace) -> int:
     from derbench.algos.run import train
 
     cfg, out_dir, resume = build_config(args)
-    logger = make_logger(args, out_dir)
-    try:
-        metrics = train(cfg, out_dir=out_dir, resume=resume, progress=not args.no_progress, logger=logger)
-    finally:
-        if logger is not None:
-            logger.shutdown()  # writes the recording's footer
+    force = getattr(args, "force", False)
+    out_dir = prepare_folder(out_dir, option="--resume" if resume else "--out")
+    # Own the folder before the logger writes into it; train() takes the same lock again.
+    with RunFolderLock(folder=out_dir, force=force):
+        if not resume:
+            guard_results(out_dir, force=force)
+        logger = make_logger(args, out_dir)
+        try:
+            metrics = train(cfg, out_dir=out_dir, resume=resume, force=force,
+                            progress=not args.no_progress, logger=logger)
+        finally:
+            if logger is not None:
+                logger.shutdown()  # writes the recording's footer
     if logger is not None:
         print(f"training scalars recorded in {out_dir / 'train_run.rrd'} (open with: rerun {out_dir / 'train_run.rrd'})")
     if metrics:
@@ -194,7 +219,7 @@ def recipe_main(
     the config defaults to ``config_dir/<task>.toml``'s ``[<algo>]`` table."""
     import sys
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_arguments(parser, algo=algo)
@@ -206,9 +231,10 @@ def recipe_main(
         and args.task is not None
     ):
         args.config = Path(config_dir) / f"{args.task}.toml"
+    exit_on_sigterm()
     try:
         set_torch_threads()
         return run(args)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+    except (DerbenchError, ValueError, OSError, KeyError) as err:
+        print(f"{parser.prog}: error: {error_line(err)}", file=sys.stderr)
         return 2

@@ -12,8 +12,52 @@ import difflib
 import math
 import typing
 from dataclasses import dataclass, field
+from typing import Literal
 
-from derbench.typed import coerce_value
+from derbench.typed import check_ranges, coerce_value
+
+# Interval of each numeric field (tuples: of each element), checked by check_ranges at the end
+# of __post_init__; a field left out is still checked to be finite.
+RANGES = {
+    "step_s": "[1, inf)",
+    "episode_s": "[1, inf)",
+    "warmup_s": "[0, inf)",
+    "delay_max_s": "[0, inf)",
+    "attack_start_s": "[0, inf)",
+    "attack_end_s": "[0, inf)",
+    "attack_share": "[0, 0.5]",
+    "osc_offsets": "[-1, 1]",
+    "imb_shift": "[-1, 1]",
+    "generalisation_shares": "[0, 0.5]",
+    "train_shares": "[0, 0.5]",
+    "eval_shares": "[0, 0.5]",
+    "n_train_windows": "[1, inf)",
+    "load_scale": "[0, inf)",
+    "pv_scale": "[0, inf)",
+    "tap_range": "[0, 16]",
+    "load_level": "[0, inf)",
+    "pv_level": "[0, inf)",
+    "eta_default": "[0.5, 1.5]",
+    "sbar_ratio": "(0, inf)",
+    "w_meas": "(0, inf)",
+    "w_out": "(0, inf)",
+    "w_out_std": "[0, inf)",
+    "osc_w_out": "(0, inf)",
+    "action_max": "(0, inf)",
+    "vo_frames": "[1, inf)",
+    "vo_h": "(0, inf)",
+    "vo_c": "(0, inf)",
+    "vo_l": "(0, inf)",
+    "vo_gain": "(0, inf)",
+    "s_u": "[0, inf)",
+    "s_y": "[0, inf)",
+    "s_a": "[0, inf)",
+    "s_0": "[0, inf)",
+    "s_p": "[0, inf)",
+    "failure_penalty": "[0, inf)",
+    "tolerance": "(0, inf)",
+    "max_iterations": "[1, inf)",
+}
 
 
 @dataclass(frozen=True)
@@ -43,8 +87,17 @@ class EnvConfig:
     """Imbalance attack: shift of the attacker curve on phases a, b, c (pu)."""
 
     # --- scenarios -----------------------------------------------------------------------
-    scenarios: str = "train"
-    """'train' draws random scenarios; 'eval' cycles the fixed 8-scenario evaluation set."""
+    scenarios: Literal["train", "eval", "heldout", "generalisation"] = "train"
+    """'train' draws random scenarios; 'eval' cycles the fixed 8-scenario evaluation set at
+    PyCIGAR's evaluation windows; 'heldout' the same shares at two windows no training draw
+    uses; 'generalisation' draws training-like scenarios (random window, load, PV, regulator)
+    at the shares ``generalisation_shares``, which the evaluation set does not hold."""
+    windows: Literal["pycigar", "spread"] = "pycigar"
+    """Profile windows: 'pycigar' trains on starts linspace(100, 11000, 10) and evaluates at
+    100 and 11000 s (pycigar/utils/attack_generator.py); 'spread' spreads the training starts
+    over the whole profile (derbench's earlier model)."""
+    generalisation_shares: tuple[float, ...] = (0.25, 0.35, 0.45)
+    """Attack shares of the 'generalisation' scenarios."""
     train_shares: tuple[float, ...] = (0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
     """Attack shares drawn in training (model-facts: 10, 15, ..., 50 %)."""
     eval_shares: tuple[float, ...] = (0.10, 0.20, 0.30, 0.40)
@@ -57,6 +110,10 @@ class EnvConfig:
     """Training range of the scenario's PV scaling (evaluation: 1)."""
     tap_range: int = 2
     """Training: one random regulator phase moves by up to this many tap steps (0.625 %)."""
+    load_level: float = 1.0
+    """Multiplier of every load's profile (PyCIGAR's misc files: 'load scaling factor')."""
+    pv_level: float = 1.0
+    """Multiplier of every inverter's available PV ('solar scaling factor'); see docs/model.md."""
     freeze_profile: bool = False
     """Hold loads and PV at the first second of the window (steady-state studies, tests)."""
 
@@ -79,7 +136,20 @@ class EnvConfig:
     action_max: float = 0.1
     """Bound of the per-phase breakpoint offset (pu)."""
 
-    # --- observers -----------------------------------------------------------------------
+    # --- sensing and observers -------------------------------------------------------------
+    monitor: Literal["ln", "ll"] | None = None
+    """Voltages watched for VO / VI: 'ln' node-to-ground magnitudes (PyCIGAR, AllBusMagPu),
+    'll' line-to-line; None keeps the feeder manifest's ('ln' on every feeder)."""
+    sensing: Literal["mean", "first", "ll"] | None = None
+    """Voltage an inverter senses: 'mean' of its terminals' node-to-ground magnitudes
+    (PyCIGAR, pseudo_api.get_node_voltage), 'first' terminal node, 'll' line-to-line across a
+    delta load; None keeps the manifest's ('mean')."""
+    vo_observer: Literal["device", "channel"] = "device"
+    """'device': PyCIGAR's observer per inverter on its sensed voltage with the 4 s delayed
+    window and step-rejection mask; reward and observation use its mean over devices and
+    seconds. 'channel': one observer per monitored channel, no mask, the feeder's worst."""
+    vo_frames: int = 6
+    """Observation VO = max over this many last steps (PyCIGAR's frame stack, NUM_FRAMES)."""
     vo_h: float = 1.0
     """VO high-pass corner h, rad/s."""
     vo_c: float = 1e5
@@ -90,6 +160,12 @@ class EnvConfig:
     """VO output scaling."""
 
     # --- reward (paper eq. (rt), appendix tables) -------------------------------------------
+    reward_terms: Literal["pycigar", "indicator"] = "pycigar"
+    """'pycigar' (reward_wrappers.CentralGlobalRewardWrapper, a device mean): s_a times the L1
+    size of the breakpoint change summed over the 5 breakpoints, s_0 times the L2 distance of
+    the curve from its default, s_p (1 - |mean p_set / p_max|)^2. 'indicator' (the paper's
+    eq. (rt) read literally): s_a per phase whose offset changed, s_0 sum |a_phi|, s_p mean
+    (1 - p/p_max)^2."""
     s_u: float = 300.0
     """Weight of the worst imbalance ||vi||_inf."""
     s_y: float = 300.0
@@ -116,9 +192,7 @@ class EnvConfig:
     def __post_init__(self):
         if self.step_s < 1 or self.episode_s < 1 or self.warmup_s < 0:
             raise ValueError("step_s and episode_s must be >= 1 s and warmup_s >= 0")
-        if self.scenarios not in ("train", "eval"):
-            raise ValueError(f"scenarios must be 'train' or 'eval', got {self.scenarios!r}")
-        shares = list(self.train_shares) + list(self.eval_shares)
+        shares = list(self.train_shares) + list(self.eval_shares) + list(self.generalisation_shares)
         if self.attack_share is not None:
             shares.append(self.attack_share)
         for p in shares:
@@ -132,6 +206,13 @@ class EnvConfig:
             raise ValueError("osc_offsets needs 5 values and imb_shift 3 (phases a, b, c)")
         if self.delay_max_s < 0 or self.action_max <= 0:
             raise ValueError("delay_max_s must be >= 0 and action_max > 0")
+        if self.vo_frames < 1:
+            raise ValueError(f"vo_frames must be >= 1, got {self.vo_frames}")
+        for name in ("load_level", "pv_level"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        check_ranges(self, RANGES, what="environment option")
 
     @property
     def n_steps(self) -> int:

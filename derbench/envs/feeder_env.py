@@ -6,14 +6,21 @@ scenarios stepped together; ``batch_size=()`` is a single scenario.
 
 Observation (paper, "Observation"; PyCIGAR's normalisation, model-facts.md):
     [vo, vi / 0.1, q_avail_nom, a_a, a_b, a_c, 20 (v_a - 1), 20 (v_b - 1), 20 (v_c - 1)]
-with vo the feeder's worst VO over the step, vi its worst VI at the step's end, q_avail_nom
-the mean over defending inverters of 1.5e-3 sqrt(|S^2 - max(10, P)^2|), a the offsets in
-force, v the phase voltages of the worst-imbalance bus.
-Reward (paper eq. (rt)):
+with vi the feeder's worst VI at the step's end, q_avail_nom the mean over defending
+inverters of 1.5e-3 sqrt(|S^2 - max(10, P)^2|), a the offsets in force, v the phase voltages
+of the worst-imbalance bus, and vo the max over the last ``vo_frames`` steps of y, the VO
+averaged over devices and the step's seconds (PyCIGAR's CentralFramestackObservationWrapper;
+with ``vo_observer="channel"``: the feeder's worst VO over the step).
+Reward, PyCIGAR's CentralGlobalRewardWrapper (``reward_terms="pycigar"``), a device mean:
+    r = -(s_u vi + s_y y + s_a sum_j w_j 5 |a_j - a'_j| + s_0 sum_j w_j sqrt(5) |a_j|
+          + s_p (1 - |mean p_set / p_max|)^2)
+with w_j the share of inverters on phase j (an offset moves all 5 breakpoints: L1 size 5|da|,
+L2 distance sqrt(5)|a|). ``reward_terms="indicator"``, the paper's eq. (rt) literally:
     r = -(s_u vi + s_y vo + s_a sum_phi 1[a_phi != a'_phi] + s_0 sum_phi |a_phi|
           + s_p mean_j (1 - p_j / p_j_max)^2)
 A step whose power flow fails ends the episode (truncated, ``info/converged`` False) and
-costs ``failure_penalty``. Diagnostics that are not part of the observation sit under
+costs ``failure_penalty``; a reset whose power flow fails is done straight away and its
+first step costs the penalty. Diagnostics that are not part of the observation sit under
 ``"info"``.
 """
 
@@ -107,6 +114,7 @@ class FeederEnv(EnvBase):
             default_taps=tuple(r.tap for r in self.feeder.regulators),
         )
         self._prev_action = torch.zeros(self.n, ACT_DIM, device=self.device)
+        self._vo_frames = torch.zeros(self.n, self.cfg.vo_frames, dtype=torch.float64, device=self.device)
         self._make_specs()
         self._set_seed(seed)
 
@@ -118,6 +126,7 @@ class FeederEnv(EnvBase):
         info = Composite(
             vo_worst=Unbounded(shape=B, **f32),
             vi_worst=Unbounded(shape=B, **f32),
+            vo_mean=Unbounded(shape=B, **f32),
             v_worst_bus=Unbounded(shape=(*B, 3), **f32),
             p_def=Unbounded(shape=(*B, 3), **f32),
             q_def=Unbounded(shape=(*B, 3), **f32),
@@ -156,6 +165,8 @@ class FeederEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = self._flat(tensordict.get("_reset"), -1).any(-1).to(self.device)
         rows = mask.nonzero().flatten()
+        if rows.numel() == 0:  # no row to reset: the present observation, no draw
+            return self._output(self.sim.observe(), reward=None)
         if tensordict is not None and "scenario_seed" in tensordict.keys():
             seeds = self._flat(tensordict.get("scenario_seed").to(torch.int64))[rows.cpu()]
         else:
@@ -163,7 +174,17 @@ class FeederEnv(EnvBase):
         scenarios = [self.sampler(int(s)) for s in seeds.tolist()]
         self.sim.reset(rows, scenarios)
         self._prev_action[rows] = 0.0
-        return self._output(self.sim.observe(), reward=None)
+        # A row whose reset power flow failed is done already; its next step charges the failure.
+        if not hasattr(self, "_reset_failed"):
+            self._reset_failed = torch.zeros(self.n, dtype=torch.bool, device=self.device)
+        self._reset_failed[rows] = self.sim.failed[rows]
+        stats = self.sim.observe()
+        self._vo_frames[rows] = self._vo_signal(stats)[rows].view(-1, 1)
+        return self._output(stats, reward=None)
+
+    def _vo_signal(self, stats: StepStats) -> torch.Tensor:
+        """The VO the reward and observation use (see the module docstring)."""
+        return stats.vo_mean if self.sim.per_device_vo else stats.vo_max
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
         action = self._flat(tensordict.get("action"), ACT_DIM).to(self.device)
@@ -175,12 +196,25 @@ class FeederEnv(EnvBase):
         self.sim.apply_action(action, running)
         stats = self.sim.run(running, self.cfg.step_s)
         c = self.cfg
-        changed = (action != self._prev_action).float().sum(-1)
+        vo = self._vo_signal(stats)
+        frames = torch.cat([self._vo_frames[:, 1:], vo.view(-1, 1)], dim=-1)
+        self._vo_frames = torch.where(running.view(-1, 1), frames, self._vo_frames)
+        delta = action - self._prev_action
+        if c.reward_terms == "pycigar":  # device means over the 5 breakpoints each offset moves
+            w = self.sim.phase_weight.to(action.dtype)
+            change = 5.0 * (delta.abs() * w).sum(-1)
+            distance = math.sqrt(5.0) * (action.abs() * w).sum(-1)
+            curtail = (1.0 - stats.p_ratio.abs()) ** 2
+        else:
+            change = (delta != 0).float().sum(-1)
+            distance = action.abs().sum(-1)
+            curtail = stats.curtail
         reward = -(
-            c.s_u * stats.vi_end + c.s_y * stats.vo_max + c.s_a * changed
-            + c.s_0 * action.abs().sum(-1) + c.s_p * stats.curtail
+            c.s_u * stats.vi_end + c.s_y * vo + c.s_a * change + c.s_0 * distance + c.s_p * curtail
         ) - c.failure_penalty * (~stats.converged).double()
         reward = torch.where(running, reward, 0.0)  # a finished episode earns nothing more
+        reward = reward - c.failure_penalty * self._reset_failed.double()  # (not a free 0)
+        self._reset_failed = torch.zeros_like(self._reset_failed)
         self._prev_action = torch.where(running.view(-1, 1), action.float(), self._prev_action)
         return self._output(stats, reward=reward)
 
@@ -190,7 +224,7 @@ class FeederEnv(EnvBase):
         f = lambda x, *tail: x.to(torch.float32).reshape(*B, *tail) if (len(B) or tail) else x.to(torch.float32).reshape(())  # noqa: E731
         obs = torch.cat(
             [
-                stats.vo_max.view(-1, 1),
+                self._vo_frames.amax(dim=-1, keepdim=True),
                 stats.vi_end.view(-1, 1) / 0.1,
                 stats.q_avail_nom.view(-1, 1),
                 self._prev_action.to(torch.float64),
@@ -205,6 +239,7 @@ class FeederEnv(EnvBase):
             "info": {
                 "vo_worst": f(stats.vo_max),
                 "vi_worst": f(stats.vi_max),
+                "vo_mean": f(stats.vo_mean),
                 "v_worst_bus": f(stats.v_bus, 3),
                 "p_def": f(stats.p_def, 3),
                 "q_def": f(stats.q_def, 3),

@@ -2,7 +2,21 @@
 
 Registered ids are ``derbench/<FEEDER>-<Task>-v0`` for every feeder manifest and task, e.g.
 ``gymnasium.make("derbench/IEEE37-Imbalance-v0")``; keyword arguments of ``gymnasium.make``
-become :class:`EnvConfig` overrides.
+become :class:`EnvConfig` overrides, except ``render_mode`` and ``normalize_actions``.
+
+* Actions: by default (``normalize_actions=True``) the box is ``[-1, 1]^3``, scaled by
+  ``action_max`` (0.1 pu) to the per-phase breakpoint offsets, because Gymnasium clients
+  (Stable-Baselines3, CleanRL, ...) assume a unit box and unit-scale Gaussian noise; on the
+  physical ``[-0.1, 0.1]`` box such a policy mostly saturates. ``normalize_actions=False``
+  gives the physical box of the TorchRL :class:`FeederEnv`. Observations and ``info`` stay
+  physical either way (the offsets in the observation are in pu).
+* Episodes: the registration sets ``max_episode_steps = EnvConfig().n_steps`` (24); the env
+  also truncates itself at ``episode_s``. If you lengthen episodes (``episode_s``,
+  ``step_s``), pass ``max_episode_steps`` to ``gymnasium.make`` too, or the TimeLimit
+  wrapper cuts them at 24 decisions.
+* Rendering: ``render_mode="rgb_array"`` draws the episode so far (worst-bus phase voltages,
+  VO or VI, the offsets, the DER reactive power) as a ``uint8 [800, 640, 3]`` array; it needs
+  matplotlib (``pip install 'derbench[plot]'``) only when ``render()`` is called.
 """
 
 from __future__ import annotations
@@ -13,25 +27,65 @@ import torch
 from gymnasium import spaces
 from tensordict import TensorDict
 
-from derbench.envs.feeder_env import OBS_DIM, FeederEnv
+from derbench.envs.config import EnvConfig
+from derbench.envs.feeder_env import ACT_DIM, OBS_DIM, FeederEnv
 from derbench.grid.manifest import available_feeders
+
+_TRACE_KEYS = ("sim_time", "v_worst_bus", "vo_worst", "vi_worst", "q_def", "q_att")
 
 
 class FeederGymEnv(gymnasium.Env):
-    """``reset(seed=)`` / ``step(action)`` over a single-scenario :class:`FeederEnv`."""
+    """``reset(seed=)`` / ``step(action)`` over a single-scenario :class:`FeederEnv`.
 
-    metadata = {"render_modes": []}
+    Args:
+        feeder, task: as for :class:`FeederEnv`.
+        render_mode: ``None`` or ``"rgb_array"``.
+        normalize_actions: actions in ``[-1, 1]`` scaled to ``[-action_max, action_max]``
+            (default), or physical offsets in pu (False).
+        overrides: :class:`EnvConfig` fields.
+    """
 
-    def __init__(self, feeder: str = "ieee37", task: str = "oscillation", **overrides):
+    # render_fps: frames are decisions; 4 fps plays a 24-decision episode in 6 s
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        feeder: str = "ieee37",
+        task: str = "oscillation",
+        *,
+        render_mode: str | None = None,
+        normalize_actions: bool = True,
+        **overrides,
+    ):
         super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"unsupported render_mode {render_mode!r}; choose None or one of "
+                f"{self.metadata['render_modes']}"
+            )
+        if not isinstance(normalize_actions, bool):
+            raise ValueError(f"normalize_actions must be True or False, got {normalize_actions!r}")
         self._env = FeederEnv(feeder=feeder, task=task, batch_size=(), **overrides)
+        self.render_mode, self.normalize_actions = render_mode, normalize_actions
         a = self._env.cfg.action_max
-        self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
+        self._scale = a if normalize_actions else 1.0  # box units -> pu
+        bound = 1.0 if normalize_actions else a
+        self.action_space = spaces.Box(-bound, bound, shape=(ACT_DIM,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self._trace: list[dict[str, np.ndarray]] = []  # per decision, kept only for render()
 
     @staticmethod
     def _info(td: TensorDict) -> dict:
         return {k: v.numpy().copy() for k, v in td.get("info").items()}
+
+    def _record(self, obs: np.ndarray, info: dict, *, first: bool) -> None:
+        if self.render_mode is None:
+            return
+        if first:
+            self._trace = []
+        row = {k: np.asarray(info[k], dtype=np.float64) for k in _TRACE_KEYS}
+        row["offsets"] = obs[3:6].astype(np.float64)  # the offsets in force, pu
+        self._trace.append(row)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -41,14 +95,83 @@ class FeederGymEnv(gymnasium.Env):
         if options and "scenario_seed" in options:
             inp = TensorDict({"scenario_seed": torch.tensor(int(options["scenario_seed"]))}, batch_size=[])
         td = self._env.reset(inp)
-        return td.get("observation").numpy().copy(), self._info(td)
+        obs, info = td.get("observation").numpy().copy(), self._info(td)
+        self._record(obs, info, first=True)
+        return obs, info
+
+    def _physical(self, action) -> torch.Tensor:
+        act = np.asarray(action, dtype=np.float32)
+        if act.size != ACT_DIM:
+            raise ValueError(
+                f"action must hold {ACT_DIM} offsets (phases a, b, c), got shape {act.shape}"
+            )
+        return torch.as_tensor(act.reshape(ACT_DIM) * np.float32(self._scale))
 
     def step(self, action):
-        act = torch.as_tensor(np.asarray(action, dtype=np.float32).reshape(3))
-        td = self._env.step(TensorDict({"action": act}, batch_size=[]))["next"]
-        obs = td.get("observation").numpy().copy()
+        td = self._env.step(TensorDict({"action": self._physical(action)}, batch_size=[]))["next"]
+        obs, info = td.get("observation").numpy().copy(), self._info(td)
+        self._record(obs, info, first=False)
         reward = float(td.get("reward").item())
-        return obs, reward, bool(td.get("terminated").item()), bool(td.get("truncated").item()), self._info(td)
+        return obs, reward, bool(td.get("terminated").item()), bool(td.get("truncated").item()), info
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn(
+                "render() called without a render_mode; make the env with render_mode='rgb_array'"
+            )
+            return None
+        return render_trace(self._trace, self._env.task, self._env.cfg)
+
+
+def render_trace(trace: list[dict[str, np.ndarray]], task: str, cfg: EnvConfig) -> np.ndarray:
+    """The episode figure of ``trace`` (one dict per decision) as ``uint8 [H, W, 3]``.
+
+    Draws on a private Agg canvas: pyplot and the user's backend are left alone.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(
+            "render_mode='rgb_array' needs matplotlib: pip install 'derbench[plot]'"
+        ) from None
+    from derbench.viz.plots import ATTACK_COLOR, DPI, EPISODE_COLUMN_IN, PHASE_COLORS
+
+    fig = Figure(figsize=EPISODE_COLUMN_IN, dpi=DPI)
+    canvas = FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 1, sharex=True)
+    col = {k: np.array([r[k] for r in trace]) for k in (*_TRACE_KEYS, "offsets")} if trace else {}
+    t = col.get("sim_time", np.zeros(0))
+    end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s
+    if task in ("oscillation", "imbalance"):
+        for ax in axes:
+            ax.axvspan(cfg.attack_start_s, end, color=ATTACK_COLOR, alpha=0.08, lw=0)
+    if trace:
+        for k, ph in enumerate("ABC"):
+            c = PHASE_COLORS[k]
+            axes[0].plot(t, col["v_worst_bus"][:, k], color=c, lw=1.0, label=f"phase {ph}")
+            axes[2].plot(t, col["offsets"][:, k], color=c, lw=1.0, drawstyle="steps-post")
+            axes[3].plot(t, (col["q_def"][:, k] + col["q_att"][:, k]) / 1000.0, color=c, lw=1.0)
+            axes[3].plot(t, col["q_att"][:, k] / 1000.0, color=c, lw=0.8, ls="--")
+        stress = col["vo_worst"] if task == "oscillation" else 100.0 * col["vi_worst"]
+        axes[1].plot(t, stress, color=ATTACK_COLOR, lw=1.0)
+        axes[0].legend(fontsize=7, loc="lower left")
+    titles = (
+        "Worst-imbalance bus voltages (pu)",
+        "Largest VO" if task == "oscillation" else "Largest VI (%)",
+        "Agent offsets (pu)",
+        "DER reactive power, Mvar (dashed: attacking parts)",
+    )
+    for ax, title in zip(axes, titles, strict=True):
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    axes[2].set_ylim(-1.1 * cfg.action_max, 1.1 * cfg.action_max)
+    axes[-1].set_xlim(0, cfg.episode_s)  # fixed axes: frames of one episode line up in a video
+    axes[-1].set_xlabel("time (s)", fontsize=9)
+    fig.tight_layout()
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def gym_id(feeder: str, task: str) -> str:
@@ -65,4 +188,5 @@ def register_all() -> None:
                     id=env_id,
                     entry_point="derbench.envs.gym:FeederGymEnv",
                     kwargs={"feeder": feeder, "task": task},
+                    max_episode_steps=EnvConfig().n_steps,  # one 700 s episode of 30 s decisions
                 )

@@ -4,8 +4,14 @@ A scenario fixes the attack (type, compromised share), the profile window, load 
 scaling, the regulator taps and a seed for the randomness inside the episode (the defending
 inverters' 0..4 s delays). Training draws all of these at random (model-facts.md: shares
 10..50 %, 10 profile start points); evaluation is a fixed set of 8 scenarios, shares
-{10, 20, 30, 40} % x 2 profile windows that lie between the training start points, nominal
-load and PV, default taps.
+{10, 20, 30, 40} % x 2 profile windows, nominal load and PV, default taps.
+
+Profile windows (``EnvConfig.windows``): PyCIGAR's (``pycigar/utils/attack_generator.py``)
+train on starts ``linspace(100, 11000, 10)`` and evaluate at 100 and 11000 s, i.e. on two of
+the training windows; 'spread' spreads the training starts over the whole profile. The
+'heldout' set keeps the evaluation shares at two windows halfway between training starts,
+which no training draw uses; 'generalisation' draws training-like scenarios at shares the
+evaluation set does not hold (25, 35, 45 %).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from derbench.der.attacks import KINDS
 from derbench.envs.config import EnvConfig
 
 TASKS = ("oscillation", "imbalance")
+PYCIGAR_FIRST_START, PYCIGAR_LAST_START = 100, 11000  # profile seconds, warm-up included
 
 
 @dataclass(frozen=True)
@@ -53,16 +60,28 @@ class ScenarioSampler:
                 f"warm-up + episode ({span} s) is longer than the profile ({profile_length} s)"
             )
         last = profile_length - span
-        self.train_starts = np.linspace(0, last, config.n_train_windows).round().astype(int)
-        # Evaluation windows halfway between training windows: never trained on.
+        if config.windows == "pycigar" and last >= PYCIGAR_LAST_START:
+            first, final = PYCIGAR_FIRST_START, PYCIGAR_LAST_START
+            self.eval_starts = (PYCIGAR_FIRST_START, PYCIGAR_LAST_START)
+        else:
+            first, final = 0, last
+            self.eval_starts = None
+        self.train_starts = np.linspace(first, final, config.n_train_windows).round().astype(int)
+        # Held-out windows halfway between training windows: never trained on.
         mid = (self.train_starts[:-1] + self.train_starts[1:]) // 2
-        self.eval_starts = (mid[len(mid) // 4], mid[(3 * len(mid)) // 4]) if len(mid) >= 2 else (last // 2,) * 2
+        self.heldout_starts = (
+            (int(mid[len(mid) // 4]), int(mid[(3 * len(mid)) // 4])) if len(mid) >= 2 else (last // 2,) * 2
+        )
+        if self.eval_starts is None:
+            self.eval_starts = self.heldout_starts
 
-    def evaluation_set(self) -> list[Scenario]:
+    def evaluation_set(self, *, heldout: bool = False) -> list[Scenario]:
+        """The 8 fixed scenarios: shares x 2 windows (PyCIGAR's, or the held-out ones)."""
         shares = self.config.eval_shares
+        starts = self.heldout_starts if heldout else self.eval_starts
         return [
             Scenario(self.task, self._share(p), int(start), 1.0, 1.0, self.default_taps, seed=k)
-            for k, (start, p) in enumerate((s, p) for s in self.eval_starts for p in shares)
+            for k, (start, p) in enumerate((s, p) for s in starts for p in shares)
         ]
 
     def _share(self, p: float) -> float:
@@ -70,12 +89,13 @@ class ScenarioSampler:
 
     def __call__(self, seed: int) -> Scenario:
         cfg = self.config
-        if cfg.scenarios == "eval":
-            evals = self.evaluation_set()
+        if cfg.scenarios in ("eval", "heldout"):
+            evals = self.evaluation_set(heldout=cfg.scenarios == "heldout")
             base = evals[seed % len(evals)]
             return Scenario(**{**base.__dict__, "seed": int(seed)})
         rng = np.random.default_rng(int(seed))
-        share = self._share(rng.choice(cfg.train_shares))
+        shares = cfg.generalisation_shares if cfg.scenarios == "generalisation" else cfg.train_shares
+        share = self._share(rng.choice(shares))
         start = int(rng.choice(self.train_starts))
         load_scale = float(rng.uniform(*cfg.load_scale))
         pv_scale = float(rng.uniform(*cfg.pv_scale))

@@ -8,7 +8,8 @@ flow and keeps its state. One simulated second:
 1. defending inverters whose delayed new setting is due switch their breakpoints;
 2. loads and available PV are read from the scenario's profile window;
 3. the backend solves the power flow with the inverters' present P/Q;
-4. channel voltages -> VO per channel, VI per three-phase bus, inverter terminal voltages;
+4. monitored and sensed voltages -> VO per inverter (PyCIGAR) or per channel, VI per
+   three-phase bus, inverter terminal voltages;
 5. the attack records the second and may (re)write the attacker breakpoints;
 6. the inverters' filters and curves produce the P/Q for the next second.
 
@@ -26,7 +27,7 @@ from tensordict import TensorDict
 
 from derbench.der.attacks import KINDS, OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
-from derbench.der.observers import OscillationObserver, imbalance
+from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
 from derbench.envs.config import EnvConfig
 from derbench.envs.scenario import Scenario
 from derbench.grid.backend import PowerFlowBackend
@@ -59,6 +60,7 @@ class StepStats:
     """What one agent step produced, per row (tensors of shape [n] or [n, 3])."""
 
     vo_max: torch.Tensor  # max over the step's seconds of the worst VO
+    vo_mean: torch.Tensor  # mean over the step's seconds of the mean VO over observers (PyCIGAR's y)
     vi_max: torch.Tensor  # max over the step's seconds of the worst VI
     vo_end: torch.Tensor
     vi_end: torch.Tensor
@@ -67,7 +69,8 @@ class StepStats:
     q_def: torch.Tensor
     p_att: torch.Tensor
     q_att: torch.Tensor
-    curtail: torch.Tensor  # mean over defending inverters of (1 - p/p_max)^2
+    curtail: torch.Tensor  # mean over defending inverters of (1 - p/p_max)^2, last second
+    p_ratio: torch.Tensor  # mean over the step's seconds and sunny defending inverters of p_set/p_max
     q_avail_nom: torch.Tensor  # observation feature (normalised)
     attack_active: torch.Tensor
     converged: torch.Tensor
@@ -107,20 +110,31 @@ class FeederSimulator:
         onehot[torch.arange(n_inv), self.phase] = 1.0
         self.phase_matrix = onehot[:, :3] + onehot[:, 3:] / 3.0  # [N, 3], three-phase split evenly
         self.single_phase = (self.phase < 3).to(torch.float64)
+        # Which voltages are watched (VO / VI) and which each inverter senses.
+        self.layout = layout = feeder.layout(
+            config.monitor or feeder.manifest.voltage, config.sensing or feeder.manifest.sensing
+        )
         # The channel matrix is real (+-1/base), so |M V| needs two real matmuls, not a complex one.
-        if abs(feeder.channel_matrix.imag).max() > 0:
+        if abs(layout.channel_matrix.imag).max() > 0:
             raise ValueError("channel matrix must be real")
-        self.channel_matrix_t = torch.as_tensor(feeder.channel_matrix.real.T.copy(), **f64)
-        self.inverter_average_t = torch.as_tensor(feeder.inverter_average.T, **f64)
-        self.n_monitored = feeder.n_monitored
-        self.imb_index = torch.as_tensor(feeder.imbalance_index, device=device)
+        self.channel_matrix_t = torch.as_tensor(layout.channel_matrix.real.T.copy(), **f64)
+        self.inverter_average_t = torch.as_tensor(layout.inverter_average.T, **f64)
+        self.n_monitored = layout.n_monitored
+        self.imb_index = torch.as_tensor(layout.imbalance_index, device=device)
+        # PyCIGAR's reward averages over devices: the share of inverters on each phase.
+        counts = torch.bincount(self.phase, minlength=4)[:3].to(torch.float64)
+        self.phase_weight = (counts / n_inv).to(device)
         self.eta_default = torch.tensor(config.eta_default, **f64).expand(n_inv, 5)
 
         self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device)
-        self.vo_obs = OscillationObserver(
-            n, feeder.n_monitored, h=config.vo_h, c=config.vo_c, l=config.vo_l,
-            gain=config.vo_gain, device=device,
-        )
+        vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device)
+        self.per_device_vo = config.vo_observer == "device"
+        if self.per_device_vo:
+            self.vo_obs = DeviceOscillationObserver(n, n_inv, **vo_args)
+            self.vo_bus = list(feeder.inverter_bus)  # the bus of each VO observer
+        else:
+            self.vo_obs = OscillationObserver(n, layout.n_monitored, **vo_args)
+            self.vo_bus = [c.bus for c in layout.channels]
         self.attack = AttackState(
             n, self.phase, self.eta_default,
             osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm,
@@ -167,11 +181,14 @@ class FeederSimulator:
         self.start[rows] = col("profile_start", torch.long)
         self.seed[rows] = col("seed", torch.long)
         self.share[rows] = col("share", torch.float64)
-        self.load_base[rows] = self.load_kw_nom * col("load_scale", torch.float64).view(-1, 1)
-        self.pv_base[rows] = self.pv_peak * col("pv_scale", torch.float64).view(-1, 1)
+        self.load_base[rows] = self.load_kw_nom * (cfg.load_level * col("load_scale", torch.float64)).view(-1, 1)
+        self.pv_base[rows] = self.pv_peak * (cfg.pv_level * col("pv_scale", torch.float64)).view(-1, 1)
         self.s_rated[rows] = cfg.sbar_ratio * self.pv_base[rows]
         if len(self.feeder.regulators):
             self.backend.set_taps(rows.cpu(), torch.tensor([s.taps for s in scenarios], dtype=torch.long))
+        # The solver starts from the feeder's base case, not from the row's last solve, so the
+        # episode is a pure function of its scenario (whichever row or process runs it).
+        self.backend.reset(rows.cpu())
         self.t[rows] = -cfg.warmup_s
         self.decision[rows] = 0
         self.failed[rows] = False
@@ -220,17 +237,19 @@ class FeederSimulator:
             v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
         self.failed[rows] = ~ok[rows]
         v_mon = vmag[:, : self.n_monitored]
-        self.vo_obs.reset(rows, v_mon[rows])
+        v_all = vmag @ self.inverter_average_t
+        self.vo_obs.reset(rows, (v_all if self.per_device_vo else v_mon)[rows])
         kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
         end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
         self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
         vi_bus = imbalance(v_mon[:, self.imb_index])
-        self._snapshot(mask, v_mon, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail)
+        self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail)
         if cfg.warmup_s:
             self.run(mask, cfg.warmup_s, record=False)
             # The VO observer starts at rest with the controlled episode, so the warm-up's
             # settling transient is not counted as oscillation.
-            self.vo_obs.reset(rows, self.snap["v_mon"][rows])
+            v_rest = self.snap["v_inv"] if self.per_device_vo else self.snap["v_mon"]
+            self.vo_obs.reset(rows, v_rest[rows])
             self.snap["vo"][rows] = 0.0
             self.snap["vo_worst"][rows] = 0.0
 
@@ -257,7 +276,7 @@ class FeederSimulator:
         limit = (self.cfg.episode_s - self.t) if record else -self.t
         remaining = torch.where(rows_mask & ~self.failed, limit.clamp(0, seconds), 0)
         vo_max = torch.zeros(self.n, dtype=torch.float64, device=self.device)
-        vi_max = torch.zeros_like(vo_max)
+        vi_max, vo_sum, ratio_sum = torch.zeros_like(vo_max), torch.zeros_like(vo_max), torch.zeros_like(vo_max)
         converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
         done_s = torch.zeros_like(remaining)
         for _ in range(int(remaining.max())):
@@ -279,7 +298,7 @@ class FeederSimulator:
             every = None if all_on else active  # None: no masking needed
             v_mon = vmag[:, : self.n_monitored]
             v_inv = vmag @ self.inverter_average_t
-            vo = self.vo_obs.step(v_mon, every)
+            vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
             vi_worst, worst_bus = vi_bus.max(dim=-1)
@@ -292,20 +311,31 @@ class FeederSimulator:
                     self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
                     self.bank.set_output_filter(osc[~on], ATTACK, None)
             self.bank.step(v_inv, p_avail, self.s_rated, every)
-            self._snapshot(every, v_mon, vo, vi_bus, vi_worst, worst_bus, p_avail)
+            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail)
             vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
             vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
+            vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
+            ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
             if record and self.second_hooks:
                 self._emit(active)
             step = active.long()
             self.t += step
             done_s += step
-        return self._stats(vo_max, vi_max, converged, done_s)
+        per_s = done_s.clamp_min(1).to(torch.float64)
+        return self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s)
+
+    def _p_ratio(self, p_avail: torch.Tensor) -> torch.Tensor:
+        """Mean over sunny defending inverters of |p_set| / p_max (1 when none has sun)."""
+        p_max = p_avail * self.bank.share[:, DEFEND]
+        sun = p_max > 1e-6
+        ratio = (self.bank.u_p[:, DEFEND].abs() / p_max.clamp_min(1e-9)) * sun
+        n_sun = sun.sum(-1)
+        return torch.where(n_sun > 0, ratio.sum(-1) / n_sun.clamp_min(1), 1.0)
 
     # ---------------------------------------------------------------------------------
-    def _snapshot(self, mask, v_mon, vo, vi_bus, vi_worst, worst_bus, p_avail) -> None:
+    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail) -> None:
         """Keep the latest second's quantities of the rows in ``mask`` (None: all rows)."""
-        new = dict(v_mon=v_mon, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
+        new = dict(v_mon=v_mon, v_inv=v_inv, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
                    worst_bus=worst_bus, p_avail=p_avail)
         if not self.snap or mask is None:
             self.snap = new
@@ -321,7 +351,7 @@ class FeederSimulator:
         """Per-phase totals of a per-inverter quantity, injection positive."""
         return -(x @ self.phase_matrix)
 
-    def _stats(self, vo_max, vi_max, converged, seconds) -> StepStats:
+    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None) -> StepStats:
         snap, bank = self.snap, self.bank
         share_def = bank.share[:, DEFEND]  # [n, 1]
         p_max = snap["p_avail"] * share_def
@@ -332,6 +362,8 @@ class FeederSimulator:
         q_nom = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt().mean(-1) * Q_NORM
         return StepStats(
             vo_max=vo_max, vi_max=vi_max, vo_end=snap["vo_worst"], vi_end=snap["vi_worst"],
+            vo_mean=snap["vo"].mean(-1) if vo_mean is None else vo_mean,
+            p_ratio=self._p_ratio(snap["p_avail"]) if p_ratio is None else p_ratio,
             v_bus=self.worst_bus_voltages(),
             p_def=self._phase_totals(bank.p[:, DEFEND]), q_def=self._phase_totals(bank.q[:, DEFEND]),
             p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
@@ -351,7 +383,8 @@ class FeederSimulator:
                 "sim_time": self.t.clone(),
                 "active": active,
                 "v": snap["v_mon"],
-                "vo": snap["vo"],
+                "vo": snap["vo"],  # per VO observer (bus: ``vo_bus``)
+                "vo_mean": snap["vo"].mean(-1),
                 "vi_bus": snap["vi_bus"],
                 "vo_worst": snap["vo_worst"],
                 "vi_worst": snap["vi_worst"],
@@ -364,6 +397,8 @@ class FeederSimulator:
                 "q_att": self._phase_totals(bank.q[:, ATTACK]),
                 "inv_p": -bank.p,
                 "inv_q": -bank.q,
+                "inv_p_set": -bank.u_p,  # the curves' active-power setpoints, before H_o
+                "p_avail": snap["p_avail"],
                 "attack_active": self.attack.active(self.t),
             },
             batch_size=[self.n],

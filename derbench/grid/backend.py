@@ -35,6 +35,13 @@ class PowerFlowBackend(ABC):
         """Fix regulator positions (steps, ``[len(rows), n_regulators]``) for ``rows``."""
 
     @abstractmethod
+    def reset(self, rows: torch.Tensor) -> None:
+        """Return ``rows`` to the solver state the backend was built with (the feeder's base
+        case), so that what they solve next depends only on their inputs, never on what they
+        solved before: an episode started after ``reset`` is a pure function of its scenario,
+        whichever row or process runs it."""
+
+    @abstractmethod
     def solve(
         self,
         load_kw: torch.Tensor,

@@ -42,6 +42,31 @@ class Channel:
         return f"{self.bus}." + ".".join(map(str, self.nodes))
 
 
+MONITOR = ("ln", "ll")
+SENSING = ("mean", "first", "ll")
+"""What an inverter senses: "mean" of its terminals' node-to-ground magnitudes (PyCIGAR,
+``pseudo_api.get_node_voltage``), the "first" terminal node's, or "ll" line-to-line across a
+delta load (derbench's earlier model)."""
+
+
+@dataclass(frozen=True)
+class VoltageLayout:
+    """Which voltages are watched and sensed; rows of ``channel_matrix`` are channels."""
+
+    monitor: str
+    sensing: str
+    channels: list[Channel]  # monitored (VO / VI), first rows of the matrix
+    imbalance_buses: list[str]
+    imbalance_index: np.ndarray  # [buses, 3] rows of the three-phase buses' channels
+    all_channels: list[Channel]  # monitored, then the inverters' extra terminal channels
+    inverter_average: np.ndarray  # [N, C_all]: inverter voltage = mean of its channels
+    channel_matrix: np.ndarray  # [C_all, nodes] complex, rows in 1/volt
+
+    @property
+    def n_monitored(self) -> int:
+        return len(self.channels)
+
+
 def _dss_call(ctx, command: str, what: str) -> None:
     try:
         ctx.Text.Command(command)
@@ -120,22 +145,7 @@ class Feeder:
         self.bus_names = list(bus_nodes)
         self.bus_kv_ln = bus_kv
 
-        # Monitored channels: every bus but the excluded ones.
-        monitored: list[Channel] = []
-        imbalance_buses, imbalance_rows = [], []
-        for bus, nodes in bus_nodes.items():
-            if bus in manifest.exclude_buses or not nodes or bus_kv[bus] <= 0:
-                continue
-            chans = self._bus_channels(bus, nodes, manifest.voltage)
-            if set(nodes) == {1, 2, 3}:
-                imbalance_buses.append(bus)
-                imbalance_rows.append([len(monitored) + k for k in range(3)])
-            monitored.extend(chans)
-        self.channels = monitored
-        self.imbalance_buses = imbalance_buses
-        self.imbalance_index = np.asarray(imbalance_rows, dtype=np.int64).reshape(-1, 3)
-        if len(imbalance_buses) == 0:
-            raise FeederError(f"feeder {self.name} has no three-phase bus to watch for imbalance")
+        self._bus_nodes = bus_nodes
 
         # Loads (all of them follow profiles) and inverters (at the manifest's loads).
         self.load_names: list[str] = [
@@ -150,20 +160,14 @@ class Feeder:
         self.load_kvar = np.asarray(kvar)
         load_index = {n: i for i, n in enumerate(self.load_names)}
 
-        inv_channels: list[list[Channel]] = []
+        # Each inverter's terminals: (bus, phase nodes, delta-connected).
+        self._terminals: list[tuple[str, tuple[int, ...], bool]] = []
         self.inverter_bus: list[str] = []
         for inv in manifest.inverters:
             ctx.Loads.Name(inv.load)
             bus, nodes = _parse_bus(ctx.CktElement.BusNames()[0])
             nodes = tuple(n for n in nodes if n != 0) or (1, 2, 3)[: ctx.Loads.Phases()]
-            delta = ctx.Loads.IsDelta()
-            if delta and len(nodes) == 2 and ctx.Loads.Phases() == 1:
-                chans = [self._channel(bus, nodes, ll=True)]
-            elif delta and len(nodes) == 3:
-                chans = [self._channel(bus, p, ll=True) for p in _LL_PAIRS]
-            else:  # wye: every phase terminal to neutral
-                chans = [self._channel(bus, (n,), ll=False) for n in nodes]
-            inv_channels.append(chans)
+            self._terminals.append((bus, nodes, bool(ctx.Loads.IsDelta())))
             self.inverter_bus.append(bus)
         self.inverter_load_index = np.asarray(
             [load_index[inv.load] for inv in manifest.inverters], dtype=np.int64
@@ -173,10 +177,52 @@ class Feeder:
         )
         self.n_inverters = len(manifest.inverters)
 
+        self._layouts: dict[tuple[str, str], VoltageLayout] = {}
+        default = self.layout(manifest.voltage, manifest.sensing)
+        # The manifest's layout, as plain attributes (viz and tests read these).
+        self.channels = default.channels
+        self.imbalance_buses = default.imbalance_buses
+        self.imbalance_index = default.imbalance_index
+        self.all_channels = default.all_channels
+        self.n_monitored = default.n_monitored
+        self.inverter_average = default.inverter_average
+        self.channel_matrix = default.channel_matrix
+
+        self.source_pu = manifest.source_pu
+        self.edges = self._edges(ctx)
+        self.bus_xy = self._coords()
+        self.regulators = manifest.regulators
+
+    # -- voltage layouts -----------------------------------------------------------------
+    def layout(self, monitor: str, sensing: str) -> VoltageLayout:
+        """Channels watched for VO / VI (``monitor``: "ln" node-to-ground, "ll" line-to-line)
+        and the voltage each inverter senses (``sensing``, see :data:`SENSING`)."""
+        if monitor not in MONITOR:
+            raise FeederError(f"monitor must be one of {MONITOR}, got {monitor!r}")
+        if sensing not in SENSING:
+            raise FeederError(f"sensing must be one of {SENSING}, got {sensing!r}")
+        key = (monitor, sensing)
+        if key not in self._layouts:
+            self._layouts[key] = self._build_layout(monitor, sensing)
+        return self._layouts[key]
+
+    def _build_layout(self, monitor: str, sensing: str) -> VoltageLayout:
+        monitored: list[Channel] = []
+        imbalance_buses, imbalance_rows = [], []
+        for bus, nodes in self._bus_nodes.items():
+            if bus in self.manifest.exclude_buses or not nodes or self.bus_kv_ln[bus] <= 0:
+                continue
+            chans = self._bus_channels(bus, nodes, monitor)
+            if set(nodes) == {1, 2, 3}:
+                imbalance_buses.append(bus)
+                imbalance_rows.append([len(monitored) + k for k in range(3)])
+            monitored.extend(chans)
+        if len(imbalance_buses) == 0:
+            raise FeederError(f"feeder {self.name} has no three-phase bus to watch for imbalance")
+        inv_channels = [self._sensed_channels(*t, sensing) for t in self._terminals]
         # One matrix for every channel: the monitored ones first, then the inverter terminals.
         rows = list(monitored)
         row_of = {(c.bus, c.nodes): i for i, c in enumerate(rows)}
-        avg = np.zeros((self.n_inverters, 0))
         pairs = []
         for k, chans in enumerate(inv_channels):
             for ch in chans:
@@ -188,15 +234,23 @@ class Feeder:
         avg = np.zeros((self.n_inverters, len(rows)))
         for k, r, w in pairs:
             avg[k, r] += w
-        self.all_channels = rows
-        self.n_monitored = len(monitored)
-        self.inverter_average = avg  # [N, C_all]: inverter voltage = average of its terminals
-        self.channel_matrix = self._matrix(rows)  # [C_all, nodes] complex, rows in 1/volt
+        return VoltageLayout(
+            monitor=monitor, sensing=sensing, channels=monitored,
+            imbalance_buses=imbalance_buses,
+            imbalance_index=np.asarray(imbalance_rows, dtype=np.int64).reshape(-1, 3),
+            all_channels=rows, inverter_average=avg, channel_matrix=self._matrix(rows),
+        )
 
-        self.source_pu = manifest.source_pu
-        self.edges = self._edges(ctx)
-        self.bus_xy = self._coords()
-        self.regulators = manifest.regulators
+    def _sensed_channels(self, bus: str, nodes: tuple[int, ...], delta: bool, sensing: str) -> list[Channel]:
+        if sensing == "mean":  # PyCIGAR: mean of the terminals' node-to-ground magnitudes
+            return [self._channel(bus, (n,), ll=False) for n in nodes]
+        if sensing == "first":  # an older PyCIGAR: the first terminal node only
+            return [self._channel(bus, nodes[:1], ll=False)]
+        if delta and len(nodes) == 2:  # "ll": across a delta load's terminals
+            return [self._channel(bus, nodes, ll=True)]
+        if delta and len(nodes) == 3:
+            return [self._channel(bus, p, ll=True) for p in _LL_PAIRS]
+        return [self._channel(bus, (n,), ll=False) for n in nodes]  # wye: to neutral
 
     # -- helpers -------------------------------------------------------------------------
     def _channel(self, bus: str, nodes: tuple[int, ...], *, ll: bool) -> Channel:

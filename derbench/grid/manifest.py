@@ -2,8 +2,8 @@
 
 A manifest (``feeders/<name>.toml``) names the master DSS file, the commands run after it
 compiles (fixed regulator taps, control mode), which loads get a PV inverter and on which
-phase, which voltages are monitored (line-to-line on the 3-wire delta IEEE 37, line-to-neutral
-elsewhere), the bus-coordinate file and the regulators whose tap a scenario may move.
+phase, which voltages are monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading,
+on every feeder; line-to-line is a variant), the bus-coordinate file and the regulators whose tap a scenario may move.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ class Manifest:
     title: str
     master: Path
     voltage: str  # "ll" or "ln": how monitored voltages are measured
+    sensing: str  # what an inverter senses: "mean", "first" or "ll" (derbench.grid.feeder.SENSING)
     source_pu: float | None  # slack voltage in pu; None keeps the DSS file's value
     bus_coords: Path | None
     exclude_buses: tuple[str, ...]
@@ -85,6 +86,9 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
     voltage = need("voltage")
     if voltage not in ("ll", "ln"):
         raise ValueError(f"manifest {path}: voltage must be 'll' or 'ln', got {voltage!r}")
+    sensing = str(raw.get("sensing", "mean"))
+    if sensing not in ("mean", "first", "ll"):
+        raise ValueError(f"manifest {path}: sensing must be 'mean', 'first' or 'll', got {sensing!r}")
     master = root / need("master")
     if not master.exists():
         raise ValueError(f"manifest {path}: master DSS file {master} does not exist")
@@ -114,6 +118,7 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
         title=str(raw.get("title", path.stem)),
         master=master,
         voltage=voltage,
+        sensing=sensing,
         source_pu=float(raw["source_pu"]) if "source_pu" in raw else None,
         bus_coords=(root / coords) if coords else None,
         exclude_buses=tuple(b.lower() for b in raw.get("exclude_buses", [])),

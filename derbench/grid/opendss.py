@@ -6,6 +6,12 @@ are and OpenDSS's injection-current iteration reaches the new operating point (t
 voltages agree with a full rebuild to the solver tolerance), which avoids rebuilding and
 refactoring the system Y matrix every simulated second (model-facts.md: ~127 us vs ~28 us on
 IEEE 37).
+
+History-free episodes: OpenDSS starts each solve from the node voltages it solved last, so a
+context's results depend on everything it solved before. ``reset`` writes the voltages of the
+compiled base case back into OpenDSS's solution vector (``NodeV``, through
+``YMatrix.GetVPointer``); that vector is the only solver state carried from one solve to the
+next here (see ``docs/powerflow.md``, "History-free episodes").
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.feeder import PV_PREFIX, Feeder, compile_circuit, set_tap
 
 _FLAGS = SetterFlags.AvoidFullRecalc
+_WHOLE_MATRIX = 2  # OpenDSS's BuildYMatrix option (1: series elements only)
 
 
 class _Context:
@@ -33,6 +40,11 @@ class _Context:
         self.solution = self.circuit.Solution
         self.solution.Tolerance = tolerance
         self.solution.MaxIterations = max_iterations
+        # Iteration 1's convergence test compares against the magnitudes of the previous
+        # solve (VMagSaved, not settable); with at least 2 iterations its verdict is unused.
+        self.solution.MinIterations = 2
+        self._ymatrix, self._ffi = dsspy.YMatrix, dsspy._api_util.ffi
+        self._nodev0 = bytes(self._node_voltages())  # the base case, restored by ``reset``
         batch = self.ctx.to_altdss().Load.batch()
         names = [n.lower() for n in batch.Name]
         wanted = list(feeder.load_names) + [PV_PREFIX + n for n in feeder.manifest.loads]
@@ -58,13 +70,35 @@ class _Context:
         self.ctx.Loads.First()
         props = [p.lower() for p in self.ctx.Element.AllPropertyNames()]
         self._KW, self._KVAR = props.index("kw") + 1, props.index("kvar") + 1
+        # Their compiled values: ``reset`` rebuilds the loads' primitive admittances from them.
+        self._kw0, self._kvar0 = np.empty(len(names)), np.empty(len(names))  # (feeder order)
+        self._kw0[self.order], self._kvar0[self.order] = batch.kW.to_array(), batch.kvar.to_array()
 
-    def solve(self, kw: np.ndarray, kvar: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _node_voltages(self):
+        """OpenDSS's own solution vector NodeV (ground + nodes, complex, Y order), as a
+        writable buffer; fetched anew each time as a Y rebuild may reallocate it."""
+        n = self.circuit.NumNodes + 1
+        return self._ffi.buffer(self._ymatrix.GetVPointer(), 16 * n)
+
+    def reset(self) -> None:
+        """Back to the compiled state: the system Y rebuilt now with every load's primitive
+        admittance at its compiled kW / kvar (a Y rebuild recomputes invalid Yprims at the
+        loads' present values, so otherwise Y would depend on the kW of whatever solve
+        triggered it, e.g. after a tap change), then the base-case voltages."""
+        self._set_powers(self._kw0, self._kvar0, 0)  # flags 0: invalidate the loads' Yprims
+        self._ymatrix.BuildYMatrixD(_WHOLE_MATRIX, False)  # (False: keep NodeV's allocation)
+        self._node_voltages()[:] = self._nodev0
+
+    def _set_powers(self, kw: np.ndarray, kvar: np.ndarray, flags) -> None:
+        """Every load's kW / kvar (feeder order: loads, then PV dummy loads), batch calls."""
         np.take(kw, self.order, out=self._kw)
         np.take(kvar, self.order, out=self._kvar)
         lib = self._lib
-        lib.Batch_Float64Array(self._ptr, self._cnt, self._KW, self._set, self._kw_ptr, _FLAGS)
-        lib.Batch_Float64Array(self._ptr, self._cnt, self._KVAR, self._set, self._kvar_ptr, _FLAGS)
+        lib.Batch_Float64Array(self._ptr, self._cnt, self._KW, self._set, self._kw_ptr, flags)
+        lib.Batch_Float64Array(self._ptr, self._cnt, self._KVAR, self._set, self._kvar_ptr, flags)
+
+    def solve(self, kw: np.ndarray, kvar: np.ndarray) -> tuple[np.ndarray, bool]:
+        self._set_powers(kw, kvar, _FLAGS)
         self.solution.Solve()
         return self.circuit.AllBusVolts, self.solution.Converged
 
@@ -87,6 +121,12 @@ class OpenDSSBackend(PowerFlowBackend):
         self._v = np.zeros((n, len(feeder.node_names)), dtype=np.complex128)
         for i, c in enumerate(self._contexts):
             self._v[i] = c.circuit.AllBusVolts
+        self._v0 = self._v.copy()
+
+    def reset(self, rows: torch.Tensor) -> None:
+        for r in rows.tolist():
+            self._contexts[r].reset()
+        self._v[rows.cpu().numpy()] = self._v0[rows.cpu().numpy()]
 
     def set_taps(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
         regs = self.feeder.regulators

@@ -117,6 +117,7 @@ class TorchBackend(PowerFlowBackend):
         tables, lo, hi = self.models.slot_tables(self._u[:1].abs())
         self._tables = tables.expand(n, *tables.shape[1:]).clone()
         self._lo, self._hi = lo.expand(n, -1).clone(), hi.expand(n, -1).clone()
+        self._initial = (self._u[0].clone(), self._v[0].clone(), tables[0], lo[0], hi[0])  # for ``reset``
         self._arange, self._arange_cpu = torch.arange(n, device=dev), torch.arange(n)
 
     # -- regulator taps --------------------------------------------------------------------
@@ -159,6 +160,14 @@ class TorchBackend(PowerFlowBackend):
         d = self.loads.incidence(len(self.feeder.node_names))
         u = torch.as_tensor((d @ v.cpu().numpy().T).T).to(self.device, self.cdtype)
         tables, lo, hi = self.models.slot_tables(u.abs())
+        self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
+        self._u[rows], self._v[rows] = u, v
+        self._tables[rows], self._lo[rows], self._hi[rows] = tables, lo, hi
+
+    def reset(self, rows: torch.Tensor) -> None:
+        """Start ``rows`` again from the base case they were built with (history-free)."""
+        rows = rows.to(self.device)
+        u, v, tables, lo, hi = self._initial
         self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
         self._u[rows], self._v[rows] = u, v
         self._tables[rows], self._lo[rows], self._hi[rows] = tables, lo, hi
@@ -248,7 +257,7 @@ class TorchBackend(PowerFlowBackend):
             step = new - u
             err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
             done, grow = err2 <= tol2, err2 > prev
-            nxt = new if damp.beta is None else torch.addcmul(u, step, damp.beta.to(u.dtype))
+            nxt = new if damp.beta is None else damp.mix(u, step, new)
             vm2 = (nxt * nxt.conj()).real
             stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
             any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
@@ -267,11 +276,13 @@ class TorchBackend(PowerFlowBackend):
                 if it % 8 == 0 and not bool(torch.isfinite(err2).any()):
                     break  # every row diverged
                 continue
-            # Accepted rows (a row that goes on iterating may be accepted again, later).
+            # Accepted rows keep their first accepted iterate: a row that goes on iterating
+            # while others finish must not depend on how long they take.
             if acc is None:
                 acc = [done, new, j]
             else:
-                acc = [acc[0] | done, torch.where(done[:, None], new, acc[1]), torch.where(done[:, None], j, acc[2])]
+                first = (done & ~acc[0])[:, None]
+                acc = [acc[0] | done, torch.where(first, new, acc[1]), torch.where(first, j, acc[2])]
             finished = acc[0] | ~torch.isfinite(err2)
             n_fin, n_rows = int(finished.sum()), finished.numel()
             if n_fin == n_rows:
@@ -329,6 +340,11 @@ class _Damping:
     def __init__(self, b: int, dtype, device):
         self.b, self.dtype, self.device = b, dtype, device
         self.beta = self.calm = self.n_grow = self.n_refresh = None
+
+    def mix(self, u, step, new):
+        """``u + beta step``; exactly ``new`` where ``beta`` is 1, as if no row were damped."""
+        damped = torch.addcmul(u, step, self.beta.to(u.dtype))
+        return torch.where(self.beta < 1.0, damped, new)
 
     def _halve(self, rows) -> None:
         if self.beta is None:

@@ -23,9 +23,17 @@ seconds, a duration), one row per simulated second unless noted:
 ``summary``                static text: the episode's metrics (logged at the end)
 ``map/lines``              one strip per line, coloured by voltage (per second)
 ``map/buses``              one point per bus, coloured by voltage (per second)
-``map/vo``, ``map/vi``     second layer: VO per bus / VI per three-phase bus (per second)
-``map/attackers``          one point per inverter's attacker part, size ~ its kVA
+``map/vo``, ``map/vi``     second layer: VO per bus / VI per three-phase bus (per second; sent
+                           after the episode, on the recording's own colour scale)
+``map/attackers``          one ring per inverter's attacker part, size ~ its kVA
+``map/wires``              static grey lines under the VO / VI layer
+``map/legend/<layer>``     static colour swatches (``voltage``, ``vo``, ``vi``) and their
+                           labels (``<layer>_labels``), in a column right of the map
 =========================  ==================================================================
+
+Outside the episode roots, ``/attack_marks/<panel>`` (:func:`log_attack_marks`) holds one
+step series per time-series panel, just below the panel's data outside the attack window
+and just above it inside: the attack window drawn as data on ``sim_time``.
 
 """
 
@@ -43,7 +51,15 @@ import torch
 from tensordict import TensorDict
 
 from derbench.evaluation import episode_metrics, rollout, zero_policy
-from derbench.viz.feedermap import FeederMap, pack_rgba, stress_colors, voltage_colors
+from derbench.viz.feedermap import (
+    FeederMap,
+    nice_ceil,
+    pack_rgba,
+    stress_colors,
+    stress_legend,
+    voltage_colors,
+    voltage_legend,
+)
 
 TIMELINE = "sim_time"
 STREAM_KEYS = (
@@ -64,9 +80,30 @@ SERIES: dict[str, tuple[str, tuple[str, ...]]] = {
     "attack/active": ("attack_active", ("attack",)),
 }
 MAP_ENTITIES = ("map/lines", "map/buses", "map/vo", "map/vi", "map/attackers")
+#: Static map entities: grey wires under the VO / VI layers, one colour legend per layer.
+MAP_STATIC = ("map/wires", *(f"map/legend/{k}{s}" for k in ("voltage", "vo", "vi") for s in ("", "_labels")))
 PHASE_RGB = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44]], dtype=np.float64)  # a, b, c
-VO_COLOR_MAX = 0.01  # VO at which the map saturates
-VI_COLOR_MAX = 0.03  # VI (3 %) at which the map saturates
+#: Smallest top of the VO / VI colour scales (the scale is the recording's own range).
+VO_COLOR_FLOOR = 1e-5
+VI_COLOR_FLOOR = 1e-4
+#: Root of the attack-window markers: one step series per time-series panel (see
+#: :func:`log_attack_marks`), shared by the episodes of a recording.
+MARKS_ROOT = "attack_marks"
+#: Panel key -> (trace fields whose range the step spans, fixed (lo, hi) or None).
+ATTACK_MARKS: dict[str, tuple[tuple[str, ...], tuple[float, float] | None]] = {
+    "voltage": (("v_worst_bus",), None),
+    "vi": (("vi_worst",), None),
+    "vo": (("vo_worst",), None),
+    "offsets": ((), (-0.1, 0.1)),
+    "q": (("q_def", "q_att"), None),
+    "v_range": (("v_range",), None),
+    "vo_vi": (("vo_worst", "vi_worst"), None),
+    "p": (("p_def", "p_att"), None),
+}
+MARK_RGB = (190, 30, 160)  # magenta: no series uses it
+MAP_BACKGROUND = np.array([45.0, 45.0, 50.0])  # the map views' background (see blueprint)
+ATTACKER_RGB = np.array([214.0, 39.0, 40.0])
+IDLE_RGB = np.array([170.0, 170.0, 170.0])  # an attacker part outside the attack window
 
 
 @dataclass
@@ -106,6 +143,11 @@ def entity_root(label: str) -> str:
     """A label as a one-level entity path (letters, digits, ``_`` and ``-``)."""
     root = re.sub(r"[^A-Za-z0-9_\-]+", "_", label).strip("_")
     return root or "episode"
+
+
+def episode_roots_for(labels: Sequence[str]) -> list[str]:
+    """The entity roots of episodes labelled ``labels``: unique, never :data:`MARKS_ROOT`."""
+    return unique_labels([MARKS_ROOT, *(entity_root(lab) for lab in labels)])[1:]
 
 
 def unique_labels(labels: Sequence[str]) -> list[str]:
@@ -156,9 +198,14 @@ class EpisodeStream:
         self._last_attack: bool | None = None
         self._last_bus: int | None = None
         self._inv_rating: np.ndarray | None = None
+        self._stress: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (t, VO per bus, VI per bus)
 
     def path(self, rel: str) -> str:
         return f"/{self.root}/{rel}"
+
+    def _bus_name(self, k: int) -> str:
+        """The name of three-phase bus ``k`` (the simulator's ``worst_bus`` index)."""
+        return self.fmap.bus_names[self.fmap.imbalance_bus[k]]
 
     # -- static ------------------------------------------------------------------------
     def log_static(self, attacker_kva: np.ndarray | None = None) -> None:
@@ -171,8 +218,14 @@ class EpisodeStream:
             return
         fm = self.fmap
         rec.log(self.path("map/lines"), rr.LineStrips2D(fm.strips(), radii=rr.Radius.ui_points(2.0)), static=True)
+        rec.log(self.path("map/wires"), rr.LineStrips2D(fm.strips(), radii=rr.Radius.ui_points(1.5),
+                                                         colors=[(110, 110, 115)]), static=True)
         rec.log(self.path("map/buses"), rr.Points2D(
-            fm.xy, radii=rr.Radius.ui_points(5.0), labels=list(fm.bus_names), show_labels=False), static=True)
+            fm.xy, radii=rr.Radius.ui_points(5.0), labels=list(fm.bus_names), show_labels=False,
+            draw_order=35.0), static=True)
+        rgba, labels = voltage_legend()
+        ring = np.array([[*ATTACKER_RGB, 255.0]], dtype=np.uint8)
+        self._log_legend("voltage", np.concatenate([rgba, ring]), [*labels, "attacker (ring)"])
         rec.log(self.path("map/vo"), rr.Points2D(
             fm.xy, radii=rr.Radius.ui_points(6.0), labels=list(fm.bus_names), show_labels=False), static=True)
         vi_xy = fm.xy[fm.imbalance_bus]
@@ -183,14 +236,26 @@ class EpisodeStream:
             kva = np.asarray(attacker_kva, dtype=np.float64)
             self._inv_rating = np.maximum(kva, 1e-9)
             top = max(float(kva.max()), 1e-9)
-            radii = 2.0 + 8.0 * np.sqrt(kva / top)
+            radii = 6.5 + 6.0 * np.sqrt(kva / top)  # a halo around the bus dot (radius 5), never over it
             labels = [
                 f"inverter {k} at {fm.bus_names[b]} ({'abc'[p] if p < 3 else 'abc'}): attacker {kva[k]:.0f} kVA"
                 for k, (b, p) in enumerate(zip(fm.inverter_bus, fm.inverter_phase, strict=True))
             ]
             rec.log(self.path("map/attackers"), rr.Points2D(
                 fm.inverter_xy, radii=[rr.Radius.ui_points(float(r)) for r in radii], labels=labels,
-                show_labels=False, draw_order=40.0), static=True)
+                show_labels=False, draw_order=25.0), static=True)  # under the buses (30)
+
+    def _log_legend(self, layer: str, rgba: np.ndarray, labels: list[str]) -> None:
+        """Swatches at :meth:`FeederMap.legend_xy`, and their labels in white just below them
+        (the viewer writes a label in its point's colour: unreadable for dark or grey ones)."""
+        xy = self.fmap.legend_xy(len(labels))
+        self.rec.log(self.path(f"map/legend/{layer}"), rr.Points2D(
+            xy, colors=rgba, radii=rr.Radius.ui_points(7.0), labels=labels, show_labels=False, draw_order=50.0),
+            static=True)
+        below = xy + np.array([0.0, 0.3 * self.fmap.legend_step()])
+        self.rec.log(self.path(f"map/legend/{layer}_labels"), rr.Points2D(
+            below, colors=[(255, 255, 255)], radii=rr.Radius.ui_points(0.5), labels=labels, show_labels=True,
+            draw_order=45.0), static=True)
 
     def _meta(self) -> dict:
         return {
@@ -203,7 +268,7 @@ class EpisodeStream:
         sc, cfg = self.scenario, self.cfg
         end = f"{cfg.attack_end_s} s" if cfg.attack_end_s is not None else f"the end ({cfg.episode_s} s)"
         return "\n".join([
-            f"## {self.label}",
+            f"**{self.label}**",  # a heading would take half of a small view
             f"* policy: `{self.policy}`",
             f"* feeder: **{self.feeder.name}**, task: **{self.task}**",
             "* attack: none" if sc.get("attack") == "none" else
@@ -252,7 +317,7 @@ class EpisodeStream:
             data = derived[key] if key in derived else block[key]
             rec.send_columns(self.path(rel), indexes=idx, columns=rr.Scalars.columns(scalars=data))
         self._send_states(t, block["attack_active"], block["worst_bus"])
-        if self.with_map:
+        if self.with_map and not isinstance(self.rec, _NoRecording):  # colours only for a recording
             self._send_map(idx, t, block)
 
     def _send_states(self, t: np.ndarray, attack: np.ndarray, worst: np.ndarray) -> None:
@@ -265,40 +330,70 @@ class EpisodeStream:
         prev_b = np.concatenate([[-1 if self._last_bus is None else self._last_bus], worst[:-1]])
         ch = np.flatnonzero(worst != prev_b)
         if len(ch):
-            names = [self.feeder.imbalance_buses[int(worst[i])] for i in ch]
+            names = [self._bus_name(int(worst[i])) for i in ch]
             self.rec.send_columns(self.path("worst_bus"), indexes=[rr.TimeColumn(TIMELINE, duration=t[ch])],
                                   columns=rr.StateChange.columns(state=names))
         self._last_bus = int(worst[-1])
 
     def _send_map(self, idx, t: np.ndarray, block: dict[str, np.ndarray]) -> None:
-        fm, rec, n = self.fmap, self.rec, len(t)
+        fm = self.fmap
         bus_v = fm.bus_voltage(block["v"])
         colors = {
             "map/buses": pack_rgba(voltage_colors(bus_v)),
             "map/lines": pack_rgba(voltage_colors(fm.line_values(bus_v))),
-            "map/vo": pack_rgba(stress_colors(fm.bus_max(block["vo"]), vmax=VO_COLOR_MAX)),
-            "map/vi": pack_rgba(stress_colors(block["vi_bus"], vmax=VI_COLOR_MAX)),
         }
+        # VO / VI go out at the end, on the recording's own scale (see send_stress)
+        self._stress.append((t, fm.bus_vo(block["vo"]), np.asarray(block["vi_bus"], dtype=np.float64)))
         if self._inv_rating is not None:
             s_att = np.hypot(block["inv_p"][:, 1], block["inv_q"][:, 1])  # [k, N] attacker |S|
             level = np.clip(s_att / self._inv_rating, 0.0, 1.0)
             on = block["attack_active"][:, None]
-            rgb = np.where(on[..., None], np.array([214.0, 39.0, 40.0]), np.array([120.0, 120.0, 120.0]))
-            rgb = np.broadcast_to(rgb, (*level.shape, 3))
-            alpha = np.where(on, 120 + 135 * level, 110.0)
-            colors["map/attackers"] = pack_rgba(np.concatenate([rgb, alpha[..., None]], axis=-1).round())
+            # opaque, faded towards the background: the viewer draws translucent points last,
+            # over the bus dots, whatever their draw order
+            mix = np.where(on, 0.35 + 0.65 * level, 0.3)[..., None]
+            rgb = MAP_BACKGROUND + (np.where(on[..., None], ATTACKER_RGB, IDLE_RGB) - MAP_BACKGROUND) * mix
+            rgba = np.concatenate([rgb, np.full((*level.shape, 1), 255.0)], axis=-1)
+            colors["map/attackers"] = pack_rgba(rgba.round())
+        self._send_colors(idx, colors)
+
+    def _send_colors(self, idx, colors: dict[str, np.ndarray]) -> None:
         for rel, c in colors.items():
-            width = c.shape[1]
+            n, width = c.shape
             cls = rr.LineStrips2D if rel == "map/lines" else rr.Points2D
-            rec.send_columns(self.path(rel), indexes=idx,
-                             columns=cls.columns(colors=c.reshape(-1)).partition(np.full(n, width)))
+            self.rec.send_columns(self.path(rel), indexes=idx,
+                                  columns=cls.columns(colors=c.reshape(-1)).partition(np.full(n, width)))
+
+    def stress_max(self) -> tuple[float, float]:
+        """The largest per-bus VO and VI of the episode (NaN when nothing was recorded)."""
+        if not self._stress:
+            return float("nan"), float("nan")
+        vo = np.concatenate([s[1] for s in self._stress])
+        vi = np.concatenate([s[2] for s in self._stress])
+        return (float(np.nanmax(vo)) if np.isfinite(vo).any() else float("nan"),
+                float(np.nanmax(vi)) if np.isfinite(vi).any() else float("nan"))
+
+    def send_stress(self, vo_max: float, vi_max: float) -> None:
+        """The VO / VI map layers of the whole episode, pale at 0 and dark red at ``vo_max`` /
+        ``vi_max`` (the recording's largest values, so a bus's colour says where it stands
+        within the episode rather than saturating or staying pale), and their legends."""
+        if not self.with_map or not self._stress:
+            return
+        t = np.concatenate([s[0] for s in self._stress])
+        vo = np.concatenate([s[1] for s in self._stress])
+        vi = np.concatenate([s[2] for s in self._stress])
+        self._stress = []
+        idx = [rr.TimeColumn(TIMELINE, duration=t.astype(np.int64))]
+        self._send_colors(idx, {"map/vo": pack_rgba(stress_colors(vo, vmax=vo_max)),
+                                "map/vi": pack_rgba(stress_colors(vi, vmax=vi_max))})
+        self._log_legend("vo", *stress_legend(vo_max, "VO"))
+        self._log_legend("vi", *stress_legend(vi_max, "VI"))
 
     def log_summary(self, metrics: dict) -> None:
         keys = ("vo_pre_max", "vo_attack_max", "vo_attack_mean", "vi_pre_max", "vi_attack_max", "vi_attack_mean",
                 "reward", "converged")
         rows = [f"| {k} | {metrics[k]:.4f} |" if isinstance(metrics[k], float) else f"| {k} | {metrics[k]} |"
                 for k in keys if k in metrics]
-        text = "\n".join([f"## {self.label}: metrics", "| metric | value |", "|---|---|", *rows])
+        text = "\n".join([f"**{self.label}**", "", "| metric | value |", "|---|---|", *rows])
         self.rec.log(self.path("summary"), rr.TextDocument(text, media_type="text/markdown"),
                      rr.AnyValues(metrics_json=json.dumps(metrics, default=str)), static=True)
 
@@ -313,7 +408,7 @@ class EpisodeStream:
             scenario=self.scenario, attack_start_s=self.cfg.attack_start_s, attack_end_s=self.cfg.attack_end_s,
             episode_s=self.cfg.episode_s, t=cat["sim_time"].astype(np.int64), v_worst_bus=cat["v_worst_bus"],
             v_range=v_range, vo_worst=cat["vo_worst"], vi_worst=cat["vi_worst"],
-            worst_bus=[self.feeder.imbalance_buses[int(i)] for i in cat["worst_bus"]], offsets=cat["offsets"],
+            worst_bus=[self._bus_name(int(i)) for i in cat["worst_bus"]], offsets=cat["offsets"],
             p_def=cat["p_def"], q_def=cat["q_def"], p_att=cat["p_att"], q_att=cat["q_att"],
             attack_active=cat["attack_active"].astype(bool), metrics=dict(metrics or {}),
         )
@@ -425,14 +520,15 @@ def record_episodes(
     if not episodes:
         raise ValueError("no episode to record")
     labels = unique_labels([e.label for e in episodes])
-    roots = unique_labels([entity_root(lab) for lab in labels])
+    roots = episode_roots_for(labels)
     if env is None:
         env = make_env(feeder=feeder, task=task, batch_size=(len(episodes),), seed=seed, backend=backend,
                        scenarios=scenarios, attack_share=attack_share, **overrides)
     elif env.n != len(episodes):
         raise ValueError(f"env has {env.n} rows for {len(episodes)} episodes")
     seeds = torch.full((len(episodes),), int(seed), dtype=torch.int64)
-    fmap = FeederMap.from_feeder(env.feeder)
+    sim = env.sim  # the buses of its channels and VO observers, whatever its options
+    fmap = FeederMap.from_feeder(env.feeder, layout=getattr(sim, "layout", None), vo_bus=getattr(sim, "vo_bus", None))
     streams = [
         EpisodeStream(rec, root, label=lab, fmap=fmap, feeder=env.feeder, task=env.task, policy=e.policy_name,
                       scenario={}, cfg=env.cfg, style=k, multi=len(episodes) > 1, with_map=with_map)
@@ -442,14 +538,53 @@ def record_episodes(
     ro = rollout(env, RowPolicy([e.policy for e in episodes]), seeds, trace_keys=("sim_time", "active", "vo_worst", "vi_worst"),
                  on_second=hook)
     hook.flush()
+    if with_map and rec is not None:  # one colour scale for all episodes, so they compare
+        tops = np.array([s.stress_max() for s in streams], dtype=np.float64)
+        vo_top, vi_top = (np.nanmax(tops[:, k]) if np.isfinite(tops[:, k]).any() else np.nan for k in (0, 1))
+        for s in streams:
+            s.send_stress(nice_ceil(vo_top, VO_COLOR_FLOOR), nice_ceil(vi_top, VI_COLOR_FLOOR))
     metrics = episode_metrics(ro, env.cfg)
     traces = []
     for s, m in zip(streams, metrics, strict=True):
         s.log_summary(m)
         tr = s.trace(m)
         traces.append(tr)
+    if rec is not None:
+        log_attack_marks(rec, traces)
     for tr in traces:
         tr.metrics["wall_s"] = ro.wall_s
         tr.metrics["log_s"] = hook.log_s
     return traces
+
+
+def attack_marks(traces: Sequence[EpisodeTrace]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per panel of :data:`ATTACK_MARKS`: ``(t, values)`` of a step just below the panel's data
+    outside the attack window and just above it inside, so the attack's onset and end are
+    vertical edges through every plot, drawn from data rather than viewer state."""
+    if not traces or len(traces[0].t) == 0:
+        return {}
+    t, on = traces[0].t, traces[0].attack_active  # one scenario: the same window in every episode
+    out = {}
+    for key, (fields, fixed) in ATTACK_MARKS.items():
+        if fixed is not None:
+            lo, hi = fixed
+        else:
+            vals = np.concatenate([np.ravel(getattr(tr, f)) for tr in traces for f in fields])
+            vals = vals[np.isfinite(vals)]
+            if len(vals) == 0:
+                continue
+            lo, hi = float(vals.min()), float(vals.max())
+            pad = 0.04 * (hi - lo) if hi > lo else max(1e-6, 1e-3 * abs(hi))
+            lo, hi = lo - pad, hi + pad
+        out[key] = (t, np.where(on, hi, lo).astype(np.float64))
+    return out
+
+
+def log_attack_marks(rec, traces: Sequence[EpisodeTrace]) -> None:
+    """Log :func:`attack_marks` under ``/attack_marks/<panel>`` (once, after the episodes)."""
+    for key, (t, vals) in attack_marks(traces).items():
+        path = f"/{MARKS_ROOT}/{key}"
+        rec.log(path, rr.SeriesLines(colors=[MARK_RGB], names=["attack window"], widths=[1.0]), static=True)
+        rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t.astype(np.int64))],
+                         columns=rr.Scalars.columns(scalars=vals))
 

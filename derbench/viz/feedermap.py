@@ -10,11 +10,14 @@ are one line on the map).
 Per-second values per bus (numpy, ``[T, n_bus]``, NaN where a bus has no value):
 
 * :meth:`FeederMap.bus_voltage`: the monitored channel of the bus farthest from 1 pu;
-* :meth:`FeederMap.bus_max`: the largest per-channel value (VO);
+* :meth:`FeederMap.bus_max`: the largest per-channel value;
+* :meth:`FeederMap.bus_vo`: the largest VO of the observers at a bus (per inverter or per
+  channel, whichever the simulator runs);
 * :meth:`FeederMap.bus_vi`: the imbalance of a three-phase bus.
 
 Colours are plain numpy (no matplotlib): :func:`voltage_colors` (diverging around 1 pu) and
-:func:`stress_colors` (sequential, for VO / VI), both RGBA ``uint8``.
+:func:`stress_colors` (sequential, for VO / VI), both RGBA ``uint8``; :func:`voltage_legend`
+and :func:`stress_legend` are their swatches, drawn on the map at :meth:`FeederMap.legend_xy`.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ class FeederMap:
     inverter_bus: np.ndarray  # [N] bus index of each inverter
     inverter_phase: np.ndarray  # [N] 0/1/2 = a/b/c, 3 = three-phase
     inverter_xy: np.ndarray  # [N, 2]: the bus position, spread when several share a bus
+    vo_bus: np.ndarray | None = None  # [K] bus index of each VO observer (None: the channels')
 
     @property
     def n_bus(self) -> int:
@@ -49,7 +53,12 @@ class FeederMap:
         return len(self.lines)
 
     @classmethod
-    def from_feeder(cls, feeder) -> FeederMap:
+    def from_feeder(cls, feeder, *, layout=None, vo_bus=None) -> FeederMap:
+        """The map of ``feeder``; ``layout`` (a ``VoltageLayout``: the channels and three-phase
+        buses a simulator watches, default the feeder's) and ``vo_bus`` (the bus name of each
+        VO observer, e.g. ``FeederSimulator.vo_bus``; default one per channel) say which bus
+        each per-second value belongs to."""
+        watch = layout if layout is not None else feeder
         names = tuple(feeder.bus_names)
         index = {b: i for i, b in enumerate(names)}
         lines = _unique_lines(feeder.edges, index)
@@ -63,11 +72,12 @@ class FeederMap:
             xy=xy,
             placed=placed,
             lines=lines,
-            channel_bus=np.asarray([index[c.bus] for c in feeder.channels], dtype=np.int64),
-            imbalance_bus=np.asarray([index[b] for b in feeder.imbalance_buses], dtype=np.int64),
+            channel_bus=np.asarray([index[c.bus] for c in watch.channels], dtype=np.int64),
+            imbalance_bus=np.asarray([index[b] for b in watch.imbalance_buses], dtype=np.int64),
             inverter_bus=inv_bus,
             inverter_phase=np.asarray(feeder.inverter_phase, dtype=np.int64),
             inverter_xy=_spread(xy, inv_bus),
+            vo_bus=None if vo_bus is None else np.asarray([index[b] for b in vo_bus], dtype=np.int64),
         )
 
     # -- geometry ----------------------------------------------------------------------
@@ -75,11 +85,29 @@ class FeederMap:
         """``[n_lines, 2, 2]``: one two-point strip per line."""
         return self.xy[self.lines]
 
-    def extent(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        """``((xmin, xmax), (ymin, ymax))`` with a 5 % margin."""
+    def extent(self, *, legend: bool = False) -> tuple[tuple[float, float], tuple[float, float]]:
+        """``((xmin, xmax), (ymin, ymax))`` with a 5 % margin; ``legend``: with room on the right
+        for the swatches of :meth:`legend_xy` and their labels."""
         lo, hi = self.xy.min(axis=0), self.xy.max(axis=0)
         pad = np.maximum((hi - lo) * 0.05, 1e-3)
-        return (float(lo[0] - pad[0]), float(hi[0] + pad[0])), (float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+        right = hi[0] + (2.0 * self._legend_gap() if legend else pad[0])
+        return (float(lo[0] - pad[0]), float(right)), (float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+
+    def _legend_gap(self) -> float:
+        return 0.15 * max(float(np.ptp(self.xy, axis=0).max()), 1e-3)
+
+    def legend_xy(self, k: int) -> np.ndarray:
+        """``[k, 2]``: a column of colour swatches right of the map, first at the top (a rerun 2D
+        view's y axis points down); rerun writes each label under its point, so a column keeps
+        them apart where a row would overlap them."""
+        lo, hi = self.xy.min(axis=0), self.xy.max(axis=0)
+        top = lo[1] + 0.02 * (hi[1] - lo[1])
+        y = top + self.legend_step() * np.arange(k)
+        return np.stack([np.full(k, hi[0] + self._legend_gap()), y], axis=1)
+
+    def legend_step(self) -> float:
+        """Distance between two legend swatches (map units)."""
+        return 0.12 * max(float(np.ptp(self.xy[:, 1])), 1e-3)
 
     # -- per-bus values -----------------------------------------------------------------
     def bus_voltage(self, v: np.ndarray) -> np.ndarray:
@@ -103,13 +131,29 @@ class FeederMap:
             object.__setattr__(self, "_table", table)  # cached on the frozen dataclass
         return table
 
-    def bus_max(self, x: np.ndarray) -> np.ndarray:
-        """``[T, C]`` per-channel values -> ``[T, nb]`` maximum over each bus's channels."""
+    def bus_max(self, x: np.ndarray, owner: np.ndarray | None = None) -> np.ndarray:
+        """``[T, C]`` per-channel values -> ``[T, nb]`` maximum over each bus's channels
+        (``owner``: the bus index of each column instead of the channels')."""
         x = np.asarray(x, dtype=np.float64)
+        owner = self.channel_bus if owner is None else owner
+        if x.shape[1] != len(owner):
+            raise ValueError(f"{x.shape[1]} values per second for {len(owner)} owners")
         out = np.full((x.shape[0], self.n_bus), -np.inf)
-        np.maximum.at(out, (slice(None), self.channel_bus), x)
+        np.maximum.at(out, (slice(None), owner), x)
         out[np.isneginf(out)] = np.nan
         return out
+
+    def bus_vo(self, vo: np.ndarray) -> np.ndarray:
+        """``[T, K]`` VO per observer (per inverter or per channel) -> ``[T, nb]``: the largest VO
+        at each bus (NaN where nothing is observed)."""
+        vo = np.asarray(vo, dtype=np.float64)
+        if self.vo_bus is not None:
+            return self.bus_max(vo, self.vo_bus)
+        if vo.shape[1] == len(self.channel_bus):
+            return self.bus_max(vo)
+        if vo.shape[1] == len(self.inverter_bus):  # a per-device observer, not declared
+            return self.bus_max(vo, self.inverter_bus)
+        raise ValueError(f"{vo.shape[1]} VO values per second: neither per channel nor per inverter")
 
     def bus_vi(self, vi_bus: np.ndarray) -> np.ndarray:
         """``[T, n3]`` imbalance per three-phase bus -> ``[T, nb]`` (NaN elsewhere)."""
@@ -239,6 +283,26 @@ def voltage_colors(v: np.ndarray, *, half_range: float = 0.05) -> np.ndarray:
 def stress_colors(x: np.ndarray, *, vmax: float) -> np.ndarray:
     """Non-negative VO / VI values -> RGBA from pale (0) to dark red (>= vmax)."""
     return _ramp(np.asarray(x, dtype=np.float64) / vmax, _SEQUENTIAL)
+
+
+def voltage_legend(*, half_range: float = 0.05) -> tuple[np.ndarray, list[str]]:
+    """Swatches of :func:`voltage_colors`: (RGBA ``[6, 4]``, labels), the last one for no value."""
+    v = 1.0 + half_range * np.linspace(-1.0, 1.0, 5)
+    labels = [f"<= {v[0]:.3f} pu", *(f"{x:.3f} pu" for x in v[1:-1]), f">= {v[-1]:.3f} pu", "no channel"]
+    return np.concatenate([voltage_colors(v), np.array([NAN_RGBA], dtype=np.uint8)]), labels
+
+
+def stress_legend(vmax: float, name: str) -> tuple[np.ndarray, list[str]]:
+    """Swatches of :func:`stress_colors` from 0 to ``vmax``: (RGBA ``[5, 4]``, labels)."""
+    x = np.linspace(0.0, vmax, 5)
+    return stress_colors(x, vmax=vmax), [f"{name} {v:.2g}" for v in x]
+
+
+def nice_ceil(x: float, floor: float = 1e-6) -> float:
+    """``x`` rounded up to two significant digits (at least ``floor``): a legend's top value."""
+    x = max(float(x), floor) if np.isfinite(x) else floor
+    exp = int(np.floor(np.log10(x))) - 1
+    return float(f"{int(np.ceil(x / 10.0**exp - 1e-9))}e{exp}")  # via text: no 0.0043000000000000001
 
 
 def pack_rgba(rgba: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from derbench.viz.blueprint import episode_blueprint
 from derbench.viz.episode import (
     EpisodeSpec,
     EpisodeTrace,
-    entity_root,
+    episode_roots_for,
     record_episodes,
     unique_labels,
 )
@@ -74,13 +74,14 @@ def view_episodes(
     if attack_share is not None and not 0.0 <= attack_share <= 0.5:
         raise ValueError(f"attack share must be in [0, 0.5], got {attack_share}")
     labels = unique_labels([s.label for s in specs])
-    roots = unique_labels([entity_root(lab) for lab in labels])
+    roots = episode_roots_for(labels)
     env = make_env(feeder=feeder, task=task, batch_size=(len(specs),), seed=seed, backend=backend,
                    scenarios=scenarios, attack_share=attack_share, **overrides)
     cfg = env.cfg  # built (and checked) before any destination is opened
     end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s
     blueprint = episode_blueprint(roots, task=task, labels=labels, attack_window=(cfg.attack_start_s, end),
-                                  map_bounds=FeederMap.from_feeder(env.feeder).extent(), with_map=with_map)
+                                  episode_s=cfg.episode_s, with_map=with_map,
+                                  map_bounds=FeederMap.from_feeder(env.feeder).extent(legend=True))
     rec = open_recording(save=save, spawn=spawn, connect=connect, blueprint=blueprint, fallback=fallback,
                          verbose=verbose)
     try:

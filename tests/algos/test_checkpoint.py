@@ -82,7 +82,7 @@ class TestPolicyFile:
             load_policy(tmp_path / "other.pt")
         payload = ckpt.policy_payload(_trained_policy(), META)
         payload["state_dict"]["net.0.weight"] = torch.zeros(16, 12)
-        torch.save(payload, tmp_path / "shape.pt")
+        torch.save(ckpt.seal(payload), tmp_path / "shape.pt")  # a valid digest: shapes checked next
         with pytest.raises(ValueError, match="do not match its architecture"):
             load_policy(tmp_path / "shape.pt")
         with pytest.raises(FileNotFoundError):

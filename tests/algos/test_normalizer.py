@@ -71,3 +71,20 @@ class TestRunningNorm:
         x = _data(7).float()
         torch.testing.assert_close(other(x), norm(x))
         assert other.count == norm.count
+
+
+def test_std_min_floors_the_applied_std_as_pycigars_ars():
+    # PyCIGAR's ARS floors the state variance at 1e-2: a feature that barely varies (std 1e-4)
+    # is divided by 0.1, not by 1e-4; features that vary more keep their own std.
+    x = torch.stack([1.0 + 1e-4 * torch.randn(500, dtype=torch.float64), 3.0 * torch.randn(500, dtype=torch.float64)], -1)
+    norm = RunningNorm(2, std_min=0.1)
+    norm.update(x)
+    norm.sync()
+    std = x.std(0)
+    assert torch.allclose(norm.inv_std.double(), torch.stack([torch.tensor(10.0, dtype=torch.float64), 1 / std[1]]).float().double(), rtol=1e-5)
+    legacy = RunningNorm(2)  # std_min 0: divided by its own tiny std
+    legacy.update(x)
+    legacy.sync()
+    assert float(legacy.inv_std[0]) > 1000.0
+    with pytest.raises(ValueError, match="std_min"):
+        RunningNorm(2, std_min=-1.0)

@@ -146,4 +146,7 @@ def test_evaluation_reports_a_scenario_whose_first_power_flow_fails():
 
     r = evaluate(None, feeder="ieee37", task="none", episodes=1, max_iterations=1, tolerance=1e-15, **SHORT)
     assert r.summary["converged"] is False
-    assert r.episodes[0]["reward"] == 0.0 and r.episodes[0]["vo_attack_max"] != r.episodes[0]["vo_attack_max"]  # NaN
+    # Issue 9, item 4: a failed reset costs the failure penalty and its metrics are null
+    # (strict JSON), no longer a free 0.0 and NaN.
+    assert r.episodes[0]["reward"] == -r.config.get("failure_penalty", 500.0)
+    assert r.episodes[0]["vo_attack_max"] is None

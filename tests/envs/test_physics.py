@@ -56,6 +56,9 @@ def test_imbalance_attack_unbalances_the_feeder(imbalance_30):
     for ep in imbalance_30.episodes:
         assert ep["vi_attack_max"] >= 0.02, ep  # the paper shows ~3 %
         assert ep["vi_pre_max"] < 0.01
+    # PyCIGAR's sensing and evaluation windows (issue 8): the paper's ~3 %, at least 2.5 %
+    assert imbalance_30.summary["vi_attack_max"] >= 0.025
+    assert imbalance_30.summary["vi_steady_max"] >= 0.025
 
 
 def test_counter_offset_acts_on_the_physics(imbalance_30):

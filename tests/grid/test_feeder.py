@@ -24,25 +24,63 @@ def test_feeders_compile_with_one_inverter_per_load(name, loads, three_phase_bus
     assert not np.isnan(f.bus_xy[[f.bus_names.index(b) for b in f.imbalance_buses[:3]]]).any()
 
 
-def test_ieee37_monitors_line_to_line_voltages_on_a_4_8_kv_base():
+def test_ieee37_monitors_node_to_ground_voltages_as_pycigar():
+    # Model change (issue 8, item 1): PyCIGAR reads node-to-ground magnitudes (AllBusMagPu);
+    # line-to-line monitoring is the "ll" variant below.
     f = load_feeder("ieee37")
-    assert f.manifest.voltage == "ll"
-    assert all(len(c.nodes) == 2 for c in f.channels)
-    assert {round(c.base_v) for c in f.channels if c.bus not in ("775",)} == {4800}
+    assert f.manifest.voltage == "ln" and f.manifest.sensing == "mean"
+    assert all(len(c.nodes) == 1 for c in f.channels)
+    assert {round(c.base_v) for c in f.channels if c.bus not in ("775",)} == {round(4800 / math.sqrt(3))}
     # phase of each inverter follows the load's name (S701a -> a, ...), the 3-phase load S728 -> abc
     phase = dict(zip(f.manifest.loads, f.inverter_phase))
     assert phase["s701a"] == 0 and phase["s701b"] == 1 and phase["s701c"] == 2 and phase["s728"] == 3
 
 
+def test_line_to_line_variant_monitors_4_8_kv_pairs():
+    f = load_feeder("ieee37")
+    lay = f.layout("ll", "ll")
+    assert all(len(c.nodes) == 2 for c in lay.channels)
+    assert {round(c.base_v) for c in lay.channels if c.bus not in ("775",)} == {4800}
+    assert lay.imbalance_buses == f.imbalance_buses
+
+
+def _phasors(f, values: dict[str, complex]) -> np.ndarray:
+    v = np.zeros(len(f.node_names), dtype=complex)
+    for node, x in values.items():
+        v[f.node_names.index(node)] = x
+    return v
+
+
 def test_channel_matrix_reproduces_line_to_line_magnitudes():
     f = load_feeder("ieee37")
-    v = np.zeros(len(f.node_names), dtype=complex)
-    i1, i2 = f.node_names.index("701.1"), f.node_names.index("701.2")
+    lay = f.layout("ll", "ll")
     base = 4800 / math.sqrt(3)
-    v[i1] = base
-    v[i2] = base * np.exp(-2j * np.pi / 3)
-    row = next(k for k, c in enumerate(f.channels) if c.bus == "701" and c.nodes == (1, 2))
-    assert f.monitored_voltages(v)[row] == pytest.approx(1.0)
+    v = _phasors(f, {"701.1": base, "701.2": base * np.exp(-2j * np.pi / 3)})
+    row = next(k for k, c in enumerate(lay.channels) if c.bus == "701" and c.nodes == (1, 2))
+    assert abs(lay.channel_matrix[row] @ v) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("sensing", ["mean", "first", "ll"])
+def test_inverter_senses_its_load_terminals_as_configured(sensing):
+    # S701a is a single-phase delta load across 701.1-701.2 (IEEE 37 is 3-wire delta).
+    f = load_feeder("ieee37")
+    lay = f.layout("ln", sensing)
+    base = 4800 / math.sqrt(3)
+    va, vb = 1.03 * base, 0.97 * base * np.exp(-2j * np.pi / 3)
+    v = _phasors(f, {"701.1": va, "701.2": vb, "701.3": base * np.exp(2j * np.pi / 3)})
+    k = f.manifest.loads.index("s701a")
+    sensed = lay.inverter_average[k] @ np.abs(lay.channel_matrix @ v)
+    expected = {
+        "mean": (1.03 + 0.97) / 2,  # pseudo_api.get_node_voltage: mean of AllBusMagPu
+        "first": 1.03,
+        "ll": abs(va - vb) / 4800,
+    }[sensing]
+    assert sensed == pytest.approx(expected, rel=1e-12)
+
+
+def test_unknown_sensing_is_refused():
+    with pytest.raises(FeederError, match="sensing must be one of"):
+        load_feeder("ieee37").layout("ln", "avg")
 
 
 def test_unknown_feeder_names_the_choices():

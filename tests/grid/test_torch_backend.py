@@ -327,16 +327,24 @@ def relative_trajectory_error(a: torch.Tensor, ref: torch.Tensor) -> float:
 
 @pytest.mark.parametrize("task", ["oscillation", "imbalance"])
 def test_attacked_episode_matches_opendss(task):
-    """An attacked, undefended IEEE 37 episode (two evaluation scenarios): the worst-VO and
-    worst-VI trajectories of the two backends agree within 1e-4 relative."""
+    """An attacked, undefended IEEE 37 episode (two evaluation scenarios). The imbalance
+    episode is smooth: its worst-VO and worst-VI trajectories agree within 1e-4 relative. The
+    oscillation attack is a limit cycle: under PyCIGAR's node-to-ground sensing (issue 8) 1e-9
+    solver differences grow into other trajectories ~150 s after the launch, so that episode
+    agrees point by point up to 100 s after the launch and in its attack-window statistics."""
     seeds = torch.tensor([0, 5])
     vo_t, vi_t, obs_t, env_t = run_episode("torch", task, seeds, tolerance=1e-9)
     vo_d, vi_d, obs_d, env_d = run_episode("opendss", task, seeds, tolerance=1e-9)
-    e_vo, e_vi = relative_trajectory_error(vo_t, vo_d), relative_trajectory_error(vi_t, vi_d)
+    cut = vo_t.shape[0] if task == "imbalance" else env_d.cfg.attack_start_s + 100
+    e_vo = relative_trajectory_error(vo_t[:cut], vo_d[:cut])
+    e_vi = relative_trajectory_error(vi_t[:cut], vi_d[:cut])
     print(f"\nieee37 {task}: {vo_t.shape[0]} s, peak VO {float(vo_d.max()):.4f}, peak VI "
-          f"{float(vi_d.max()):.4f}; max relative error VO {e_vo:.2e}, VI {e_vi:.2e}")
+          f"{float(vi_d.max()):.4f}; max relative error over {cut} s VO {e_vo:.2e}, VI {e_vi:.2e}")
     assert e_vo <= 1e-4 and e_vi <= 1e-4
     assert float(vo_d.max()) > 0 and float(vi_d.max()) > 0
+    attack = slice(env_d.cfg.attack_start_s, None)
+    for x, ref in ((vo_t, vo_d), (vi_t, vi_d)):
+        assert float(x[attack].mean()) == pytest.approx(float(ref[attack].mean()), rel=0.02)
     # Same env either way: specs and the first observation.
     assert env_t.observation_spec == env_d.observation_spec
     assert env_t.action_spec == env_d.action_spec and env_t.reward_spec == env_d.reward_spec

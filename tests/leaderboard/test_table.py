@@ -27,19 +27,26 @@ def test_convergence_is_95_percent_of_the_final_improvement():
         convergence([0, 1], [-1.0])
 
 
+def _metrics(reward, vo, vi):
+    return {"reward": reward, "vo_attack_max": vo, "vo_attack_mean": vo / 2,
+            "vo_steady_max": vo / 2, "vo_steady_mean": vo / 4, "vi_attack_max": vi,
+            "vi_attack_mean": vi / 2, "vi_steady_max": vi / 2, "vi_steady_mean": vi / 4}
+
+
 def _record(algo, task, seed, reward, vo, vi, curve):
-    final = {"reward": reward, "vo_attack_max": vo, "vo_attack_mean": vo / 2,
-             "vi_attack_max": vi, "vi_attack_mean": vi / 2}
+    final = _metrics(reward, vo, vi)
+    suites = {"share30": _metrics(reward, vo, vi), "generalisation": _metrics(reward, 0.5 * vo, vi)}
     return RunRecord(
         algo=algo, task=task, seed=seed, feeder="ieee37", config={}, curve_epochs=[0, 5, 10],
         curve_reward=curve, curve_wall_s=[0.0, 10.0, 20.0], epochs=10, train_wall_s=20.0,
         run_wall_s=30.0, env_steps=3840, final=final, initial=final, eval_seed=1000, out_dir="x",
+        suites=suites,
     )
 
 
 def test_summary_rows_markdown_and_csv(tmp_path):
-    base = {"reward": -1000.0, "vo_attack_max": 0.2, "vo_attack_mean": 0.1,
-            "vi_attack_max": 0.02, "vi_attack_mean": 0.01}
+    base = _metrics(-1000.0, 0.2, 0.02)
+    base["suites"] = {"share30": _metrics(-1000.0, 0.2, 0.02), "generalisation": _metrics(-900.0, 0.2, 0.02)}
     records = [
         _record("adam-ars", "oscillation", 0, -300.0, 0.1, 0.02, [-1000.0, -400.0, -300.0]),
         _record("adam-ars", "oscillation", 1, -500.0, 0.06, 0.02, [-1000.0, -990.0, -980.0]),
@@ -52,6 +59,9 @@ def test_summary_rows_markdown_and_csv(tmp_path):
     assert math.isclose(ars["vo_attack_max_mean"], 0.08)
     assert math.isclose(ars["vo_attack_max_cut_pct"], 60.0)  # 1 - 0.08 / 0.2
     assert ars["epochs_to_95_mean"] == 10.0 and ars["wall_to_95_s_mean"] == 20.0
+    # the generalisation suite: VO means 0.025 / 0.015 against 0.1 -> cuts 75 % / 85 %, mean 80 %
+    assert math.isclose(ars["generalisation_vo_attack_mean_cut_pct"], 80.0)
+    assert math.isclose(ars["generalisation_vo_attack_mean_cut_min_pct"], 75.0)
     assert rows[2]["converged_runs"] == 0 and math.isnan(rows[2]["epochs_to_95_mean"])
     # a run trained without curve evaluations (eval_every=0) has no curve and no convergence
     bare = _record("ars", "oscillation", 0, -600.0, 0.1, 0.02, [])

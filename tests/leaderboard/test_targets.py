@@ -4,9 +4,10 @@ Every run uses the paper's hyperparameters (``paper_config``) and only a short h
 imbalance run evaluates every direction on the same 2 scenarios, ``shared_scenarios``); the
 trainer's own evaluation is off (``eval_every=0``), so the trained policies never saw the
 evaluation episodes. Each policy and the no-defence baseline are evaluated on the 8 fixed
-evaluation scenarios (attack share 10/20/30/40 % x 2 profile windows lying between the
-training windows) with ``evaluate(seed=TEST_EVAL_SEED)``, i.e. scenario seeds 7000..7007,
-which no training run drew (training draws random 'train' scenarios from its own generator).
+evaluation scenarios (attack share 10/20/30/40 % x PyCIGAR's 2 evaluation windows) with
+``evaluate(seed=TEST_EVAL_SEED)``, i.e. scenario seeds 7000..7007, which no training run drew
+(training draws random 'train' scenarios from its own generator), and on the generalisation
+suite (fresh training-like scenarios at 25 / 35 / 45 %, seeds 32000..).
 
 Definitions (the same as ``docs/leaderboard.md``): per episode, the feeder's worst VO (VI) of
 each second, i.e. the largest over all monitored nodes (three-phase buses); its *mean* or
@@ -29,7 +30,8 @@ from .conftest import TEST_EVAL_SEED
 
 OSC_EPOCHS = 16  # Adam-ARS, linear, 8 directions: 16 episodes an epoch
 IMB_EPOCHS = 16  # Adam-ARS, MLP (16, 16), 16 directions x 2 shared scenarios: 64 episodes an epoch
-PPO_EPOCHS = 8  # PPO, 8 episodes an epoch
+PPO_EPOCHS = 16  # PPO, 8 episodes an epoch. Under PyCIGAR's device-mean VO (issue 8) PPO needs
+# ~12 epochs to leave its initial policy behind on the oscillation task (8 were enough before).
 
 
 def _train(tmp_path_factory, algo: str, task: str, epochs: int, **overrides) -> RunRecord:
@@ -71,7 +73,7 @@ def test_adam_ars_linear_policy_halves_the_attack_window_vo(adam_ars_oscillation
     The attack-window *max* is reported beside it but not asserted: it is set by the launch
     transient of the first ~50 s, before the policy's first decisions (every 30 s, then a
     0..4 s delay and the 10 s output filter of the defenders) take effect, and a CI-sized run
-    cuts it by less (about 30 % after 16 epochs, 50-68 % after 30-40 epochs, docs/results.md).
+    cuts it by little (7 % after 16 epochs at the PyCIGAR model of issue 8; the mean: 85 %).
     """
     rec, base = adam_ars_oscillation, baseline("oscillation")
     assert rec.config["policy"] == "linear" and rec.epochs == OSC_EPOCHS
@@ -86,7 +88,7 @@ def test_adam_ars_linear_policy_halves_the_attack_window_vo(adam_ars_oscillation
 
 
 @pytest.mark.xfail(reason="not reached with a CI-sized budget: the launch transient dominates the "
-                   "attack-window max (about 35 % cut after 16 epochs, see docs/results.md)",
+                   "attack-window max (7 % cut after 16 epochs, see docs/results.md)",
                    strict=True)
 def test_adam_ars_linear_policy_halves_the_attack_window_vo_max(adam_ars_oscillation, baseline):
     """The same >= 50 % cut for the attack-window **max** of the worst VO: a known shortfall
@@ -109,7 +111,7 @@ def imbalance_at_30(adam_ars_imbalance):
 def test_adam_ars_mlp_policy_lowers_the_attack_window_vi_at_30_percent(adam_ars_imbalance, imbalance_at_30):
     """Adam-ARS, MLP (16, 16) policy, imbalance task (paper hyperparameters, shared scenarios):
     at the paper's 30 % attack (its Figs. 8-9 and its claim "from 3 % to less than 1 %"), the
-    attack-window VI is cut by >= 30 % (seeds 0..2: 52, 52, 47 %).
+    attack-window VI is cut by >= 30 % (seed 0 at the PyCIGAR model of issue 8: 56 %).
 
     Episodes: the 8 evaluation episodes (both evaluation profile windows) with every share set
     to 30 %. The statistic is the **mean over the attack window** of the feeder's worst VI,
@@ -131,8 +133,8 @@ def test_adam_ars_mlp_policy_lowers_the_attack_window_vi_on_the_whole_evaluation
     adam_ars_imbalance, baseline
 ):
     """The same >= 30 % cut of the attack-window mean VI on the whole evaluation set (shares
-    10/20/30/40 %). Met narrowly at this budget (seeds 0..2: 32, 33, 28 %, docs/results.md):
-    the short-budget MLP answers the strong attacks best."""
+    10/20/30/40 %). Met at this budget (seed 0: 36 %; before issue 8's model: 32, 33, 28 % for
+    seeds 0..2): the short-budget MLP answers the strong attacks best."""
     rec, base = adam_ars_imbalance, baseline("imbalance")
     assert math.isclose(rec.initial["reward"], base["reward"], rel_tol=1e-6)
     cut_mean = _cut(rec.final["vi_attack_mean"], base["vi_attack_mean"])
@@ -140,6 +142,24 @@ def test_adam_ars_mlp_policy_lowers_the_attack_window_vi_on_the_whole_evaluation
     print(f"evaluation set, VI attack-window cut: mean {cut_mean:.1f} %, max {cut_max:.1f} %")
     assert cut_mean >= 30.0, f"VI attack-window mean cut {cut_mean:.1f} % < 30 % (max: {cut_max:.1f} %)"
     assert rec.final_reward > base["reward"]
+
+
+@pytest.mark.parametrize("run", ["adam_ars_oscillation", "adam_ars_imbalance"])
+def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios(run, request, baseline):
+    """Fresh training-like scenarios (random window, load, PV, regulator) at the shares 25 / 35
+    / 45 % that the evaluation set lacks, seeds no training drew (issue 8): the short-budget
+    Adam-ARS policy earns more reward than no defence and cuts the attack-window mean of the
+    attacked quantity."""
+    rec = request.getfixturevalue(run)
+    task = rec.task
+    gen, base = rec.suites["generalisation"], baseline(task)["suites"]["generalisation"]
+    # the zero-initialised policy is no defence on these episodes too
+    assert math.isclose(rec.initial_suites["generalisation"]["reward"], base["reward"], rel_tol=1e-6)
+    key = "vo_attack_mean" if task == "oscillation" else "vi_attack_mean"
+    cut = _cut(gen[key], base[key])
+    print(f"{task}: generalisation reward {base['reward']:.1f} -> {gen['reward']:.1f}, {key} cut {cut:.1f} %")
+    assert gen["converged"] and gen["reward"] > base["reward"]
+    assert cut > 10.0
 
 
 def test_ppo_trains_end_to_end_and_beats_its_initial_policy(ppo_run, tmp_path):

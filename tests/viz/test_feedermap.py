@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from derbench.grid.feeder import load_feeder
-from derbench.viz.feedermap import FeederMap, pack_rgba, stress_colors, voltage_colors
+from derbench.viz.feedermap import (
+    FeederMap,
+    pack_rgba,
+    stress_colors,
+    stress_legend,
+    voltage_colors,
+    voltage_legend,
+)
 
 
 @pytest.mark.parametrize("name", ["ieee13", "ieee37", "ieee123"])
@@ -78,3 +85,42 @@ def test_colours():
     s = stress_colors(np.array([0.0, 0.5, 10.0]), vmax=1.0)
     assert s[0].sum() > s[2].sum()  # pale to dark
     assert pack_rgba(np.array([[1, 2, 3, 4]], dtype=np.uint8))[0] == 0x01020304
+
+
+def test_vo_per_bus_from_per_inverter_observers():
+    feeder = load_feeder("ieee37")
+    fm = FeederMap.from_feeder(feeder, vo_bus=feeder.inverter_bus)
+    n = feeder.n_inverters
+    vo = np.tile(np.linspace(0.0, 0.01, n), (2, 1))
+    bus = fm.bus_vo(vo)
+    assert bus.shape == (2, fm.n_bus)
+    for k in range(n):  # each bus: the largest VO of its inverters
+        b = fm.inverter_bus[k]
+        assert bus[0, b] == pytest.approx(vo[0, fm.inverter_bus == b].max())
+    assert np.isnan(bus[0, np.setdiff1d(np.arange(fm.n_bus), fm.inverter_bus)]).all()  # no observer: no value
+    assert len(np.unique(bus[0][np.isfinite(bus[0])])) > 5  # varies per bus
+    # without the declared owners, per-inverter and per-channel VO are both recognised
+    plain = FeederMap.from_feeder(feeder)
+    np.testing.assert_array_equal(plain.bus_vo(vo), bus)
+    assert plain.bus_vo(np.zeros((1, len(feeder.channels)))).shape == (1, fm.n_bus)
+    with pytest.raises(ValueError, match="neither per channel nor per inverter"):
+        plain.bus_vo(np.zeros((1, 7)))
+
+
+@pytest.mark.parametrize("name", ["ieee13", "ieee37", "ieee123"])
+def test_legend_swatches_sit_inside_the_view_beside_the_map(name):
+    fm = FeederMap.from_feeder(load_feeder(name))
+    (x0, x1), (y0, y1) = fm.extent(legend=True)
+    xy = fm.legend_xy(7)
+    assert (xy[:, 0] > fm.xy[:, 0].max()).all()  # right of every bus: covers nothing
+    assert ((xy[:, 0] < x1) & (xy[:, 1] > y0) & (xy[:, 1] < y1)).all()
+    assert np.all(np.diff(xy[:, 1]) > 0)  # a column, first at the top
+
+
+def test_legend_swatches_are_the_scales_colours():
+    rgba, labels = voltage_legend()
+    assert labels[0] == "<= 0.950 pu" and labels[2] == "1.000 pu" and labels[4] == ">= 1.050 pu"
+    np.testing.assert_array_equal(rgba[:5], voltage_colors(np.array([0.95, 0.975, 1.0, 1.025, 1.05])))
+    rgba, labels = stress_legend(0.004, "VO")
+    assert labels == ["VO 0", "VO 0.001", "VO 0.002", "VO 0.003", "VO 0.004"]
+    np.testing.assert_array_equal(rgba[-1], stress_colors(np.array([1.0]), vmax=1.0)[0])  # darkest at the top

@@ -74,11 +74,12 @@ def test_no_defence_row_is_the_evaluation_episode(recorded):
     got = res.traces[0].metrics
     for key in ("vi_pre_max", "vi_attack_max", "vo_attack_max", "reward"):
         assert got[key] == pytest.approx(ev.episodes[0][key], rel=1e-9)
-    # and the streamed seconds are the evaluation's trace
+    # and the streamed seconds are the evaluation's trace (a batch of 2 rows against 1: the
+    # matrix products' blocking differs in the last bits, ~1e-13 pu on this smooth episode)
     tr = ev.rollout.trace[0]
-    np.testing.assert_allclose(res.traces[0].vi_worst, tr["vi_worst"].numpy(), rtol=1e-12)
-    np.testing.assert_allclose(res.traces[0].v_worst_bus, tr["v_worst_bus"].numpy(), rtol=1e-12)
-    np.testing.assert_allclose(res.traces[0].q_att, tr["q_att"].numpy(), rtol=1e-12)
+    np.testing.assert_allclose(res.traces[0].vi_worst, tr["vi_worst"].numpy(), rtol=1e-9)
+    np.testing.assert_allclose(res.traces[0].v_worst_bus, tr["v_worst_bus"].numpy(), rtol=1e-9)
+    np.testing.assert_allclose(res.traces[0].q_att, tr["q_att"].numpy(), rtol=1e-9)
 
 
 def test_load_traces_round_trip(recorded):
