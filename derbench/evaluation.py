@@ -36,6 +36,7 @@ from tensordict import TensorDict
 
 from derbench.algos.rollout import EpisodeBatch, step_episodes
 from derbench.envs.feeder_env import FeederEnv, make_env
+from derbench.errors import DerbenchError
 from derbench.files import atomic_write
 
 METRICS = (
@@ -182,7 +183,9 @@ def evaluate(
 ) -> EvalResult:
     """Evaluate ``policy`` (None: no defence) on ``episodes`` episodes run as one batch."""
     if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+        raise DerbenchError(f"episodes must be >= 1, got {episodes}")
+    if not 0 <= seed or (seed + 1) * episodes > 2**63 - 1:  # scenario seeds are int64
+        raise DerbenchError(f"seed must be >= 0 and seed * episodes fit in int64, got seed {seed}")
     if env is None:
         env = make_env(
             feeder=feeder, task=task, batch_size=(episodes,), seed=seed, backend=backend,

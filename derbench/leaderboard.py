@@ -3,7 +3,8 @@
     derbench leaderboard --feeder ieee37 --budget small --seeds 3 --out runs/leaderboard
 
 For each algorithm (Adam-ARS, ARS, PPO), task (oscillation, imbalance) and seed ``0..K-1``
-one run is trained with the paper's hyperparameters (:func:`derbench.algos.paper_config`)
+one run is trained with the paper's hyperparameters (:func:`derbench.algos.paper_config`, or
+derbench's named configuration, :func:`derbench.algos.config.preset_config`)
 for the budget's number of epochs, into ``DIR/runs/<algo>_<task>_s<seed>/`` (the usual run
 folder: ``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt``) plus
 ``record.json`` (this module's summary of the run). A finished run is reused when the
@@ -52,7 +53,7 @@ from typing import Any
 
 import torch
 
-from derbench.algos.config import TrainConfig, apply_overrides, paper_config, to_dict, to_toml
+from derbench.algos.config import TrainConfig, apply_overrides, preset_config, to_dict, to_toml
 from derbench.algos.run import build_run, feeder_env_factory, restore, resume_state
 from derbench.errors import DerbenchError
 from derbench.evaluation import evaluate
@@ -133,13 +134,16 @@ def budget_config(
     feeder: str = "ieee37",
     backend: str = "opendss",
     overrides: dict[str, Any] | Sequence[str] | None = None,
+    preset: str = "paper",
 ) -> TrainConfig:
-    """The paper's config for ``algo`` on ``task`` with the budget's epochs and evaluation period.
+    """The named configuration ``preset`` (``"paper"``: the paper's hyperparameters) for
+    ``algo`` on ``task`` with the budget's epochs and evaluation period.
 
     ``overrides`` (a dict or ``field=value`` strings) are applied last.
     """
     budget = BUDGETS[budget] if isinstance(budget, str) else budget
-    cfg = paper_config(
+    cfg = preset_config(
+        preset,
         algo,
         task,
         epochs=budget.epochs[algo],
@@ -602,11 +606,13 @@ def run_leaderboard(
     progress: bool = False,
     log: Callable[[str], None] | None = print,
     force: bool = False,
+    preset: str = "paper",
 ) -> tuple[list[dict], dict[str, Path]]:
     """Train and evaluate every (algorithm, task, seed); write ``leaderboard.md`` / ``.csv``.
 
     ``out_dir`` is locked while it runs; ``force`` takes over stale locks and retrains run
-    folders that cannot be reused.
+    folders that cannot be reused. ``preset`` names the configuration (``"paper"`` or
+    ``"derbench"``, :data:`derbench.algos.config.PRESETS`); use one folder per configuration.
 
     Returns the summary rows and the written paths (``md``, ``csv``, ``runs_csv``).
     """
@@ -625,13 +631,13 @@ def run_leaderboard(
         return _run_leaderboard(
             feeder=feeder, budget=budget, seed_list=seed_list, out_dir=out_dir, algos=algos,
             tasks=tasks, eval_seed=eval_seed, backend=backend, overrides=overrides,
-            progress=progress, log=log, force=force,
+            progress=progress, log=log, force=force, preset=preset,
         )
 
 
 def _run_leaderboard(
     *, feeder, budget: Budget, seed_list, out_dir: Path, algos, tasks, eval_seed, backend,
-    overrides, progress, log, force,
+    overrides, progress, log, force, preset,
 ) -> tuple[list[dict], dict[str, Path]]:
     say = log or (lambda _msg: None)
     t0 = time.perf_counter()
@@ -654,7 +660,7 @@ def _run_leaderboard(
         for algo in algos:
             for seed in seed_list:
                 cfg = budget_config(algo, task, budget, seed=seed, feeder=feeder, backend=backend,
-                                    overrides=overrides)
+                                    overrides=overrides, preset=preset)
                 run_dir = out_dir / "runs" / f"{algo}_{task}_s{seed}"
                 rec = train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed,
                                          progress=progress, force=force)
@@ -668,6 +674,7 @@ def _run_leaderboard(
     rows = summarize(records, baselines)
     meta = {
         "feeder": feeder,
+        "configuration": preset,
         "budget": f"{budget.name} ({budget.description})" if budget.description else budget.name,
         "seeds": ", ".join(str(s) for s in seed_list),
         "evaluation": (

@@ -23,7 +23,6 @@ import argparse
 import json
 import statistics
 import sys
-import tomllib
 from pathlib import Path
 
 import torch
@@ -41,16 +40,6 @@ from derbench.leaderboard import (
     write_csv,
 )
 
-CONFIGS = Path(__file__).resolve().parent / "configs"
-
-
-def preset_overrides(preset: str, algo: str, task: str) -> dict:
-    """Fields that the named configuration sets on top of the paper's."""
-    if preset == "paper":
-        return {}
-    table = tomllib.loads((CONFIGS / f"{preset}.toml").read_text())
-    return dict(table.get(task, {}).get(algo, {}))
-
 
 def parse_seeds(text: str) -> list[int]:
     out: list[int] = []
@@ -64,7 +53,7 @@ def run(args) -> None:
     budget = Budget("claims", epochs={args.algo: args.epochs}, eval_every=args.eval_every)
     for seed in parse_seeds(args.seeds):
         cfg = budget_config(args.algo, args.task, budget, seed=seed, backend=args.backend,
-                            overrides=preset_overrides(args.preset, args.algo, args.task))
+                            preset=args.preset)
         out = args.out / "runs" / f"{args.preset}_{args.algo}_{args.task}_s{seed}"
         rec = train_and_evaluate(cfg, out_dir=out, eval_seed=EVAL_SEED)
         print(f"{args.preset} {args.algo} {args.task} seed {seed}: eval reward "

@@ -40,7 +40,8 @@ import torch
 
 from derbench.algos.checkpoint import load_policy
 from derbench.algos.config import paper_config
-from derbench.evaluation import evaluate, write_json_atomic
+from derbench.evaluation import evaluate
+from derbench.files import write_json_atomic
 from derbench.leaderboard import EVAL_SEED, RunRecord, train_and_evaluate
 
 ALGOS = ("adam-ars", "ars", "ppo")

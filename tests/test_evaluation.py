@@ -7,6 +7,8 @@ tolerance it cannot reach (as in tests/grid/test_opendss_backend.py).
 
 import json
 
+import pytest
+
 from derbench import make_env
 from derbench.evaluation import evaluate, format_table, zero_policy
 
@@ -75,3 +77,13 @@ def test_every_row_failing_at_reset_still_gives_strict_json(tmp_path):
     data = _strict(result, tmp_path / "r.json")
     assert data["summary"]["vo_pre_max"] is None
     assert "n/a" in format_table([("none", result.summary)])
+
+
+def test_evaluation_seed_must_keep_scenario_seeds_in_int64():
+    from derbench.errors import DerbenchError
+    from derbench.evaluation import evaluate
+
+    with pytest.raises(DerbenchError, match="int64"):
+        evaluate(None, episodes=8, seed=2**62)
+    with pytest.raises(DerbenchError, match="seed must be >= 0"):
+        evaluate(None, episodes=1, seed=-1)

@@ -161,6 +161,18 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], *, identity:
     return atomic_save(seal(payload), path)
 
 
+def _open(path: str | os.PathLike, fmt: str, version: int, what: str) -> tuple[Path, dict]:
+    """The verified payload of a derbench file of format ``fmt`` and ``version``."""
+    path = Path(path)
+    data = load_file(path)
+    if not isinstance(data, dict) or not _equal(data.get("format"), fmt):
+        raise DerbenchError(f"{path} is not a derbench {what}")
+    _verify(path, data)
+    if not _equal(data.get("version"), version):
+        raise DerbenchError(f"{path}: unsupported {what} version {_short(data.get('version'))}")
+    return path, data
+
+
 def load_checkpoint(
     path: str | os.PathLike, *, expect_identity: dict[str, Any] | None = None
 ) -> dict[str, Any]:
@@ -169,13 +181,7 @@ def load_checkpoint(
     Raises DerbenchError for a corrupt or foreign file, and when ``expect_identity`` is given
     and the checkpoint belongs to another run (another algorithm, task, feeder, seed or config).
     """
-    path = Path(path)
-    data = load_file(path)
-    if not isinstance(data, dict) or not _equal(data.get("format"), CHECKPOINT_FORMAT):
-        raise DerbenchError(f"{path} is not a derbench checkpoint")
-    _verify(path, data)
-    if not _equal(data.get("version"), CHECKPOINT_VERSION):
-        raise DerbenchError(f"{path}: unsupported checkpoint version {_short(data.get('version'))}")
+    path, data = _open(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "checkpoint")
     identity = data.get("identity")
     epoch = data.get("epoch")
     if (
@@ -241,13 +247,7 @@ def load_policy(
     DerbenchError for a corrupt file (its digest does not match), a file that is not a
     policy, or a policy trained for another observation size, task or feeder.
     """
-    path = Path(path)
-    data = load_file(path)
-    if not isinstance(data, dict) or not _equal(data.get("format"), POLICY_FORMAT):
-        raise DerbenchError(f"{path} is not a derbench policy file")
-    _verify(path, data)
-    if not _equal(data.get("version"), POLICY_VERSION):
-        raise DerbenchError(f"{path}: unsupported policy file version {_short(data.get('version'))}")
+    path, data = _open(path, POLICY_FORMAT, POLICY_VERSION, "policy file")
     arch, meta, state = data.get("arch"), data.get("metadata"), data.get("state_dict")
     if not isinstance(arch, dict) or not isinstance(meta, dict) or not isinstance(state, dict):
         raise DerbenchError(f"{path}: malformed policy file (arch/metadata/state_dict missing)")

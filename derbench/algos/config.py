@@ -41,6 +41,8 @@ __all__ = [
     "from_dict",
     "load_toml",
     "paper_config",
+    "preset_config",
+    "preset_overrides",
     "read_toml",
     "run_identity",
     "to_dict",
@@ -292,6 +294,30 @@ def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
     if task not in TASKS:
         raise DerbenchError(f"unknown task {task!r}: expected one of {TASKS}")
     return from_dict(cls, {"task": task, **_PAPER[(algo, task)], **overrides})
+
+
+PRESETS = ("paper", "derbench")
+"""Named configurations: the paper's hyperparameters, and derbench's (the paper's plus the
+fields of ``recipes/configs/derbench.toml`` for the targets the paper's setting misses)."""
+
+
+def preset_overrides(preset: str, algo: str, task: str) -> dict[str, Any]:
+    """The fields the named configuration ``preset`` sets on top of the paper's."""
+    if preset not in PRESETS:
+        raise DerbenchError(f"unknown configuration {preset!r}: expected one of {PRESETS}")
+    if preset == "paper":
+        return {}
+    path = Path(__file__).resolve().parents[2] / "recipes" / "configs" / f"{preset}.toml"
+    try:
+        table = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise DerbenchError(f"configuration {preset!r}: cannot read {path}: {err}") from err
+    return dict(table.get(task, {}).get(algo, {}))
+
+
+def preset_config(preset: str, algo: str, task: str, **overrides: Any) -> TrainConfig:
+    """:func:`paper_config` with the named configuration's fields, then ``overrides``."""
+    return paper_config(algo, task, **{**preset_overrides(preset, algo, task), **overrides})
 
 
 # ------------------------------------------------------------------------- conversion

@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of every run (repeatable)")
     p.add_argument("--backend", choices=("opendss", "torch"), default="opendss", help="power-flow backend")
+    p.add_argument("--preset", choices=("paper", "derbench"), default="paper",
+                   help="named configuration: the paper's hyperparameters, or derbench's "
+                        "(recipes/configs/derbench.toml on top of them); one --out per configuration")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     rows, paths = run_leaderboard(
         feeder=args.feeder, budget=args.budget, seeds=args.seeds, out_dir=args.out,
         algos=args.algos, tasks=args.tasks, eval_seed=args.eval_seed, backend=args.backend,
-        overrides=overrides, progress=args.progress, force=args.force,
+        overrides=overrides, progress=args.progress, force=args.force, preset=args.preset,
     )
     print(paths["md"].read_text())
     print(f"wrote {paths['md']}, {paths['csv']} and {paths['runs_csv']}")

@@ -28,13 +28,13 @@ import torch
 from derbench.der.filters import HighPass, LowPass
 
 
-class OscillationObserver:
-    """High-pass, square, low-pass chain over ``[n, channels]``."""
+class _EnergyChain:
+    """High-pass, square, low-pass over ``[n, units]``: the state both VO readings share."""
 
     def __init__(
         self,
         n: int,
-        channels: int,
+        units: int,
         *,
         h: float = 1.0,
         c: float = 1e5,
@@ -46,34 +46,50 @@ class OscillationObserver:
     ):
         self.c, self.gain = c, gain
         self.hp, self.lp_filter = HighPass(h, dt), LowPass(l, dt)
-        z = lambda: torch.zeros(n, channels, dtype=dtype, device=device)  # noqa: E731
-        self.x, self.psi, self.s, self.lp = z(), z(), z(), z()
+        z = lambda: torch.zeros(n, units, dtype=dtype, device=device)  # noqa: E731
+        self.psi, self.s, self.lp = z(), z(), z()
 
-    def reset(self, rows: torch.Tensor, v: torch.Tensor) -> None:
-        """Start ``rows`` at rest with voltages ``v`` (no oscillation energy)."""
-        self.x[rows] = v
+    def _rest(self, rows: torch.Tensor) -> None:
         self.psi[rows] = 0.0
         self.s[rows] = 0.0
         self.lp[rows] = 0.0
 
-    def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
-        """Advance the ``active`` rows (None: all) by one second; returns VO ``[n, channels]``."""
-        psi = self.hp(v, self.x, self.psi)
+    def _advance(self, x: torch.Tensor, x_prev: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        """One second of the chain on the difference ``x - x_prev``, kept on rows ``m``."""
+        psi = self.hp(x, x_prev, self.psi)
         s = psi.square().mul_(self.c)
         lp = self.lp_filter(s, self.s, self.lp)
-        if active is None:
-            self.x, self.psi, self.s, self.lp = v, psi, s, lp
-            return self.gain * lp
-        m = active.view(-1, 1)
-        self.x = torch.where(m, v, self.x)
-        self.psi = torch.where(m, psi, self.psi)
-        self.s = torch.where(m, s, self.s)
-        self.lp = torch.where(m, lp, self.lp)
+        if m is None:
+            self.psi, self.s, self.lp = psi, s, lp
+        else:
+            self.psi = torch.where(m, psi, self.psi)
+            self.s = torch.where(m, s, self.s)
+            self.lp = torch.where(m, lp, self.lp)
         return self.gain * self.lp
 
     @property
     def value(self) -> torch.Tensor:
         return self.gain * self.lp
+
+
+class OscillationObserver(_EnergyChain):
+    """One observer per monitored channel, ``d_k = v_k - v_{k-1}``, no mask."""
+
+    def __init__(self, n: int, channels: int, **kw):
+        super().__init__(n, channels, **kw)
+        self.x = torch.zeros_like(self.psi)
+
+    def reset(self, rows: torch.Tensor, v: torch.Tensor) -> None:
+        """Start ``rows`` at rest with voltages ``v`` (no oscillation energy)."""
+        self.x[rows] = v
+        self._rest(rows)
+
+    def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        """Advance the ``active`` rows (None: all) by one second; returns VO ``[n, channels]``."""
+        m = None if active is None else active.view(-1, 1)
+        vo = self._advance(v, self.x, m)
+        self.x = v if m is None else torch.where(m, v, self.x)
+        return vo
 
 
 WINDOW_S, STEP_BUFFER = 15, 4
@@ -89,36 +105,19 @@ def _step_template(dtype, device) -> torch.Tensor:
     return step[WINDOW_S - 1 + j - i].T.contiguous().to(device)  # [i, j]: norm @ K
 
 
-class DeviceOscillationObserver:
+class DeviceOscillationObserver(_EnergyChain):
     """PyCIGAR's per-device VO over ``[n, devices]`` (see the module docstring)."""
 
-    def __init__(
-        self,
-        n: int,
-        devices: int,
-        *,
-        h: float = 1.0,
-        c: float = 1e5,
-        l: float = 0.1,  # noqa: E741 - the paper's name
-        gain: float = 0.04,
-        dt: float = 1.0,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str = "cpu",
-    ):
-        self.c, self.gain = c, gain
-        self.hp, self.lp_filter = HighPass(h, dt), LowPass(l, dt)
-        self.kernel = _step_template(dtype, device)
-        self.window = torch.zeros(n, devices, WINDOW_S, dtype=dtype, device=device)
-        z = lambda: torch.zeros(n, devices, dtype=dtype, device=device)  # noqa: E731
-        self.psi, self.s, self.lp = z(), z(), z()
-        self.rejected = torch.zeros(n, devices, dtype=torch.bool, device=device)
+    def __init__(self, n: int, devices: int, **kw):
+        super().__init__(n, devices, **kw)
+        self.kernel = _step_template(self.psi.dtype, self.psi.device)
+        self.window = torch.zeros(n, devices, WINDOW_S, dtype=self.psi.dtype, device=self.psi.device)
+        self.rejected = torch.zeros(n, devices, dtype=torch.bool, device=self.psi.device)
 
     def reset(self, rows: torch.Tensor, v: torch.Tensor) -> None:
         """Start ``rows`` at rest: a window full of voltages ``v``, no oscillation energy."""
         self.window[rows] = v.unsqueeze(-1)
-        self.psi[rows] = 0.0
-        self.s[rows] = 0.0
-        self.lp[rows] = 0.0
+        self._rest(rows)
 
     @staticmethod
     def step_mask(window: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
@@ -136,23 +135,14 @@ class DeviceOscillationObserver:
         window = torch.cat([self.window[..., 1:], v.unsqueeze(-1)], dim=-1)
         reject = self.step_mask(window, self.kernel)
         d = torch.where(reject, 0.0, window[..., -1 - STEP_BUFFER] - window[..., -2 - STEP_BUFFER])
-        psi = self.hp(d, torch.zeros_like(d), self.psi)
-        s = psi.square().mul_(self.c)
-        lp = self.lp_filter(s, self.s, self.lp)
-        if active is None:
-            self.window, self.psi, self.s, self.lp, self.rejected = window, psi, s, lp, reject
-            return self.gain * lp
-        m = active.view(-1, 1)
-        self.window = torch.where(m.unsqueeze(-1), window, self.window)
-        self.psi = torch.where(m, psi, self.psi)
-        self.s = torch.where(m, s, self.s)
-        self.lp = torch.where(m, lp, self.lp)
-        self.rejected = torch.where(m, reject, self.rejected)
-        return self.gain * self.lp
-
-    @property
-    def value(self) -> torch.Tensor:
-        return self.gain * self.lp
+        m = None if active is None else active.view(-1, 1)
+        vo = self._advance(d, torch.zeros_like(d), m)
+        if m is None:
+            self.window, self.rejected = window, reject
+        else:
+            self.window = torch.where(m.unsqueeze(-1), window, self.window)
+            self.rejected = torch.where(m, reject, self.rejected)
+        return vo
 
 
 def imbalance(v_bus: torch.Tensor) -> torch.Tensor:

@@ -145,3 +145,16 @@ class TestToml:
         path.write_text("directions = = 3")
         with pytest.raises(ValueError, match="not valid TOML"):
             load_toml(path)
+
+
+def test_named_configurations_paper_and_derbench():
+    from derbench.algos.config import paper_config, preset_config, preset_overrides
+
+    assert preset_config("paper", "adam-ars", "imbalance") == paper_config("adam-ars", "imbalance")
+    imb = preset_config("derbench", "adam-ars", "imbalance", seed=3)
+    assert (imb.shared_scenarios, imb.scenarios_per_direction, imb.squash, imb.seed) == (True, 2, "tanh", 3)
+    assert (imb.step_size, imb.noise, imb.directions) == (5e-2, 3e-2, 16)  # the paper's otherwise
+    # derbench keeps the paper's setting where it found nothing better
+    assert preset_overrides("derbench", "adam-ars", "oscillation") == {}
+    with pytest.raises(ValueError, match="unknown configuration 'mine'"):
+        preset_config("mine", "adam-ars", "imbalance")
