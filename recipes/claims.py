@@ -2,7 +2,8 @@
 
     python recipes/claims.py run --out runs/claims --algo adam-ars --task imbalance \\
         --seeds 100-109 --epochs 100 --backend torch        # one job; rerun resumes it
-    python recipes/claims.py report --out runs/claims       # claims.md / .json, leaderboard.md
+    python recipes/claims.py report --out runs/claims [--figures docs/figures]
+                                                            # claims.md / .json, leaderboard_<preset>.md
 
 ``run`` trains one (configuration, algorithm, task) on each seed with
 ``derbench.leaderboard.train_and_evaluate``: the paper's hyperparameters (``--preset paper``)
@@ -14,7 +15,7 @@ Seeds 100 and up were never used while the model or the configurations were tune
 
 ``report`` reads every finished run under ``OUT/runs`` and writes, per claim, the measured
 numbers and whether the target is met (``claims.md``, ``claims.json``), plus the leaderboard
-table of all runs (``leaderboard.md``, ``leaderboard.csv``).
+table of each configuration's runs (``leaderboard_<preset>.md`` / ``.csv``), and with ``--figures`` Fig. 5.
 """
 
 from __future__ import annotations
@@ -80,49 +81,127 @@ def _ms(values: list[float]) -> str:
     return f"{statistics.fmean(values):.3g} ± {statistics.pstdev(values):.2g}" if len(values) > 1 else f"{values[0]:.3g}"
 
 
+def _group(recs: list[RunRecord], base: dict) -> dict:
+    """Per-seed numbers of one (configuration, algorithm, task) against no defence."""
+    b, s30, gen = base, base["suites"]["share30"], base["suites"]["generalisation"]
+    key = "vo" if recs[0].task == "oscillation" else "vi"
+    return {
+        "seeds": [r.seed for r in recs], "epochs": max(r.epochs for r in recs),
+        "final_reward": [r.final_reward for r in recs],
+        "epochs_to_95": [r.convergence()[0] for r in recs],
+        "improved": sum(r.final_reward > r.initial["reward"] for r in recs),
+        "steady_max_cut": [_cut(r.final[f"{key}_steady_max"], b[f"{key}_steady_max"]) for r in recs],
+        "attack_mean_cut": [_cut(r.final[f"{key}_attack_mean"], b[f"{key}_attack_mean"]) for r in recs],
+        "vi_steady_max_30": [r.suites["share30"]["vi_steady_max"] for r in recs],
+        "vi_steady_mean_30": [r.suites["share30"]["vi_steady_mean"] for r in recs],
+        "attack_mean_cut_30": [_cut(r.suites["share30"][f"{key}_attack_mean"], s30[f"{key}_attack_mean"]) for r in recs],
+        "gen_cut": [_cut(r.suites["generalisation"][f"{key}_attack_mean"], gen[f"{key}_attack_mean"]) for r in recs],
+        "gen_reward": [r.suites["generalisation"]["reward"] for r in recs],
+        "train_wall_s": [r.train_wall_s for r in recs],
+    }
+
+
+def _verdict(ok: bool | None) -> str:
+    return "—" if ok is None else ("**yes**" if ok else "**no**")
+
+
+def _claims_table(g: dict, base: dict) -> list[str]:
+    """The issue's targets, each with the numbers and whether it is met (cuts: on the mean
+    over seeds; the worst seed is shown beside it)."""
+    rows = ["| claim (target) | measured | met? |", "|---|---|---|"]
+    s30 = base["imbalance"]["suites"]["share30"] if "imbalance" in base else None
+    if s30:
+        vi = 100 * s30["vi_attack_max"]
+        rows.append(f"| undefended 30 % imbalance, worst VI 2.5-3.5 % (paper ~3 %) | attack-window max "
+                    f"{vi:.2f} %, steady-state max {100 * s30['vi_steady_max']:.2f} % | {_verdict(2.5 <= vi <= 3.5)} |")
+    for name, imb in sorted(g.items()):
+        if not name.endswith("/imbalance"):
+            continue
+        preset, algo, _ = name.split("/")
+        below = sum(v < 0.01 for v in imb["vi_steady_max_30"])
+        n = len(imb["seeds"])
+        rows.append(f"| {preset}: {algo}, steady-state worst VI at 30 % < 1 % for >= 80 % of seeds | "
+                    f"{below} of {n}; per seed {', '.join(f'{100 * v:.2f}' for v in imb['vi_steady_max_30'])} % "
+                    f"(steady-state mean {_ms([100 * v for v in imb['vi_steady_mean_30']])} %) | {_verdict(below >= 0.8 * n)} |")
+    for preset in ("paper", "derbench"):
+        imb = g.get(f"{preset}/adam-ars/imbalance")
+        if imb:
+            n = len(imb["seeds"])
+            conv = list(imb["epochs_to_95"])
+            late = [e for e in conv if e is None or e > 80]
+            rows.append(f"| {preset}: Adam-ARS MLP converged (95 % of its final improvement) by epoch 80 | "
+                        f"epochs {conv} of {imb['epochs']}; {imb['improved']} of {n} seeds beat no defence | "
+                        f"{_verdict(not late)} |")
+        osc = g.get(f"{preset}/adam-ars/oscillation")
+        if osc:
+            ss, mean = osc["steady_max_cut"], osc["attack_mean_cut"]
+            rows.append(f"| {preset}: Adam-ARS linear, steady-state max VO cut >= 80 % | {_ms(ss)} % (best {max(ss):.0f} %) | "
+                        f"{_verdict(statistics.fmean(ss) >= 80)} |")
+            rows.append(f"| {preset}: Adam-ARS linear, attack-window mean VO cut >= 80 % | {_ms(mean)} % (min {min(mean):.0f} %) | "
+                        f"{_verdict(statistics.fmean(mean) >= 80)} |")
+    a, r = g.get("paper/adam-ars/imbalance"), g.get("paper/ars/imbalance")
+    if a and r:
+        sa, sr = statistics.pstdev(a["final_reward"]), statistics.pstdev(r["final_reward"])
+        rows.append(f"| Adam-ARS's spread over seeds below ARS's (final eval reward, imbalance) | std {sa:.1f} "
+                    f"({len(a['seeds'])} seeds, mean {statistics.fmean(a['final_reward']):.1f}) vs {sr:.1f} "
+                    f"({len(r['seeds'])} seeds, mean {statistics.fmean(r['final_reward']):.1f}) | {_verdict(sa < sr)} |")
+    for task in ("imbalance", "oscillation"):
+        a, p = g.get(f"paper/adam-ars/{task}"), g.get(f"paper/ppo/{task}")
+        if a and p:
+            ea = [e for e in a["epochs_to_95"] if e is not None]
+            ep = [e for e in p["epochs_to_95"] if e is not None]
+            ratio = statistics.fmean(ep) / statistics.fmean(ea) if ea and ep else None
+            rows.append(f"| PPO needs >= 3x the epochs of Adam-ARS ({task}) | epochs to 95 %: PPO {p['epochs_to_95']}, "
+                        f"Adam-ARS mean {statistics.fmean(ea):.1f}; ratio {ratio and round(ratio, 1)}; final reward PPO "
+                        f"{_ms(p['final_reward'])} vs Adam-ARS {_ms(a['final_reward'])} | {_verdict(ratio is not None and ratio >= 3)} |")
+    for name, grp in sorted(g.items()):
+        target = 60 if name.endswith("oscillation") else 40
+        what = "VO" if name.endswith("oscillation") else "VI"
+        rows.append(f"| {name}: generalisation, mean {what} cut >= {target} % | {_ms(grp['gen_cut'])} % "
+                    f"(min {min(grp['gen_cut']):.0f} %) | {_verdict(statistics.fmean(grp['gen_cut']) >= target)} |")
+    return rows
+
+
 def report(args) -> None:
     groups = _records(args.out)
     backend = next(iter(groups.values()))[0].config["backend"] if groups else "opendss"
     base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend)
             for task in sorted({k[2] for k in groups})}
-    claims: dict = {"backend": backend, "no_defense": base, "groups": {}}
-    lines = [f"Backend `{backend}`; seeds and epochs per group as listed. Cuts are against no "
-             "defence on the same episodes.", ""]
-    for (preset, algo, task), recs in sorted(groups.items()):
-        b, s30, gen = base[task], base[task]["suites"]["share30"], base[task]["suites"]["generalisation"]
-        g = {
-            "seeds": [r.seed for r in recs], "epochs": max(r.epochs for r in recs),
-            "final_reward": [r.final_reward for r in recs],
-            "epochs_to_95": [r.convergence()[0] for r in recs],
-            "vi_steady_max_30": [r.suites["share30"]["vi_steady_max"] for r in recs],
-            "vo_steady_max_cut": [_cut(r.final["vo_steady_max"], b["vo_steady_max"]) for r in recs],
-            "vo_attack_mean_cut": [_cut(r.final["vo_attack_mean"], b["vo_attack_mean"]) for r in recs],
-            "vi_attack_mean_cut_30": [_cut(r.suites["share30"]["vi_attack_mean"], s30["vi_attack_mean"]) for r in recs],
-            "gen_vo_mean_cut": [_cut(r.suites["generalisation"]["vo_attack_mean"], gen["vo_attack_mean"]) for r in recs],
-            "gen_vi_mean_cut": [_cut(r.suites["generalisation"]["vi_attack_mean"], gen["vi_attack_mean"]) for r in recs],
-            "train_wall_s": [r.train_wall_s for r in recs],
-        }
-        claims["groups"][f"{preset}/{algo}/{task}"] = g
-        conv = [e for e in g["epochs_to_95"] if e is not None]
+    g = {f"{p}/{a}/{t}": _group(recs, base[t]) for (p, a, t), recs in sorted(groups.items())}
+    lines = [f"Backend `{backend}`. Cuts are against no defence on the same episodes; the attacked "
+             "quantity of each task (VO for oscillation, VI for imbalance).", ""]
+    lines += _claims_table(g, base) + [""]
+    for name, grp in g.items():
+        conv = [e for e in grp["epochs_to_95"] if e is not None]
         lines += [
-            f"## {preset} / {algo} / {task} ({len(recs)} seeds, {g['epochs']} epochs)", "",
-            f"- final eval reward: {_ms(g['final_reward'])} (no defence {b['reward']:.1f})",
-            f"- epochs to 95 % of the final improvement: {g['epochs_to_95']} (mean {_ms(conv)})",
-            f"- steady-state worst VI at 30 %: {[round(100 * v, 2) for v in g['vi_steady_max_30']]} % "
-            f"(no defence {100 * s30['vi_steady_max']:.2f} %); below 1 %: "
-            f"{sum(v < 0.01 for v in g['vi_steady_max_30'])} of {len(recs)}",
-            f"- VO cut, evaluation set: steady-state max {_ms(g['vo_steady_max_cut'])} %, "
-            f"attack-window mean {_ms(g['vo_attack_mean_cut'])} %",
-            f"- VI attack-window mean cut at 30 %: {_ms(g['vi_attack_mean_cut_30'])} %",
-            f"- generalisation (25/35/45 %, fresh scenarios): VO mean cut {_ms(g['gen_vo_mean_cut'])} % "
-            f"(min {min(g['gen_vo_mean_cut']):.0f}), VI mean cut {_ms(g['gen_vi_mean_cut'])} % "
-            f"(min {min(g['gen_vi_mean_cut']):.0f})",
-            f"- train wall: {_ms(g['train_wall_s'])} s", "",
+            f"## {name} ({len(grp['seeds'])} seeds {grp['seeds'][0]}..{grp['seeds'][-1]}, {grp['epochs']} epochs)", "",
+            f"- final eval reward: {_ms(grp['final_reward'])} (no defence {base[name.split('/')[2]]['reward']:.1f}); "
+            f"{grp['improved']} of {len(grp['seeds'])} seeds beat no defence",
+            f"- epochs to 95 % of the final improvement: {grp['epochs_to_95']} (mean {_ms(conv)})",
+            f"- evaluation set: steady-state max cut {_ms(grp['steady_max_cut'])} %, attack-window mean cut "
+            f"{_ms(grp['attack_mean_cut'])} %; at 30 %: attack-window mean cut {_ms(grp['attack_mean_cut_30'])} %",
+            f"- generalisation: cut {_ms(grp['gen_cut'])} %, reward {_ms(grp['gen_reward'])}",
+            f"- train wall per run: {_ms(grp['train_wall_s'])} s", "",
         ]
-    write_json_atomic(args.out / "claims.json", claims)
+    write_json_atomic(args.out / "claims.json", {"backend": backend, "no_defense": base, "groups": g})
     (args.out / "claims.md").write_text("\n".join(lines))
     print("\n".join(lines))
-    records = [r for recs in groups.values() for r in recs]
+    if args.figures is not None:  # Fig. 5: the paper configuration's imbalance curves
+        from reproduce_paper import (
+            convergence_table,
+            plot_convergence,
+            shrink_png,
+            write_convergence_csv,
+        )
+
+        runs = {a: groups[("paper", a, "imbalance")] for a in ("adam-ars", "ars", "ppo")
+                if ("paper", a, "imbalance") in groups}
+        rows = convergence_table(runs)
+        args.figures.mkdir(parents=True, exist_ok=True)
+        write_convergence_csv(rows, args.figures / "fig5_convergence.csv")
+        plot_convergence(rows, args.figures / "fig5_convergence.png",
+                         title="IEEE 37 imbalance: eval reward, mean ± std over seeds")
+        shrink_png(args.figures / "fig5_convergence.png")
     for preset in sorted({k[0] for k in groups}):
         recs = [r for (p, _, _), rs in groups.items() if p == preset for r in rs]
         rows = summarize(recs, base)
@@ -130,7 +209,6 @@ def report(args) -> None:
                 "seeds": ", ".join(sorted({str(r.seed) for r in recs}, key=int))}
         (args.out / f"leaderboard_{preset}.md").write_text(format_markdown(rows, meta=meta))
         write_csv(rows, args.out / f"leaderboard_{preset}.csv")
-    print(f"{len(records)} runs")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--backend", choices=("opendss", "torch"), default="torch")
     p = sub.add_parser("report", help="claims.md / claims.json / leaderboard_<preset>.md from OUT/runs")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--figures", type=Path, default=None, help="also draw Fig. 5 (fig5_convergence.png/.csv) here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     run(args) if args.cmd == "run" else report(args)
