@@ -95,8 +95,10 @@ def add_env_arguments(p: argparse.ArgumentParser) -> None:
                    help="'none' (default curves) or a trained policy file / run directory")
     p.add_argument("--seed", type=seed_arg, default=0, help=f"seed, 0..{SEED_MAX} (default 0)")
     p.add_argument("--backend", default="opendss", choices=("opendss", "torch"))
-    p.add_argument("--scenarios", default="eval", choices=("eval", "train"),
-                   help="fixed evaluation set (default) or random training-like scenarios")
+    p.add_argument("--scenarios", default="eval", choices=("eval", "heldout", "generalisation", "train"),
+                   help="fixed evaluation set at PyCIGAR's windows (default), the same at held-out "
+                        "windows, fresh training-like scenarios at 25/35/45 %% (generalisation), "
+                        "or random training scenarios")
 
 
 def load_policy_arg(spec: str, *, feeder: str, task: str):

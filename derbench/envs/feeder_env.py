@@ -115,6 +115,7 @@ class FeederEnv(EnvBase):
         )
         self._prev_action = torch.zeros(self.n, ACT_DIM, device=self.device)
         self._vo_frames = torch.zeros(self.n, self.cfg.vo_frames, dtype=torch.float64, device=self.device)
+        self._reset_failed = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # charged next step
         self._make_specs()
         self._set_seed(seed)
 
@@ -175,8 +176,6 @@ class FeederEnv(EnvBase):
         self.sim.reset(rows, scenarios)
         self._prev_action[rows] = 0.0
         # A row whose reset power flow failed is done already; its next step charges the failure.
-        if not hasattr(self, "_reset_failed"):
-            self._reset_failed = torch.zeros(self.n, dtype=torch.bool, device=self.device)
         self._reset_failed[rows] = self.sim.failed[rows]
         stats = self.sim.observe()
         self._vo_frames[rows] = self._vo_signal(stats)[rows].view(-1, 1)

@@ -42,3 +42,15 @@ def test_leaderboard_command_writes_the_tables_and_reuses_finished_runs(tmp_path
 def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
     assert main(["leaderboard", *args, "--out", str(tmp_path)]) == 2
     assert match in capsys.readouterr().err
+
+
+def test_leaderboard_trains_the_named_derbench_configuration(tmp_path):
+    """``--preset derbench`` applies recipes/configs/derbench.toml on top of the paper's values
+    (imbalance, Adam-ARS: two scenarios shared by all directions, tanh squash)."""
+    tiny = [a if a != "oscillation" else "imbalance" for a in TINY]
+    out = tmp_path / "lb"
+    assert main(["leaderboard", *tiny, "--preset", "derbench", "--out", str(out)]) == 0
+    config = (out / "runs" / "adam-ars_imbalance_s0" / "config.toml").read_text()
+    assert "shared_scenarios = true" in config and "scenarios_per_direction = 2" in config
+    assert 'squash = "tanh"' in config and "step_size = 0.05" in config  # the paper's alpha stays
+    assert "**configuration**: derbench" in (out / "leaderboard.md").read_text()
