@@ -60,6 +60,15 @@ RANGES = {
 }
 
 
+EARLIER_MODEL = dict(
+    monitor="ll", sensing="ll", vo_observer="channel", vo_frames=1, reward_terms="indicator",
+    windows="spread",
+)
+"""derbench's model before issue 8 (line-to-line sensing on IEEE 37, one VO observer per
+channel, the paper's reward read literally, profile windows spread over the profile):
+``make_env(..., **EARLIER_MODEL)``; its ARS normaliser had ``std_min=0``. docs/model.md, section 8."""
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     # --- time --------------------------------------------------------------------------

@@ -93,3 +93,13 @@ def test_attacks_act_on_the_other_feeders(feeder):
     assert osc["converged"] and imb["converged"]
     assert osc["vo_attack_max"] >= 10 * osc["vo_pre_max"]
     assert imb["vi_attack_max"] >= 1.5 * imb["vi_pre_max"]
+
+
+def test_the_earlier_model_stays_available_as_a_named_variant():
+    # Issue 8: PyCIGAR's reading is the default; derbench's earlier model (line-to-line sensing,
+    # per-channel VO, spread windows) gives its old undefended 30 % imbalance, 2.20 %.
+    from derbench.envs.config import EARLIER_MODEL
+
+    r = evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0,
+                 **EARLIER_MODEL)
+    assert r.summary["vi_attack_max"] == pytest.approx(0.0220, abs=5e-4)
