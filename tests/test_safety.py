@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from algos._standin import make_lqr_env
+from algos._standin import crash_after_epoch, make_lqr_env
 from tensordict import TensorDict
 
 from derbench.algos import run as run_module
@@ -419,17 +419,8 @@ class TestSmallItems:
         assert clean_stale_temps(tmp_path) == []
 
     def test_no_duplicate_epoch_rows_in_logs_after_a_crash_and_resume(self, tmp_path, monkeypatch):
-        from derbench.algos import hooks
-
         cfg = _cfg(epochs=7, checkpoint_every=2, eval_every=0)
-        original = hooks.LogHook.post_epoch
-
-        def crash_at_5(self):
-            original(self)
-            if self.trainer.epoch == 5:
-                raise KeyboardInterrupt  # killed after epoch 5 was logged, before its checkpoint
-
-        monkeypatch.setattr(hooks.LogHook, "post_epoch", crash_at_5)
+        crash_after_epoch(monkeypatch, 5)  # killed after epoch 5 was logged, before its checkpoint
         with pytest.raises(KeyboardInterrupt):
             _train(cfg, tmp_path)
         monkeypatch.undo()

@@ -241,3 +241,18 @@ class ContextBanditEnv(EnvBase):
             },
             batch_size=bs,
         )
+
+
+def crash_after_epoch(monkeypatch, epoch: int) -> None:
+    """Make training die (KeyboardInterrupt) right after ``epoch`` is logged, before its
+    checkpoint; ``monkeypatch.undo()`` lets the next run train normally."""
+    from derbench.algos import hooks
+
+    original = hooks.LogHook.post_epoch
+
+    def crash(self):
+        original(self)
+        if self.trainer.epoch == epoch:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(hooks.LogHook, "post_epoch", crash)

@@ -11,7 +11,7 @@ from derbench.algos.hooks import METRIC_COLUMNS
 from derbench.algos.run import train
 from derbench.algos.trainer import Trainer
 
-from ._standin import make_lqr_env
+from ._standin import crash_after_epoch, make_lqr_env
 
 # The feeder env's layout (obs 9, 3 actions in [-0.1, 0.1]) on a tiny LQR: 4-step episodes.
 FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound=0.1)
@@ -156,16 +156,7 @@ class TestTrainRuns:
         cfg = _cfg("adam-ars", checkpoint_every=2, epochs=7)
         full = train(cfg, out_dir=tmp_path / "full", env_factory=FACTORY, progress=False)
 
-        from derbench.algos import hooks
-
-        original = hooks.LogHook.post_epoch
-
-        def crash_at_5(self):
-            original(self)
-            if self.trainer.epoch == 5:
-                raise KeyboardInterrupt  # killed after epoch 5 was logged, before its checkpoint
-
-        monkeypatch.setattr(hooks.LogHook, "post_epoch", crash_at_5)
+        crash_after_epoch(monkeypatch, 5)  # killed after epoch 5 was logged, before its checkpoint
         with pytest.raises(KeyboardInterrupt):
             train(cfg, out_dir=tmp_path / "crash", env_factory=FACTORY, progress=False)
         monkeypatch.undo()
