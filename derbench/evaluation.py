@@ -23,7 +23,6 @@ that have a value.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -37,7 +36,7 @@ from tensordict import TensorDict
 from derbench.algos.rollout import EpisodeBatch, step_episodes
 from derbench.envs.feeder_env import FeederEnv, make_env
 from derbench.errors import DerbenchError
-from derbench.files import atomic_write
+from derbench.files import write_json_atomic
 
 METRICS = (
     "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean", "vo_steady_max", "vo_steady_mean",
@@ -151,8 +150,7 @@ class EvalResult:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the results as strict JSON (no NaN; a missing value is ``null``) atomically
         (a crash never leaves half a file)."""
-        data = self.to_json()
-        return atomic_write(path, lambda f: json.dump(data, f, indent=2, allow_nan=False))
+        return write_json_atomic(path, self.to_json())
 
 
 def summarise(episodes: list[dict]) -> dict:

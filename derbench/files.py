@@ -11,6 +11,7 @@ gone) and removes. ``check_writable`` probes an output path before long work sta
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import secrets
@@ -62,9 +63,23 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return atomic_write(path, lambda f: f.write(text))
 
 
+def _strict(data):
+    """``data`` with every non-finite float as ``None``, so the JSON is the standard's."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: _strict(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [_strict(v) for v in data]
+    return data
+
+
 def write_json_atomic(path: str | os.PathLike, data) -> Path:
-    """``data`` as indented JSON at ``path``, atomically."""
-    return atomic_write(path, lambda f: json.dump(data, f, indent=2))
+    """``data`` as indented, strict JSON at ``path``, atomically: a NaN or infinity (a value
+    that does not exist, e.g. the mean of no seconds) is written as ``null``, never as the
+    non-standard ``NaN`` that strict parsers refuse."""
+    clean = _strict(data)
+    return atomic_write(path, lambda f: json.dump(clean, f, indent=2, allow_nan=False))
 
 
 def pid_alive(pid: int) -> bool:

@@ -1,6 +1,7 @@
 """``derbench leaderboard`` end to end with a tiny budget (real feeder, a few seconds)."""
 
 import csv
+import json
 
 import pytest
 
@@ -20,6 +21,10 @@ def test_leaderboard_command_writes_the_tables_and_reuses_finished_runs(tmp_path
     with (out / "leaderboard.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [r["algorithm"] for r in rows] == ["no defense", "adam-ars"]
+    # strict JSON: values that do not exist (no convergence epoch at 2 epochs...) are null
+    def refuse(name):
+        raise AssertionError(f"leaderboard.json holds {name}")
+    json.loads((out / "leaderboard.json").read_text(), parse_constant=refuse)
     assert rows[1]["epochs"] == "2" and int(rows[1]["env_steps"]) == 2 * 4 * 4
     run = out / "runs" / "adam-ars_oscillation_s0"
     for name in ("config.toml", "metrics.csv", "policy.pt", "record.json", "initial.json"):
