@@ -426,7 +426,8 @@ def _mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
     return statistics.fmean(vals), std, len(vals)
 
 
-def _cut(policy: float, base: float) -> float:
+def cut_pct(policy: float, base: float) -> float:
+    """The reduction of ``policy`` against no defence's ``base``, in percent (NaN if base <= 0)."""
     return 100.0 * (1.0 - policy / base) if base > 0 else float("nan")
 
 
@@ -459,18 +460,19 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                 mean, std, _ = _mean_std(r.final[key] for r in group)
                 row[f"{key}_mean"], row[f"{key}_std"] = mean, std
                 base = baselines.get(task, {}).get(key)
-                row[f"{key}_cut_pct"] = _cut(mean, base) if base is not None else float("nan")
+                row[f"{key}_cut_pct"] = cut_pct(mean, base) if base is not None else float("nan")
             for suite in SUITES:
+                suite_base = baselines.get(task, {}).get("suites", {}).get(suite, {})
                 for key in SUITE_KEYS:
                     mean, std, _ = _mean_std(r.suites.get(suite, {}).get(key) for r in group)
                     row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = mean, std
-                    base = baselines.get(task, {}).get("suites", {}).get(suite, {}).get(key)
-                    row[f"{suite}_{key}_cut_pct"] = _cut(mean, base) if base is not None else float("nan")
-                # per-seed cuts: how many seeds reach a cut (the claims are over seeds)
-                base = baselines.get(task, {}).get("suites", {}).get(suite, {})
+                    base = suite_base.get(key)
+                    row[f"{suite}_{key}_cut_pct"] = cut_pct(mean, base) if base is not None else float("nan")
+                # the worst seed's cut: the claims are over seeds
                 for key in ("vo_attack_mean", "vi_attack_mean"):
-                    cuts = [_cut(r.suites[suite][key], base[key]) for r in group
-                            if suite in r.suites and key in base]
+                    values = [r.suites.get(suite, {}).get(key) for r in group]
+                    cuts = [cut_pct(v, suite_base[key]) for v in values
+                            if v is not None and suite_base.get(key) is not None]
                     row[f"{suite}_{key}_cut_min_pct"] = min(cuts) if cuts else float("nan")
             conv = [r.convergence() for r in group]
             row["epochs_to_95_mean"], row["epochs_to_95_std"], n = _mean_std(c[0] for c in conv)

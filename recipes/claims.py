@@ -34,6 +34,7 @@ from derbench.leaderboard import (
     Budget,
     RunRecord,
     budget_config,
+    cut_pct,
     format_markdown,
     no_defense,
     summarize,
@@ -71,10 +72,6 @@ def _records(out: Path) -> dict[tuple[str, str, str], list[RunRecord]]:
     return groups
 
 
-def _cut(policy: float, base: float) -> float:
-    return 100.0 * (1.0 - policy / base)
-
-
 def _ms(values: list[float]) -> str:
     if not values:
         return "—"
@@ -90,12 +87,12 @@ def _group(recs: list[RunRecord], base: dict) -> dict:
         "final_reward": [r.final_reward for r in recs],
         "epochs_to_95": [r.convergence()[0] for r in recs],
         "improved": sum(r.final_reward > r.initial["reward"] for r in recs),
-        "steady_max_cut": [_cut(r.final[f"{key}_steady_max"], b[f"{key}_steady_max"]) for r in recs],
-        "attack_mean_cut": [_cut(r.final[f"{key}_attack_mean"], b[f"{key}_attack_mean"]) for r in recs],
+        "steady_max_cut": [cut_pct(r.final[f"{key}_steady_max"], b[f"{key}_steady_max"]) for r in recs],
+        "attack_mean_cut": [cut_pct(r.final[f"{key}_attack_mean"], b[f"{key}_attack_mean"]) for r in recs],
         "vi_steady_max_30": [r.suites["share30"]["vi_steady_max"] for r in recs],
         "vi_steady_mean_30": [r.suites["share30"]["vi_steady_mean"] for r in recs],
-        "attack_mean_cut_30": [_cut(r.suites["share30"][f"{key}_attack_mean"], s30[f"{key}_attack_mean"]) for r in recs],
-        "gen_cut": [_cut(r.suites["generalisation"][f"{key}_attack_mean"], gen[f"{key}_attack_mean"]) for r in recs],
+        "attack_mean_cut_30": [cut_pct(r.suites["share30"][f"{key}_attack_mean"], s30[f"{key}_attack_mean"]) for r in recs],
+        "gen_cut": [cut_pct(r.suites["generalisation"][f"{key}_attack_mean"], gen[f"{key}_attack_mean"]) for r in recs],
         "gen_reward": [r.suites["generalisation"]["reward"] for r in recs],
         "train_wall_s": [r.train_wall_s for r in recs],
     }

@@ -154,8 +154,6 @@ class ARSConfig(TrainConfig):
             )
         if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
             raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
-        if self.std_floor < 0 or self.std_min < 0:
-            raise DerbenchError(f"std_floor and std_min must be >= 0, got {self.std_floor}, {self.std_min}")
 
     @property
     def optimizer(self) -> str:

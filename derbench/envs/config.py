@@ -215,12 +215,6 @@ class EnvConfig:
             raise ValueError("osc_offsets needs 5 values and imb_shift 3 (phases a, b, c)")
         if self.delay_max_s < 0 or self.action_max <= 0:
             raise ValueError("delay_max_s must be >= 0 and action_max > 0")
-        if self.vo_frames < 1:
-            raise ValueError(f"vo_frames must be >= 1, got {self.vo_frames}")
-        for name in ("load_level", "pv_level"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         check_ranges(self, RANGES, what="environment option")
 
     @property

@@ -60,20 +60,16 @@ class ScenarioSampler:
                 f"warm-up + episode ({span} s) is longer than the profile ({profile_length} s)"
             )
         last = profile_length - span
-        if config.windows == "pycigar" and last >= PYCIGAR_LAST_START:
-            first, final = PYCIGAR_FIRST_START, PYCIGAR_LAST_START
-            self.eval_starts = (PYCIGAR_FIRST_START, PYCIGAR_LAST_START)
-        else:
-            first, final = 0, last
-            self.eval_starts = None
+        # PyCIGAR's windows need a profile reaching 11000 s + the episode; a shorter one spreads.
+        pycigar = config.windows == "pycigar" and last >= PYCIGAR_LAST_START
+        first, final = (PYCIGAR_FIRST_START, PYCIGAR_LAST_START) if pycigar else (0, last)
         self.train_starts = np.linspace(first, final, config.n_train_windows).round().astype(int)
         # Held-out windows halfway between training windows: never trained on.
         mid = (self.train_starts[:-1] + self.train_starts[1:]) // 2
         self.heldout_starts = (
             (int(mid[len(mid) // 4]), int(mid[(3 * len(mid)) // 4])) if len(mid) >= 2 else (last // 2,) * 2
         )
-        if self.eval_starts is None:
-            self.eval_starts = self.heldout_starts
+        self.eval_starts = (first, final) if pycigar else self.heldout_starts
 
     def evaluation_set(self, *, heldout: bool = False) -> list[Scenario]:
         """The 8 fixed scenarios: shares x 2 windows (PyCIGAR's, or the held-out ones)."""
