@@ -94,7 +94,7 @@ METRIC_KEYS = (
 SUITES = ("share30", "generalisation")
 """Evaluations beside the fixed set: 'share30' (its 8 scenarios, every share 30 %, the
 paper's figures) and 'generalisation' (see :data:`GEN_SEED`)."""
-RECORD_VERSION = 2  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites
+RECORD_VERSION = 3  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites; 3: tap control
 
 
 @dataclass(frozen=True)
@@ -231,20 +231,27 @@ def _summary(result) -> dict:
 
 
 def no_defense(
-    feeder: str, task: str, *, eval_seed: int = EVAL_SEED, backend: str = "opendss"
+    feeder: str, task: str, *, eval_seed: int = EVAL_SEED, backend: str = "opendss",
+    regulator: str | None = None,
 ) -> dict:
     """The no-defence baseline's summary on the evaluation episodes of ``eval_seed``, with
     the :data:`SUITES` summaries under ``"suites"``."""
+    env = {} if regulator is None else {"regulator": regulator}
     out = _summary(
-        evaluate(None, feeder=feeder, task=task, episodes=8, seed=eval_seed, backend=backend)
+        evaluate(None, feeder=feeder, task=task, episodes=8, seed=eval_seed, backend=backend, **env)
     )
-    out["suites"] = suite_summaries(None, feeder=feeder, task=task, eval_seed=eval_seed, backend=backend)
+    out["suites"] = suite_summaries(None, feeder=feeder, task=task, eval_seed=eval_seed, backend=backend,
+                                    regulator=regulator)
     return out
 
 
-def suite_summaries(policy, *, feeder: str, task: str, eval_seed: int, backend: str) -> dict:
+def suite_summaries(
+    policy, *, feeder: str, task: str, eval_seed: int, backend: str, regulator: str | None = None
+) -> dict:
     """``policy`` (None: no defence) on every suite of :data:`SUITES`."""
     common = dict(feeder=feeder, task=task, backend=backend)
+    if regulator is not None:
+        common["regulator"] = regulator
     return {
         "share30": _summary(evaluate(policy, episodes=8, seed=eval_seed, attack_share=0.3, **common)),
         "generalisation": _summary(evaluate(
@@ -381,6 +388,8 @@ def _train_and_evaluate(
 
 def _evaluate(policy, cfg: TrainConfig, eval_seed: int):
     kwargs = {} if cfg.attack_share is None else {"attack_share": cfg.attack_share}
+    if cfg.regulator is not None:
+        kwargs["regulator"] = cfg.regulator
     return evaluate(
         policy, feeder=cfg.feeder, task=cfg.task, episodes=8, seed=eval_seed,
         backend=cfg.backend, **kwargs,
@@ -389,7 +398,7 @@ def _evaluate(policy, cfg: TrainConfig, eval_seed: int):
 
 def _suites(policy, cfg: TrainConfig, eval_seed: int) -> dict:
     return suite_summaries(policy, feeder=cfg.feeder, task=cfg.task, eval_seed=eval_seed,
-                           backend=cfg.backend)
+                           backend=cfg.backend, regulator=cfg.regulator)
 
 
 def _reusable(record_path: Path, cfg: TrainConfig, eval_seed: int) -> RunRecord | None:
@@ -645,17 +654,23 @@ def _run_leaderboard(
     t0 = time.perf_counter()
     load_start = os.getloadavg()
     baselines: dict[str, dict] = {}
+    # the baselines run on the regulator the runs' configs name
+    named = [o.split("=", 1) for o in overrides or () if o.partition("=")[0].strip() == "regulator"]
+    regulator = named[-1][1].strip() if named else None
+    regulator = None if regulator in (None, "", "None", "none") else regulator
     for task in tasks:
         path = out_dir / f"baseline_{task}.json"
         cached = _read_json(path) if path.is_file() else None
         cached = cached if isinstance(cached, dict) else None  # torn or foreign: recompute
-        key = (cached.get("eval_seed"), cached.get("feeder"), cached.get("backend"), cached.get("version")) if cached else None
-        if key == (eval_seed, feeder, backend, RECORD_VERSION):
+        fields = ("eval_seed", "feeder", "backend", "regulator", "version")
+        key = tuple(cached.get(k) for k in fields) if cached else None
+        if key == (eval_seed, feeder, backend, regulator, RECORD_VERSION):
             baselines[task] = cached["summary"]
         else:
-            baselines[task] = no_defense(feeder, task, eval_seed=eval_seed, backend=backend)
+            baselines[task] = no_defense(feeder, task, eval_seed=eval_seed, backend=backend, regulator=regulator)
             write_json_atomic(path, {"feeder": feeder, "eval_seed": eval_seed, "backend": backend,
-                                     "version": RECORD_VERSION, "summary": baselines[task]})
+                                     "regulator": regulator, "version": RECORD_VERSION,
+                                     "summary": baselines[task]})
         say(f"no defense {task}: reward {baselines[task]['reward']:.1f}")
     records: list[RunRecord] = []
     for task in tasks:

@@ -28,7 +28,7 @@ FEEDERS = {
         source_pu=None,
     ),
     "ieee37": dict(
-        title="IEEE 37-node test feeder, PyCIGAR variant (3-wire delta, regulator control off, fixed taps)",
+        title="IEEE 37-node test feeder, PyCIGAR variant (3-wire delta; a time-controlled three-phase regulator, or fixed taps)",
         master="pycigar/ieee37busdata/ieee37.dss",
         bus_coords="electricdss-tst/37Bus/IEEE37_BusXY.csv",
         voltage="ln",  # PyCIGAR reads node-to-ground magnitudes (pycigar-audit.md, item 1)
@@ -53,6 +53,34 @@ FEEDERS = {
         exclude=["sourcebus"],
         source_pu=None,
     ),
+}
+
+# PyCIGAR's regulator circuits (ceds-cigar pycigar/data/ieee37busdata_regulator_attack/
+# ieee37{,_b,_c}.dss): the open-delta regulator replaced by a three-phase wye regulator whose
+# RegControl senses 799r.1, .2 or .3 in ControlMode=Time; the settings its scenario kernel
+# writes from that folder's misc_inputs.csv (tap 16, tap delay 30 s, max tap change 16).
+REGULATOR_CONTROL = {
+    "ieee37": [
+        'transformer = "reg2"',
+        'bus = "799r"',
+        "vreg = 138.0",
+        "band = 2.0",
+        "ptratio = 20.0",
+        "delay_s = 15.0",
+        "tap_delay_s = 30.0",
+        "tap = 16",
+        "max_tap_change = 16",
+        'phases = ["a", "b", "c"]',
+        "commands = [",
+        '    "Transformer.reg1a.enabled=false",',
+        '    "Transformer.reg1c.enabled=false",',
+        '    "RegControl.creg1a.enabled=false",',
+        '    "RegControl.creg1c.enabled=false",',
+        '    "Line.Jumper.enabled=false",',
+        '    "New Transformer.reg2 phases=3 XHL=0.01 kVAs=[2500 2500] Buses=[799.1.2.3 799r.1.2.3] '
+        'kVs=[2.77128129 2.77128129] %LoadLoss=0.01",',
+        "]",
+    ],
 }
 
 TAP_STEP = 0.00625
@@ -126,6 +154,12 @@ def manifest_text(name: str, spec: dict) -> str:
     # Freeze regulator and capacitor controls: taps are fixed inside an episode.
     lines.append('commands = ["set ControlMode=OFF"]')
     lines.append("")
+    if name in REGULATOR_CONTROL:
+        lines += [
+            "# The regulator derbench's tap control moves by default (regulator='control'); the",
+            "# [[regulators]] below are the fixed-tap variant (regulator='fixed').",
+            "[regulator_control]", *REGULATOR_CONTROL[name], "",
+        ]
     for tr, phase, steps in regs:
         lines += ["[[regulators]]", f'transformer = "{tr}"', "winding = 2", f'phase = "{phase}"', f"tap = {steps}", ""]
     i = ctx.Loads.First()

@@ -83,6 +83,9 @@ class TrainConfig:
     """fixed compromised share in [0, 0.5]; None draws it per scenario (10..50 %)"""
     backend: Literal["opendss", "torch"] = "opendss"
     """power-flow backend of the training and evaluation envs"""
+    regulator: Literal["control", "fixed"] | None = None
+    """the env's regulator (EnvConfig.regulator): 'control' time-mode tap control, 'fixed'
+    fixed taps; None the feeder manifest's ('control' on IEEE 37)"""
     episode_steps: int = 24
     """env steps per episode (700 s / 30 s per agent action); rollout horizon"""
     eval_every: int = 5

@@ -62,7 +62,8 @@ EnvFactory = Callable[..., EnvBase]
 
 
 def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
-    """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` (and ``cfg.attack_share``)."""
+    """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` (and ``cfg.attack_share``,
+    ``cfg.regulator``)."""
 
     def make(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None) -> EnvBase:
         import derbench
@@ -72,6 +73,8 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
             kwargs["scenarios"] = scenarios
         if cfg.attack_share is not None:
             kwargs["attack_share"] = cfg.attack_share
+        if cfg.regulator is not None:
+            kwargs["regulator"] = cfg.regulator
         return derbench.make_env(
             feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed,
             backend=cfg.backend, **kwargs,

@@ -62,10 +62,11 @@ RANGES = {
 
 EARLIER_MODEL = dict(
     monitor="ll", sensing="ll", vo_observer="channel", vo_frames=1, reward_terms="indicator",
-    windows="spread",
+    windows="spread", regulator="fixed",
 )
 """derbench's model before issue 8 (line-to-line sensing on IEEE 37, one VO observer per
-channel, the paper's reward read literally, profile windows spread over the profile):
+channel, the paper's reward read literally, profile windows spread over the profile, fixed
+regulator taps):
 ``make_env(..., **EARLIER_MODEL)``; its ARS normaliser had ``std_min=0``. docs/model.md, section 8."""
 
 
@@ -117,8 +118,16 @@ class EnvConfig:
     """Training range of the scenario's load scaling (evaluation: 1)."""
     pv_scale: tuple[float, float] = (0.9, 1.1)
     """Training range of the scenario's PV scaling (evaluation: 1)."""
+    regulator: Literal["control", "fixed"] | None = None
+    """'control': the manifest's regulator under time-mode tap control (PyCIGAR's IEEE 37
+    regulator circuits, data/ieee37busdata_regulator_attack/ieee37{,_b,_c}.dss: a three-phase
+    regulator whose RegControl senses phase a, b or c, drawn per training scenario; phase a
+    in the evaluation sets); 'fixed': fixed taps, one phase moved by up to ``tap_range``
+    steps in training (derbench's earlier model). None keeps the manifest's ('control' on
+    IEEE 37, 'fixed' on feeders without a [regulator_control])."""
     tap_range: int = 2
-    """Training: one random regulator phase moves by up to this many tap steps (0.625 %)."""
+    """regulator='fixed', training: one random regulator phase moves by up to this many tap
+    steps (0.625 %)."""
     load_level: float = 1.0
     """Multiplier of every load's profile (PyCIGAR's misc files: 'load scaling factor')."""
     pv_level: float = 1.0

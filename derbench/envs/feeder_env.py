@@ -105,13 +105,14 @@ class FeederEnv(EnvBase):
             raise ValueError(f"unknown task {task!r}; choose from {TASKS + ('none',)}")
         self.cfg = EnvConfig.from_overrides(config, **overrides)
         self.task, self.backend_name = task, backend
-        self.feeder = load_feeder(feeder)
+        self.feeder = load_feeder(feeder, self.cfg.regulator)
         self.n = math.prod(batch_size) if len(batch_size) else 1
         backend_obj = make_backend(backend, self.feeder, self.n, self.cfg, self.device)
         self.sim = FeederSimulator(self.feeder, backend_obj, self.cfg, device=self.device)
         self.sampler = ScenarioSampler(
             task=task, config=self.cfg, profile_length=self.sim.profile_length,
             default_taps=tuple(r.tap for r in self.feeder.regulators),
+            regulator_phases=len(rc.phases) if (rc := self.feeder.regulator_control) else 0,
         )
         self._prev_action = torch.zeros(self.n, ACT_DIM, device=self.device)
         self._vo_frames = torch.zeros(self.n, self.cfg.vo_frames, dtype=torch.float64, device=self.device)

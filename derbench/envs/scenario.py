@@ -1,10 +1,12 @@
 """Scenarios: what is randomised per rollout, drawn reproducibly from one integer seed.
 
 A scenario fixes the attack (type, compromised share), the profile window, load and PV
-scaling, the regulator taps and a seed for the randomness inside the episode (the defending
-inverters' 0..4 s delays). Training draws all of these at random (model-facts.md: shares
+scaling, the regulator (with tap control: the phase its control senses, PyCIGAR's three
+regulator circuits; with fixed taps: their positions) and a seed for the randomness inside
+the episode (the defending inverters' 0..4 s delays). Training draws all of these at random (model-facts.md: shares
 10..50 %, 10 profile start points); evaluation is a fixed set of 8 scenarios, shares
-{10, 20, 30, 40} % x 2 profile windows, nominal load and PV, default taps.
+{10, 20, 30, 40} % x 2 profile windows, nominal load and PV, default taps (controlled
+regulator: sensing phase a, PyCIGAR's evaluation circuit).
 
 Profile windows (``EnvConfig.windows``): PyCIGAR's (``pycigar/utils/attack_generator.py``)
 train on starts ``linspace(100, 11000, 10)`` and evaluate at 100 and 11000 s, i.e. on two of
@@ -34,8 +36,9 @@ class Scenario:
     profile_start: int  # first profile second (warm-up included)
     load_scale: float
     pv_scale: float
-    taps: tuple[int, ...]  # regulator positions, steps from neutral
+    taps: tuple[int, ...]  # regulator positions at reset, steps from neutral
     seed: int  # randomness inside the episode
+    regulator_phase: int = 0  # controlled regulator: which of its phases the control senses
 
     def __post_init__(self):
         if self.attack not in KINDS:
@@ -48,12 +51,14 @@ class ScenarioSampler:
     """Maps a scenario seed to a :class:`Scenario` for one feeder, task and config."""
 
     def __init__(
-        self, *, task: str, config: EnvConfig, profile_length: int, default_taps: tuple[int, ...]
+        self, *, task: str, config: EnvConfig, profile_length: int, default_taps: tuple[int, ...],
+        regulator_phases: int = 0,
     ):
         if task not in TASKS + ("none",):
             raise ValueError(f"unknown task {task!r}; choose from {TASKS}")
         self.task, self.config = task, config
         self.default_taps = tuple(default_taps)
+        self.regulator_phases = int(regulator_phases)  # 0: fixed taps; else the control's phases
         span = config.warmup_s + config.episode_s
         if span > profile_length:
             raise ValueError(
@@ -96,7 +101,10 @@ class ScenarioSampler:
         load_scale = float(rng.uniform(*cfg.load_scale))
         pv_scale = float(rng.uniform(*cfg.pv_scale))
         taps = list(self.default_taps)
-        if taps and cfg.tap_range > 0:
+        phase = 0
+        if self.regulator_phases:  # PyCIGAR draws one of its three regulator circuits
+            phase = int(rng.integers(self.regulator_phases))
+        elif taps and cfg.tap_range > 0:
             k = int(rng.integers(len(taps)))  # the regulator phase that moves
             taps[k] += int(rng.integers(-cfg.tap_range, cfg.tap_range + 1))
-        return Scenario(self.task, share, start, load_scale, pv_scale, tuple(taps), int(seed))
+        return Scenario(self.task, share, start, load_scale, pv_scale, tuple(taps), int(seed), phase)

@@ -7,7 +7,9 @@ flow and keeps its state. One simulated second:
 
 1. defending inverters whose delayed new setting is due switch their breakpoints;
 2. loads and available PV are read from the scenario's profile window;
-3. the backend solves the power flow with the inverters' present P/Q;
+3. the backend solves the power flow with the inverters' present P/Q; a regulator under
+   time-mode tap control samples its sensed voltage, and rows whose tap it moves are solved
+   again at the same second (OpenDSS's control iteration, ``derbench.grid.regulator``);
 4. monitored and sensed voltages -> VO per inverter (PyCIGAR) or per channel, VI per
    three-phase bus, inverter terminal voltages;
 5. the attack records the second and may (re)write the attacker breakpoints;
@@ -33,6 +35,7 @@ from derbench.envs.scenario import Scenario
 from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.feeder import Feeder
 from derbench.grid.profiles import derive_profiles
+from derbench.grid.regulator import TapControl
 
 INIT_ITERATIONS = 8  # damped power flows to find the static operating point before the warm-up
 Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
@@ -150,6 +153,11 @@ class FeederSimulator:
         self.switch_at = torch.zeros(n, n_inv, dtype=torch.long, device=device)
         self._switch_seconds = 0  # seconds left in which a delayed setting may still be due
         self.failed = torch.zeros(n, dtype=torch.bool, device=device)
+        rc = feeder.regulator_control
+        self.tap_control = None if rc is None else TapControl(rc, n, base_v=feeder.regulator_base_v, device=device)
+        if rc is not None:  # the node each row's control senses (its scenario's phase)
+            self._sense_nodes = torch.as_tensor(feeder.regulator_sense_nodes, device=device)
+            self.sense_node = self._sense_nodes[0].expand(n).clone()
         self.scenarios: list[Scenario | None] = [None] * n
         self.second_hooks: list[Callable[[TensorDict], None]] = []
         self.snap: dict = {}  # latest per-second quantities, [n, ...] each
@@ -163,13 +171,31 @@ class FeederSimulator:
         return load_kw, load_kw * self.load_q_ratio, self.pv_base * self.pv_shape[idx]
 
     def _solve(self, t: torch.Tensor, rows: torch.Tensor | None):
-        """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail."""
+        """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail;
+        with tap control, also the controlled regulator's sensed voltage (volts, [n])."""
         load_kw, load_kvar, p_avail = self._inputs(t)
         v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
-        parts = torch.view_as_real(v_nodes.to(self.device)).transpose(1, 2).reshape(2 * self.n, -1)
+        v_nodes = v_nodes.to(self.device)
+        parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
         re_im = (parts @ self.channel_matrix_t).view(self.n, 2, -1)  # real and imaginary parts
         vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
+        self._v_sensed = None if self.tap_control is None else v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1)
         return vmag, ok.to(self.device), p_avail
+
+    def _regulate(self, active: torch.Tensor, vmag: torch.Tensor, ok: torch.Tensor):
+        """Tap control after this second's solve of the ``active`` rows: sample, run the due
+        actions, solve the rows whose tap moved again at the same second and sample them once
+        more (OpenDSS's control iteration). Returns the channel magnitudes and converged flags."""
+        ctl, on = self.tap_control, active & ok
+        ctl.sample(self.t, self._v_sensed, on)
+        moved = ctl.act(self.t, on)
+        if not bool(moved.any()):
+            return vmag, ok
+        rows = moved.nonzero().flatten()
+        self.backend.set_taps(rows.cpu(), ctl.tap[rows].view(-1, 1).cpu())
+        vmag2, ok2, _ = self._solve(self.t, rows.cpu())
+        ctl.sample(self.t, self._v_sensed, moved & ok2)
+        return _where(moved, vmag2, vmag), torch.where(moved, ok2, ok)
 
     def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
         """Start ``rows`` on ``scenarios``: static operating point, then the warm-up."""
@@ -185,7 +211,12 @@ class FeederSimulator:
         self.pv_base[rows] = self.pv_peak * (cfg.pv_level * col("pv_scale", torch.float64)).view(-1, 1)
         self.s_rated[rows] = cfg.sbar_ratio * self.pv_base[rows]
         if len(self.feeder.regulators):
-            self.backend.set_taps(rows.cpu(), torch.tensor([s.taps for s in scenarios], dtype=torch.long))
+            taps = torch.tensor([s.taps for s in scenarios], dtype=torch.long)
+            self.backend.set_taps(rows.cpu(), taps)
+            if self.tap_control is not None:
+                self.tap_control.reset(rows, taps[:, 0])
+                phase = torch.tensor([s.regulator_phase for s in scenarios], device=dev)
+                self.sense_node[rows] = self._sense_nodes[phase]
         # The solver starts from the feeder's base case, not from the row's last solve, so the
         # episode is a pure function of its scenario (whichever row or process runs it).
         self.backend.reset(rows.cpu())
@@ -289,6 +320,8 @@ class FeederSimulator:
                 self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
                 self._switch_seconds -= 1
             vmag, ok, p_avail = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
+            if self.tap_control is not None:
+                vmag, ok = self._regulate(active, vmag, ok)
             if not bool(ok.all()):
                 newly_failed = active & ~ok
                 converged &= ~newly_failed
@@ -400,6 +433,7 @@ class FeederSimulator:
                 "inv_p_set": -bank.u_p,  # the curves' active-power setpoints, before H_o
                 "p_avail": snap["p_avail"],
                 "attack_active": self.attack.active(self.t),
+                **({} if self.tap_control is None else {"reg_tap": self.tap_control.tap.clone()}),
             },
             batch_size=[self.n],
         )

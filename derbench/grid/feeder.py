@@ -84,7 +84,7 @@ def compile_circuit(ctx, manifest: Manifest) -> None:
     ctx.Basic.AllowChangeDir(False)
     _dss_call(ctx, "clear", manifest.name)
     _dss_call(ctx, f'compile "{manifest.master}"', f"feeder {manifest.name}")
-    for cmd in manifest.commands:
+    for cmd in manifest.circuit_commands:
         _dss_call(ctx, cmd, f"feeder {manifest.name} manifest command")
     if manifest.source_pu is not None:
         ctx.Vsources.First()
@@ -106,7 +106,7 @@ def compile_circuit(ctx, manifest: Manifest) -> None:
             f"Conn={conn} Model=1 kV={ctx.Loads.kV()} kW=0 kvar=0 vminpu=0.8 vmaxpu=1.2",
             f"feeder {manifest.name}",
         )
-    for reg in manifest.regulators:
+    for reg in manifest.tap_regulators:
         set_tap(ctx, reg.transformer, reg.winding, reg.tap)
     ctx.Solution.Solve()
     if not ctx.Solution.Converged():
@@ -191,7 +191,17 @@ class Feeder:
         self.source_pu = manifest.source_pu
         self.edges = self._edges(ctx)
         self.bus_xy = self._coords()
-        self.regulators = manifest.regulators
+        self.regulators = manifest.tap_regulators
+        self.regulator_control = manifest.regulator_control if manifest.regulator == "control" else None
+        if self.regulator_control is not None:
+            rc = self.regulator_control
+            # The sensed node of each phase the control may watch, and the controlled
+            # winding's base voltage (OpenDSS's BoostNeeded is in pu of it).
+            self.regulator_sense_nodes = [self._node_index[f"{rc.bus}.{'abc'.index(p) + 1}"] for p in rc.phases]
+            ctx.Transformers.Name(rc.transformer)
+            ctx.Transformers.Wdg(rc.winding)
+            wye = not ctx.Transformers.IsDelta() and ctx.CktElement.NumPhases() > 1
+            self.regulator_base_v = ctx.Transformers.kV() * 1000.0 / (math.sqrt(3.0) if wye else 1.0)
 
     # -- voltage layouts -----------------------------------------------------------------
     def layout(self, monitor: str, sensing: str) -> VoltageLayout:
@@ -318,7 +328,13 @@ class Feeder:
         )
 
 
+def load_feeder(name: str, regulator: str | None = None) -> Feeder:
+    """The feeder called ``name`` (or a manifest path), compiled once per process;
+    ``regulator``: "control" or "fixed" (:meth:`Manifest.with_regulator`), None the manifest's."""
+    manifest = load_manifest(name)
+    return _feeder(name, manifest.with_regulator(regulator).regulator)
+
+
 @lru_cache(maxsize=8)
-def load_feeder(name: str) -> Feeder:
-    """The feeder called ``name`` (or a manifest path), compiled once per process."""
-    return Feeder(load_manifest(name))
+def _feeder(name: str, regulator: str) -> Feeder:
+    return Feeder(load_manifest(name).with_regulator(regulator))

@@ -3,14 +3,15 @@
 A manifest (``feeders/<name>.toml``) names the master DSS file, the commands run after it
 compiles (fixed regulator taps, control mode), which loads get a PV inverter and on which
 phase, which voltages are monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading,
-on every feeder; line-to-line is a variant), the bus-coordinate file and the regulators whose tap a scenario may move.
+on every feeder; line-to-line is a variant), the bus-coordinate file, the regulators whose tap a scenario may move
+and, where the feeder has one, a regulator under time-mode tap control (``[regulator_control]``).
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 PHASES = ("a", "b", "c", "abc")
@@ -40,6 +41,33 @@ class RegulatorSpec:
     tap: int = 0  # default position in steps of 0.625 %
 
 
+REGULATOR_MODES = ("control", "fixed")
+
+
+@dataclass(frozen=True)
+class RegControlSpec:
+    """A ganged regulator whose taps a time-mode RegControl moves inside the episode.
+
+    Settings as OpenDSS's RegControl reads them: ``vreg`` and ``band`` in volts on the PT
+    secondary, ``delay_s`` before the first tap of an excursion, ``tap_delay_s`` between
+    the following ones. ``bus`` is the regulated bus; a scenario picks which of its nodes
+    (``phases``) the control senses. ``commands`` install the regulator in the circuit.
+    """
+
+    transformer: str
+    bus: str
+    vreg: float
+    band: float
+    ptratio: float
+    winding: int = 2
+    delay_s: float = 15.0
+    tap_delay_s: float = 30.0
+    tap: int = 0  # position at reset, steps of 0.625 %
+    max_tap_change: int = 16  # OpenDSS MaxTapChange; 0 freezes the tap
+    phases: tuple[str, ...] = ("a", "b", "c")
+    commands: tuple[str, ...] = ()
+
+
 @dataclass(frozen=True)
 class Manifest:
     name: str
@@ -53,6 +81,38 @@ class Manifest:
     commands: tuple[str, ...]
     inverters: tuple[InverterSpec, ...]
     regulators: tuple[RegulatorSpec, ...] = field(default=())
+    regulator_control: RegControlSpec | None = None
+    regulator: str = "fixed"  # "control": the [regulator_control] regulator; "fixed": ``regulators``
+
+    def with_regulator(self, mode: str | None) -> Manifest:
+        """This feeder with its regulator under time-mode control or with fixed taps (None:
+        the manifest's own choice)."""
+        mode = mode or self.regulator
+        if mode not in REGULATOR_MODES:
+            raise ValueError(f"regulator must be one of {REGULATOR_MODES}, got {mode!r}")
+        if mode == self.regulator:
+            return self
+        if mode == "fixed":
+            return replace(self, regulator="fixed")
+        rc = self.regulator_control
+        if rc is None:
+            raise ValueError(f"feeder {self.name} has no [regulator_control]; use regulator='fixed'")
+        return replace(self, regulator="control")
+
+    @property
+    def circuit_commands(self) -> tuple[str, ...]:
+        """Commands run after the master file: the manifest's, then the controlled regulator's."""
+        if self.regulator == "control":
+            return self.commands + self.regulator_control.commands
+        return self.commands
+
+    @property
+    def tap_regulators(self) -> tuple[RegulatorSpec, ...]:
+        """The regulators whose taps the backends set: the controlled one, or the fixed ones."""
+        if self.regulator == "control":
+            rc = self.regulator_control
+            return (RegulatorSpec(rc.transformer, rc.winding, "abc", rc.tap),)
+        return self.regulators
 
     @property
     def loads(self) -> tuple[str, ...]:
@@ -113,6 +173,10 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
     for reg in regulators:
         if reg.phase not in PHASES:
             raise ValueError(f"manifest {path}: regulator {reg.transformer!r} has phase {reg.phase!r}")
+    control = _regulator_control(raw.get("regulator_control"), path)
+    mode = str(raw.get("regulator", "control" if control else "fixed"))
+    if mode not in REGULATOR_MODES or (mode == "control" and control is None):
+        raise ValueError(f"manifest {path}: regulator must be 'fixed' or, with [regulator_control], 'control'")
     return Manifest(
         name=str(raw.get("name", path.stem)),
         title=str(raw.get("title", path.stem)),
@@ -125,4 +189,34 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
         commands=tuple(raw.get("commands", [])),
         inverters=tuple(inverters),
         regulators=regulators,
+        regulator_control=control,
+        regulator=mode,
     )
+
+
+def _regulator_control(raw: dict | None, path: Path) -> RegControlSpec | None:
+    if raw is None:
+        return None
+    known = {f.name for f in fields(RegControlSpec)}
+    unknown = set(raw) - known
+    if unknown:
+        raise ValueError(f"manifest {path}: [regulator_control] has unknown keys {sorted(unknown)}")
+    try:
+        spec = RegControlSpec(
+            transformer=str(raw["transformer"]).lower(), bus=str(raw["bus"]).lower(),
+            vreg=float(raw["vreg"]), band=float(raw["band"]), ptratio=float(raw["ptratio"]),
+            winding=int(raw.get("winding", 2)), delay_s=float(raw.get("delay_s", 15.0)),
+            tap_delay_s=float(raw.get("tap_delay_s", 30.0)), tap=int(raw.get("tap", 0)),
+            max_tap_change=int(raw.get("max_tap_change", 16)),
+            phases=tuple(str(p) for p in raw.get("phases", ("a", "b", "c"))),
+            commands=tuple(str(c) for c in raw.get("commands", ())),
+        )
+    except KeyError as err:
+        raise ValueError(f"manifest {path}: [regulator_control] lacks {err.args[0]!r}") from err
+    if not spec.phases or any(p not in ("a", "b", "c") for p in spec.phases):
+        raise ValueError(f"manifest {path}: [regulator_control] phases must be among a, b, c")
+    if min(spec.vreg, spec.band, spec.ptratio) <= 0 or min(spec.delay_s, spec.tap_delay_s) < 0:
+        raise ValueError(f"manifest {path}: [regulator_control] needs vreg, band, ptratio > 0 and delays >= 0")
+    if not -16 <= spec.tap <= 16 or spec.max_tap_change < 0:
+        raise ValueError(f"manifest {path}: [regulator_control] tap must be in [-16, 16], max_tap_change >= 0")
+    return spec

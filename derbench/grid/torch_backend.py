@@ -16,11 +16,16 @@ relative change of a branch voltage is at most ``tolerance`` (OpenDSS's criterio
 node voltage follows as ``V = V0 - X J`` (``X = Y^-1 D^T``). It warm-starts from each
 scenario's last converged solution. ``docs/powerflow.md`` has the equations and their sources.
 
-Regulators: taps are fixed inside an episode (``set_taps`` at reset). A scenario whose taps
-differ from the manifest's gets an exact low-rank correction of the default network
+Regulators with fixed taps (``set_taps`` at reset): a scenario whose taps differ from the
+manifest's gets an exact low-rank correction of the default network
 (:func:`derbench.grid.ybus.tap_update`: ``Y`` re-extracted from OpenDSS once per distinct
 setting, the change applied per scenario with the Woodbury identity), so scenarios with
-different taps still run in one batch.
+different taps still run in one batch. A regulator under tap control (one ganged regulator,
+at most 33 settings, taps moving inside the episode) gets one exact network per setting
+instead: IEEE 37's near-ideal regulator (XHL 0.01 %) makes the Woodbury system too
+ill-conditioned (condition ~1e12, errors up to 2e-6 pu). Each row then carries its setting's
+``Zb`` and ``X`` (``[n, Nb, Nb]``, ``[n, Nb, N]``; IEEE 37: Nb = 32) and iterates with a
+batched matrix product, so a row's bits never depend on the settings of the other rows.
 """
 
 from __future__ import annotations
@@ -107,6 +112,13 @@ class TorchBackend(PowerFlowBackend):
         self._net = _Network(reduced, device=dev, cdtype=self.cdtype)
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
+        # Tap control: one exact network per setting, and each row's copy of its matrices.
+        self._nets = None
+        if feeder.regulator_control is not None:
+            self._nets = {ex.default_taps: self._net}
+            net = self._net
+            self._row_net = {k: getattr(net, k).expand(n, *getattr(net, k).shape).clone()
+                             for k in ("u0", "neg_zbt", "xt", "v0_64")}
 
         # State: the last converged solution of every row (initially OpenDSS's base case) and
         # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
@@ -135,11 +147,25 @@ class TorchBackend(PowerFlowBackend):
                 self._updates[taps] = (c(up.k.T), c(up.u0).to(self.cdtype), c(up.v0))
         return self._updates[taps]
 
+    def _network(self, taps: tuple[int, ...]) -> _Network:
+        """The exact network of a tap setting (tap control; cached)."""
+        if taps not in self._nets:
+            y, v0 = self._extractor.network(taps)
+            reduced = reduce_network(y, v0, self.loads, self._extractor.regulator_nodes)
+            self._nets[taps] = _Network(reduced, device=self.device, cdtype=self.cdtype)
+        return self._nets[taps]
+
     def set_taps(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
         regs = self.feeder.regulators
         if taps.shape != (len(rows), len(regs)):
             raise ValueError(f"taps must have shape {(len(rows), len(regs))}, got {tuple(taps.shape)}")
         settings = [tuple(int(t) for t in row) for row in taps.tolist()]
+        if self._nets is not None:
+            for r, setting in zip(rows.tolist(), settings, strict=True):
+                net = self._network(setting)
+                for k, store in self._row_net.items():
+                    store[r] = getattr(net, k)
+            return
         default = self._extractor.default_taps
         if self._row_taps is None:
             if all(s == default for s in settings):
@@ -174,10 +200,10 @@ class TorchBackend(PowerFlowBackend):
 
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
-        dev, net = self.device, self._net
-        power = torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1).to(dev, self.dtype)
+        power = torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1).to(self.device, self.dtype)
         if rows is not None and len(rows) == self.n and bool((rows.cpu() == self._arange_cpu).all()):
             rows = None  # every row, in order: no gathers and scatters
+        dev, net = self.device, self._net
         whole = rows is None
         if not whole:
             rows = rows.to(dev)
@@ -187,12 +213,23 @@ class TorchBackend(PowerFlowBackend):
         taps = self._row_taps
         if taps is not None:
             state += taps
+        elif self._nets is not None:  # per-row networks (tap control)
+            state += [self._row_net[k] for k in ("u0", "neg_zbt", "xt", "v0_64")]
         if not whole:
             state = [x.index_select(0, rows) for x in state]
         u, tables, lo, hi = state[:4]
-        k_t, u0, v0 = state[4:] if taps is not None else (None, net.u0, net.v0_64)
-        ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t)
-        drop = j @ net.xt
+        k_t, zbt, xt = None, None, None
+        if taps is not None:
+            k_t, u0, v0 = state[4:]
+        elif self._nets is not None:
+            u0, zbt, xt, v0 = state[4:]
+        else:
+            u0, v0 = net.u0, net.v0_64
+        ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt)
+        if xt is None:
+            drop = j @ net.xt
+        else:
+            drop = torch.bmm(j.unsqueeze(1), xt).squeeze(1)
         if k_t is not None:
             drop = drop - self._tap_term(j, k_t, net.zs_t)
         v = v0 - drop.to(torch.complex128)
@@ -208,11 +245,12 @@ class TorchBackend(PowerFlowBackend):
             converged[self._arange[~ok] if whole else rows[~ok]] = False
         return self._v, converged  # (never written in place afterwards)
 
-    def _iterate(self, u, w, tables, lo, hi, u0, k_t):
+    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None):
         """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
         ``w``, starting with the coefficient ``tables`` valid for ``|u|`` in ``(lo, hi]``;
         ``u0``: no-load branch voltages (``[Nb]``, or ``[b, Nb]`` with per-row taps), ``k_t``:
-        the per-row tap corrections (``[b, m, m]``) or None.
+        the per-row tap corrections (``[b, m, m]``) or None, ``zbt``: per-row ``-Zb^T``
+        (``[b, Nb, Nb]``, tap control) or None for the shared network.
 
         Every iterate is checked against its rows' validity intervals; where a load changed
         region, that row's tables are re-read at the new iterate before the next step, so each
@@ -235,6 +273,8 @@ class TorchBackend(PowerFlowBackend):
             st["u0"] = u0
         if k_t is not None:
             st["k_t"] = k_t
+        if zbt is not None:
+            st["zbt"] = zbt
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
@@ -251,7 +291,10 @@ class TorchBackend(PowerFlowBackend):
             inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
             y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
             j = torch.complex(y[:, 0], y[:, 1]) * u
-            new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
+            if zbt is None:
+                new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
+            else:
+                new = st["u0"] + torch.bmm(j.unsqueeze(1), st["zbt"]).squeeze(1)
             if k_t is not None:  # + P K Q J, row-wise
                 new = new + self._tap_term(j, st["k_t"], net.p_t)
             step = new - u

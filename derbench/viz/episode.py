@@ -275,7 +275,9 @@ class EpisodeStream:
             f"* attack: **{sc.get('attack')}**, compromised share **{100 * sc.get('share', 0):.0f} %**, "
             f"from {cfg.attack_start_s} s to {end}",
             f"* scenario seed {sc.get('seed')}, profile start {sc.get('profile_start')} s, "
-            f"load x{sc.get('load_scale', 1):.2f}, PV x{sc.get('pv_scale', 1):.2f}, taps {tuple(sc.get('taps', ()))}",
+            f"load x{sc.get('load_scale', 1):.2f}, PV x{sc.get('pv_scale', 1):.2f}, "
+            + (f"regulator control senses phase {'abc'[sc.get('regulator_phase', 0)]}, tap {tuple(sc.get('taps', ()))} at reset"
+               if self.feeder.regulator_control is not None else f"taps {tuple(sc.get('taps', ()))}"),
             f"* {cfg.episode_s} s per episode, one decision every {cfg.step_s} s",
         ])
 

@@ -15,19 +15,26 @@ def constant_policy(offsets):
     return policy
 
 
+# The inverter and attack physics below run on the feeder with its regulator holding still
+# (regulator='fixed', the tests' model before the tap control of issue 8 item 5): a tap
+# staircase would add its own voltage steps. The controlled regulator is tested at the end
+# of this file and against OpenDSS's RegControl in tests/grid/test_regulator.py.
+FIXED = dict(regulator="fixed")
+
+
 @pytest.fixture(scope="module")
 def oscillation_30():
     # 8 episodes = the evaluation set's two profile windows (x4 delay seeds), run as one batch
-    return evaluate(None, feeder="ieee37", task="oscillation", attack_share=0.3, episodes=8, seed=0)
+    return evaluate(None, feeder="ieee37", task="oscillation", attack_share=0.3, episodes=8, seed=0, **FIXED)
 
 
 @pytest.fixture(scope="module")
 def imbalance_30():
-    return evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0)
+    return evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0, **FIXED)
 
 
 def test_steady_feeder_settles_without_oscillation():
-    env = make_env(feeder="ieee37", task="none", batch_size=(1,), seed=0, freeze_profile=True)
+    env = make_env(feeder="ieee37", task="none", batch_size=(1,), seed=0, freeze_profile=True, **FIXED)
     ro = rollout(env, None, torch.tensor([3]))
     v = ro.trace["v"][0]  # [T, channels]
     step = (v[1:] - v[:-1]).abs().amax(dim=-1)
@@ -66,7 +73,7 @@ def test_counter_offset_acts_on_the_physics(imbalance_30):
     # must lower the imbalance: the action channel reaches the power flow.
     countered = evaluate(
         constant_policy([0.05, -0.05, 0.05]), feeder="ieee37", task="imbalance",
-        attack_share=0.3, episodes=8, seed=0,
+        attack_share=0.3, episodes=8, seed=0, **FIXED,
     )
     assert countered.summary["vi_attack_max"] < 0.8 * imbalance_30.summary["vi_attack_max"]
     assert countered.summary["vi_attack_mean"] < 0.7 * imbalance_30.summary["vi_attack_mean"]
@@ -103,3 +110,31 @@ def test_the_earlier_model_stays_available_as_a_named_variant():
     r = evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0,
                  **EARLIER_MODEL)
     assert r.summary["vi_attack_max"] == pytest.approx(0.0220, abs=5e-4)
+
+
+# -- the default model: PyCIGAR's regulator under time-mode tap control --------------------
+
+
+def test_controlled_regulator_walks_to_its_band_and_the_feeder_then_settles():
+    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, freeze_profile=True)
+    ro = rollout(env, None, torch.tensor([3, 3]), trace_keys=("v", "reg_tap", "vo_worst"))
+    taps = ro.trace["reg_tap"]  # [2, T]: the same scenario in both rows
+    moves = (taps[0, 1:] != taps[0, :-1]).nonzero().flatten()
+    assert taps[0, 0] < 16 and len(moves) >= 2  # down from 16 during warm-up and episode
+    gaps = moves[1:] - moves[:-1]
+    # one tap per tap_delay_s (30 s) while taps are pending; a new excursion waits delay_s (15 s)
+    assert ((gaps >= 15) & (gaps <= 30)).all() and (gaps == 30).float().mean() > 0.5
+    assert torch.equal(taps[0], taps[1])
+    v = ro.trace["v"][0]
+    step = (v[1:] - v[:-1]).abs().amax(dim=-1)
+    last = int(moves[-1]) + 2
+    assert step[last + 50:].max() < 1e-5, "voltages keep moving once the taps stand still"
+    assert 0.9 < v.min() and v.max() < 1.1
+
+
+def test_undefended_imbalance_at_the_default_model_is_the_papers_size():
+    # Issue 8: worst VI 2.5-3.5 % (paper ~3 %) with the undefended 30 % imbalance attack
+    r = evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=8, seed=0)
+    assert 0.025 <= r.summary["vi_attack_max"] <= 0.035
+    assert r.summary["vi_steady_max"] >= 0.025
+    assert r.summary["vi_attack_max"] > 1.5 * r.summary["vi_pre_max"]

@@ -72,14 +72,17 @@ def test_no_defence_row_is_the_evaluation_episode(recorded):
     res, _ = recorded
     ev = evaluate(None, feeder="ieee37", task="imbalance", attack_share=0.3, episodes=1, seed=3, **SHORT)
     got = res.traces[0].metrics
+    # A batch of 2 rows against 1: the matrix products' blocking differs in the last bits
+    # (~1e-13 pu), which OpenDSS's solve with IEEE 37's near-ideal controlled regulator
+    # (XHL 0.01 %, an ill-conditioned Y) amplifies to ~1e-9 pu on this smooth episode; with
+    # regulator='fixed' the two agree to 6e-13, and on the torch backend bit for bit.
     for key in ("vi_pre_max", "vi_attack_max", "vo_attack_max", "reward"):
-        assert got[key] == pytest.approx(ev.episodes[0][key], rel=1e-9)
-    # and the streamed seconds are the evaluation's trace (a batch of 2 rows against 1: the
-    # matrix products' blocking differs in the last bits, ~1e-13 pu on this smooth episode)
+        assert got[key] == pytest.approx(ev.episodes[0][key], rel=1e-7)
+    # and the streamed seconds are the evaluation's trace
     tr = ev.rollout.trace[0]
-    np.testing.assert_allclose(res.traces[0].vi_worst, tr["vi_worst"].numpy(), rtol=1e-9)
-    np.testing.assert_allclose(res.traces[0].v_worst_bus, tr["v_worst_bus"].numpy(), rtol=1e-9)
-    np.testing.assert_allclose(res.traces[0].q_att, tr["q_att"].numpy(), rtol=1e-9)
+    np.testing.assert_allclose(res.traces[0].vi_worst, tr["vi_worst"].numpy(), rtol=1e-7)
+    np.testing.assert_allclose(res.traces[0].v_worst_bus, tr["v_worst_bus"].numpy(), rtol=1e-7)
+    np.testing.assert_allclose(res.traces[0].q_att, tr["q_att"].numpy(), rtol=1e-7, atol=1e-5)  # kvar
 
 
 def test_load_traces_round_trip(recorded):
