@@ -94,8 +94,7 @@ class Manifest:
             return self
         if mode == "fixed":
             return replace(self, regulator="fixed")
-        rc = self.regulator_control
-        if rc is None:
+        if self.regulator_control is None:
             raise ValueError(f"feeder {self.name} has no [regulator_control]; use regulator='fixed'")
         return replace(self, regulator="control")
 

@@ -150,3 +150,21 @@ def test_evaluation_reports_a_scenario_whose_first_power_flow_fails():
     # (strict JSON), no longer a free 0.0 and NaN.
     assert r.episodes[0]["reward"] == -r.config.get("failure_penalty", 500.0)
     assert r.episodes[0]["vo_attack_max"] is None
+
+
+def test_scenarios_draw_the_regulator_variant_reproducibly():
+    ctl = make_env(feeder="ieee37", task="imbalance", seed=0)
+    fixed = make_env(feeder="ieee37", task="imbalance", seed=0, regulator="fixed")
+    draws = [ctl.sampler(s) for s in range(60)]
+    assert draws == [ctl.sampler(s) for s in range(60)]
+    # PyCIGAR draws one of its three regulator circuits per training scenario
+    assert {d.regulator_phase for d in draws} == {0, 1, 2} and {d.taps for d in draws} == {(16,)}
+    # fixed taps: one phase moved by up to tap_range steps, the sensed phase unused
+    moved = {d.taps for d in (fixed.sampler(s) for s in range(60))}
+    assert len(moved) > 3 and all(abs(a) <= 2 and abs(c) <= 2 for a, c in moved)
+    assert {fixed.sampler(s).regulator_phase for s in range(60)} == {0}
+    # the evaluation set senses phase a, PyCIGAR's evaluation circuit
+    assert {s.regulator_phase for s in ctl.sampler.evaluation_set()} == {0}
+    # the other draws are the same in both variants
+    f0 = fixed.sampler(5)
+    assert (draws[5].share, draws[5].profile_start, draws[5].load_scale) == (f0.share, f0.profile_start, f0.load_scale)

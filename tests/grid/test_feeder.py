@@ -131,3 +131,29 @@ def test_profiles_are_reproducible_and_normalised():
     assert np.abs(np.diff(a.load, axis=1)).max() < 0.05  # no seams: 1 s steps stay small
     other = derive_profiles("ieee123", 30)
     assert not np.array_equal(a.load, other.load)  # seeded by feeder name
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda t: t.replace("vreg = 138.0\n", ""), "lacks 'vreg'"),
+        (lambda t: t.replace("vreg = 138.0", "vreg = 138.0\nvregg = 1"), "unknown keys"),
+        (lambda t: t.replace('phases = ["a", "b", "c"]', 'phases = ["a", "d"]'), "phases"),
+        (lambda t: t.replace("tap = 16\nmax", "tap = 17\nmax"), "tap must be"),
+    ],
+)
+def test_a_bad_regulator_control_section_is_refused(tmp_path, edit, match):
+    path = _copy_feeder(tmp_path, manifest_edit=edit)
+    with pytest.raises(ValueError, match=match):
+        load_manifest(path)
+
+
+def test_the_regulator_variants_compile_their_own_circuits():
+    ctl, fixed = load_feeder("ieee37"), load_feeder("ieee37", "fixed")
+    assert ctl.manifest.regulator == "control" and [r.transformer for r in ctl.regulators] == ["reg2"]
+    assert [r.transformer for r in fixed.regulators] == ["reg1a", "reg1c"] and fixed.regulator_control is None
+    assert ctl.node_names == fixed.node_names
+    assert [ctl.node_names[i] for i in ctl.regulator_sense_nodes] == ["799r.1", "799r.2", "799r.3"]
+    assert ctl.regulator_base_v == pytest.approx(2771.28129 / 3**0.5)  # wye winding of 2.77 kV
+    with pytest.raises(ValueError, match="no \\[regulator_control\\]"):
+        load_feeder("ieee13", "control")

@@ -211,3 +211,18 @@ def test_adam_ars_mitigates_the_oscillation_attack_by_80_percent(tmp_path_factor
     cut_mean = _cut(rec.final["vo_attack_mean"], base["vo_attack_mean"])
     print(f"VO attack-window mean cut after 40 epochs: {cut_mean:.1f} % ({rec.train_wall_s:.0f} s training)")
     assert cut_mean >= 80.0
+
+
+def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios_at_the_default_model(tmp_path_factory):
+    """The same on the default model, PyCIGAR's regulator under tap control (sensed phase
+    drawn per scenario; the generalisation scenarios draw it too): the short-budget linear
+    Adam-ARS oscillation policy earns more reward than no defence there and cuts the VO."""
+    cfg = paper_config("adam-ars", "oscillation", epochs=OSC_EPOCHS, eval_every=0, checkpoint_every=0, seed=0)
+    assert cfg.regulator is None
+    rec = train_and_evaluate(cfg, out_dir=tmp_path_factory.mktemp("default_model"), eval_seed=TEST_EVAL_SEED)
+    base = no_defense("ieee37", "oscillation", eval_seed=TEST_EVAL_SEED)["suites"]["generalisation"]
+    gen = rec.suites["generalisation"]
+    assert math.isclose(rec.initial_suites["generalisation"]["reward"], base["reward"], rel_tol=1e-6)
+    cut = _cut(gen["vo_attack_mean"], base["vo_attack_mean"])
+    print(f"default model: generalisation reward {base['reward']:.1f} -> {gen['reward']:.1f}, VO cut {cut:.1f} %")
+    assert gen["converged"] and gen["reward"] > base["reward"] and cut > 10.0
