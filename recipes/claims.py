@@ -55,7 +55,8 @@ def run(args) -> None:
     budget = Budget("claims", epochs={args.algo: args.epochs}, eval_every=args.eval_every)
     for seed in parse_seeds(args.seeds):
         cfg = budget_config(args.algo, args.task, budget, seed=seed, backend=args.backend,
-                            preset=args.preset)
+                            preset=args.preset,
+                            overrides={"regulator": args.regulator} if args.regulator else None)
         out = args.out / "runs" / f"{args.preset}_{args.algo}_{args.task}_s{seed}"
         rec = train_and_evaluate(cfg, out_dir=out, eval_seed=EVAL_SEED)
         print(f"{args.preset} {args.algo} {args.task} seed {seed}: eval reward "
@@ -161,8 +162,11 @@ def _claims_table(g: dict, base: dict) -> list[str]:
 
 def report(args) -> None:
     groups = _records(args.out)
-    backend = next(iter(groups.values()))[0].config["backend"] if groups else "opendss"
-    base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend)
+    first = next(iter(groups.values()))[0].config if groups else {}
+    backend, regulator = first.get("backend", "opendss"), first.get("regulator")
+    if any(r.config.get("regulator") != regulator for recs in groups.values() for r in recs):
+        raise SystemExit(f"{args.out}: runs on different regulator models; report each folder alone")
+    base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend, regulator=regulator)
             for task in sorted({k[2] for k in groups})}
     g = {f"{p}/{a}/{t}": _group(recs, base[t]) for (p, a, t), recs in sorted(groups.items())}
     lines = [f"Backend `{backend}`. Cuts are against no defence on the same episodes; the attacked "
@@ -220,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--epochs", type=int, required=True)
     r.add_argument("--eval-every", type=int, default=5)
     r.add_argument("--backend", choices=("opendss", "torch"), default="torch")
+    r.add_argument("--regulator", choices=("control", "fixed"), default=None,
+                   help="the env's regulator (default: the feeder's, 'control' on IEEE 37)")
     p = sub.add_parser("report", help="claims.md / claims.json / leaderboard_<preset>.md from OUT/runs")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--figures", type=Path, default=None, help="also draw Fig. 5 (fig5_convergence.png/.csv) here")
