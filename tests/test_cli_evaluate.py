@@ -18,7 +18,19 @@ def test_evaluate_writes_per_episode_and_summary_metrics(tmp_path, capsys):
         assert key in data["episodes"][0]
     assert data["summary"]["vi_attack_max"] > data["summary"]["vi_pre_max"]
     assert data["config"]["attack_share"] == 0.3 and data["config"]["policy"] == "none"
+    assert data["config"]["regulator"] == "control"  # IEEE 37's default
     assert "VI att max" in capsys.readouterr().out
+
+
+def test_evaluate_runs_the_fixed_tap_variant_on_request(tmp_path):
+    paths = {reg: tmp_path / f"{reg}.json" for reg in ("control", "fixed")}
+    for reg, path in paths.items():
+        assert main(["evaluate", "--task", "imbalance", "--attack", "0.3", "--episodes", "1",
+                     "--regulator", reg, "--out", str(path)]) == 0
+    data = {reg: json.loads(path.read_text()) for reg, path in paths.items()}
+    assert data["fixed"]["config"]["regulator"] == "fixed"
+    # the wye regulator holds one phase to ground: the feeder is unbalanced before the attack
+    assert data["control"]["summary"]["vi_pre_max"] > 1.3 * data["fixed"]["summary"]["vi_pre_max"]  # 1.28 vs 0.88 %
 
 
 @pytest.mark.parametrize(

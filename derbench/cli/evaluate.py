@@ -13,6 +13,9 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=episodes_arg, default=8,
                    help=f"episodes, run as one batch (1..{EPISODES_MAX}, default 8)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
+    p.add_argument("--regulator", default=None, choices=("control", "fixed"),
+                   help="the feeder's regulator: time-mode tap control or fixed taps (default: the "
+                        "feeder's, 'control' on IEEE 37)")
     p.set_defaults(func=run)
 
 
@@ -25,6 +28,7 @@ def run(args) -> int:
     result = evaluate(
         policy, feeder=args.feeder, task=args.task, attack_share=args.attack,
         episodes=args.episodes, seed=args.seed, scenarios=args.scenarios, backend=args.backend,
+        **({} if args.regulator is None else {"regulator": args.regulator}),
     )
     result.config["policy"] = args.policy
     print(format_table([(args.policy if len(args.policy) < 24 else "policy", result.summary)]))
