@@ -662,8 +662,8 @@ def _run_leaderboard(
         path = out_dir / f"baseline_{task}.json"
         cached = _read_json(path) if path.is_file() else None
         cached = cached if isinstance(cached, dict) else None  # torn or foreign: recompute
-        fields = ("eval_seed", "feeder", "backend", "regulator", "version")
-        key = tuple(cached.get(k) for k in fields) if cached else None
+        key_fields = ("eval_seed", "feeder", "backend", "regulator", "version")
+        key = tuple(cached.get(k) for k in key_fields) if cached else None
         if key == (eval_seed, feeder, backend, regulator, RECORD_VERSION):
             baselines[task] = cached["summary"]
         else:
