@@ -387,12 +387,9 @@ def _train_and_evaluate(
 
 
 def _evaluate(policy, cfg: TrainConfig, eval_seed: int):
-    kwargs = {} if cfg.attack_share is None else {"attack_share": cfg.attack_share}
-    if cfg.regulator is not None:
-        kwargs["regulator"] = cfg.regulator
     return evaluate(
         policy, feeder=cfg.feeder, task=cfg.task, episodes=8, seed=eval_seed,
-        backend=cfg.backend, **kwargs,
+        backend=cfg.backend, **cfg.env_overrides(),
     )
 
 
@@ -654,11 +651,10 @@ def _run_leaderboard(
     t0 = time.perf_counter()
     load_start = os.getloadavg()
     baselines: dict[str, dict] = {}
-    # the baselines run on the regulator the runs' configs name
-    named = [o.split("=", 1) for o in overrides or () if o.partition("=")[0].strip() == "regulator"]
-    regulator = named[-1][1].strip() if named else None
-    regulator = None if regulator in (None, "", "None", "none") else regulator
     for task in tasks:
+        # the baseline runs on the regulator the runs' configs name (parsed as theirs are)
+        regulator = budget_config(algos[0], task, budget, feeder=feeder, backend=backend,
+                                  overrides=overrides, preset=preset).regulator
         path = out_dir / f"baseline_{task}.json"
         cached = _read_json(path) if path.is_file() else None
         cached = cached if isinstance(cached, dict) else None  # torn or foreign: recompute

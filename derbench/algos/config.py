@@ -101,6 +101,10 @@ class TrainConfig:
             raise DerbenchError(f"unknown task {self.task!r}: expected one of {TASKS}")
         check_ranges(self, self.RANGES)
 
+    def env_overrides(self) -> dict[str, Any]:
+        """The environment fields this config sets (those left None keep the env's default)."""
+        return {k: v for k, v in (("attack_share", self.attack_share), ("regulator", self.regulator)) if v is not None}
+
 
 @dataclass(frozen=True)
 class ARSConfig(TrainConfig):

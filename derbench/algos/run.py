@@ -68,13 +68,9 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
     def make(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None) -> EnvBase:
         import derbench
 
-        kwargs: dict[str, Any] = {}
+        kwargs: dict[str, Any] = cfg.env_overrides()
         if scenarios is not None:
             kwargs["scenarios"] = scenarios
-        if cfg.attack_share is not None:
-            kwargs["attack_share"] = cfg.attack_share
-        if cfg.regulator is not None:
-            kwargs["regulator"] = cfg.regulator
         return derbench.make_env(
             feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed,
             backend=cfg.backend, **kwargs,
