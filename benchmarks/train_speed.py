@@ -34,7 +34,7 @@ import time
 import torch
 
 from derbench.algos.config import apply_overrides, paper_config
-from derbench.algos.run import feeder_env_factory, make_algorithm
+from derbench.algos.run import feeder_env_factory, make_trainer
 from derbench.evaluation import evaluate
 from derbench.leaderboard import EVAL_SEED
 
@@ -53,7 +53,7 @@ def part_epoch(reps: int) -> dict:
         torch.set_num_threads(threads)
         try:
             cfg = paper_config("adam-ars", "oscillation", seed=0, backend=backend)
-            algos[name] = make_algorithm(cfg, feeder_env_factory(cfg))
+            algos[name] = make_trainer(cfg, feeder_env_factory(cfg))
             algos[name].step()  # warm-up epoch (first power flows, allocations)
             times[name] = []
         except Exception as err:  # noqa: BLE001 - a backend that is not available here
@@ -88,7 +88,7 @@ def part_mitigate(max_epochs: int, every: int, overrides: list[str]) -> dict:
     torch.set_num_threads(1)
     cfg = apply_overrides(paper_config("adam-ars", "oscillation", seed=0), overrides)
     base = evaluate(None, feeder="ieee37", task="oscillation", episodes=8, seed=EVAL_SEED).summary
-    algo = make_algorithm(cfg, feeder_env_factory(cfg))
+    algo = make_trainer(cfg, feeder_env_factory(cfg))
     load_start = load()
     train_s = total_s = 0.0
     first: dict[str, dict] = {}
@@ -138,7 +138,7 @@ def part_ppo(level: float, max_epochs: int, every: int) -> dict:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     cfg = paper_config("ppo", "oscillation", seed=0)
-    algo = make_algorithm(cfg, feeder_env_factory(cfg))
+    algo = make_trainer(cfg, feeder_env_factory(cfg))
     load_start = load()
     train_s = 0.0
     s0 = evaluate(algo.policy_module(), feeder="ieee37", task="oscillation", episodes=8, seed=EVAL_SEED).summary

@@ -1,13 +1,13 @@
 """Training algorithms: Adam-ARS, ARS and PPO, the trainer and its hooks, policy files.
 
 Modules (one idea each): ``normalizer`` (running state statistics), ``policies`` (linear/MLP
-policies and the batched population), ``ars`` (ARS and Adam-ARS), ``ppo`` (TorchRL PPO),
-``rollout`` (batched episodes and evaluation), ``trainer`` (epoch loop with hooks), ``hooks``,
-``checkpoint`` (atomic files, ``load_policy``), ``config`` (typed configs) and ``run``
-(config -> finished run).
+policies and the batched population), ``population`` (ARS's data source: directions and the
+population rollout), ``ars`` (ARS's update as a TorchRL objective), ``ppo`` (TorchRL PPO's
+pieces), ``trainer`` (TorchRL's Trainer counted in epochs), ``hooks``, ``checkpoint`` (atomic
+files, ``load_policy``), ``config`` (typed configs) and ``run`` (config -> finished run).
 """
 
-from derbench.algos.ars import ARS, ars_gradient, sample_directions, top_directions
+from derbench.algos.ars import ARSLoss, ars_gradient, sample_directions, top_directions
 from derbench.algos.checkpoint import load_policy, save_policy
 from derbench.algos.config import (
     AdamARSConfig,
@@ -19,25 +19,28 @@ from derbench.algos.config import (
 )
 from derbench.algos.normalizer import RunningNorm
 from derbench.algos.policies import DeterministicPolicy, PopulationPolicy, make_policy, policy_arch
+from derbench.algos.population import PopulationCollector
 from derbench.algos.ppo import PPO
-from derbench.algos.run import train
-from derbench.algos.trainer import Trainer
+from derbench.algos.run import make_trainer, train
+from derbench.algos.trainer import EpochTrainer
 
 __all__ = [
-    "ARS",
+    "ARSLoss",
+    "EpochTrainer",
     "PPO",
     "ARSConfig",
     "AdamARSConfig",
     "DeterministicPolicy",
     "PPOConfig",
+    "PopulationCollector",
     "PopulationPolicy",
     "RunningNorm",
     "TrainConfig",
-    "Trainer",
     "apply_overrides",
     "ars_gradient",
     "load_policy",
     "make_policy",
+    "make_trainer",
     "paper_config",
     "policy_arch",
     "sample_directions",

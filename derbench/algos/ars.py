@@ -1,20 +1,23 @@
-"""Augmented Random Search (Mania et al. 2018) and Adam-ARS (the paper's Algorithm 2).
+"""Augmented Random Search (Mania et al. 2018) and Adam-ARS (the paper's Algorithm 2): the update.
 
 One iteration ``j``:
 
 1. draw ``N`` directions ``delta_k`` (i.i.d. standard normal, one seeded
    :class:`torch.Generator` per direction, addressed by ``(seed, j * N + k)``);
 2. evaluate the ``2N`` policies ``theta +- nu * delta_k`` as *one* batched environment of
-   ``2N * S`` rows (:class:`~derbench.algos.policies.PopulationPolicy`); the ``+`` and ``-``
-   policy of a direction see the same ``S`` scenarios (common random numbers);
+   ``2N * S`` rows; the ``+`` and ``-`` policy of a direction see the same ``S`` scenarios
+   (common random numbers). Steps 1-2 are the trainer's data source,
+   :class:`~derbench.algos.population.PopulationCollector`;
 3. keep the top ``b`` directions by ``max(r+, r-)`` and form
    ``g = 1 / (b * sigma_R) * sum_k (r+_k - r-_k) delta_k``, ``sigma_R`` the std of the ``2b``
-   rewards used;
-4. ascend: ARS does ``theta += alpha * g`` (``torch.optim.SGD``); Adam-ARS feeds ``g`` to
-   ``torch.optim.Adam`` (``lr = alpha``). Both set ``.grad = -g`` and call ``step()``, so the
-   minimising optimiser ascends the reward with no hidden double negation;
-5. ARS-V2: fold every state of the ``2N`` training rollouts into the running normaliser, which
-   applies the new statistics from iteration ``j + 1`` on.
+   rewards used (:func:`ars_gradient`);
+4. ascend: :class:`ARSLoss` is the surrogate ``-g . theta`` (``g`` held constant), whose
+   gradient is exactly ``-g``; a minimising ``torch.optim.SGD`` (lr ``alpha``) then does
+   ARS's ``theta += alpha * g`` and ``torch.optim.Adam`` (lr ``alpha``) is Adam-ARS, next to
+   :class:`torchrl.objectives.ClipPPOLoss` in the same :class:`torchrl.trainers.Trainer`;
+5. ARS-V2: fold every state of the ``2N`` training rollouts into the running normaliser
+   (:class:`~derbench.algos.hooks.NormalizerHook`), which applies the new statistics from
+   iteration ``j + 1`` on (the update of step 4 does not read them).
 
 The paper writes ``g_j`` with the factor ``alpha`` and then calls ``ADAM(theta, g_j, alpha)``.
 Adam's step is invariant to the scale of its gradient (up to ``eps``), so feeding ``g`` without
@@ -24,18 +27,17 @@ Adam's step is invariant to the scale of its gradient (up to ``eps``), so feedin
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torch.nn.utils import parameters_to_vector
-from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule
 
-from derbench.algos.policies import DeterministicPolicy, PopulationPolicy, to_module
-from derbench.algos.rollout import run_episodes
+from derbench.algos.policies import DeterministicPolicy
 
-__all__ = ["ARS", "ars_gradient", "direction_seed", "sample_directions", "top_directions"]
+__all__ = ["ARSLoss", "ars_gradient", "direction_seed", "sample_directions", "top_directions"]
 
 _SEED_MAX = 2**63 - 1
 
@@ -105,175 +107,34 @@ def ars_gradient(
     return g, {"sigma_r": float(sigma_r)}
 
 
-class ARS:
-    """ARS / Adam-ARS on a natively batched TorchRL env of batch size ``[2 * N * S]``.
+class ARSLoss(LossModule):
+    """ARS's update as a TorchRL objective: ``loss_ars = -(g . theta)`` with ``g`` a constant.
+
+    Reads a :class:`~derbench.algos.population.PopulationCollector` batch (``r_plus``,
+    ``r_minus``, ``deltas``); ``loss_ars.backward()`` leaves ``.grad = -g`` on the policy's
+    parameters bit for bit, so any minimising optimiser ascends the reward along ``g``.
+    Also returns ``sigma_r`` and ``g_norm`` (``|g|``) for logging.
 
     Args:
-        env: the training env, batch size ``[2 * directions * scenarios_per_direction]``; its
-            reset reads ``"scenario_seed"`` (int64 ``[B]``).
-        policy: the deterministic policy trained in place (normaliser inside).
-        directions: ``N``, directions sampled per iteration.
-        top_directions: ``b`` (``1 <= b <= N``); ``None`` uses all ``N``.
-        noise: ``nu``, the exploration noise.
-        step_size: ``alpha``.
-        optimizer: ``"adam"`` (Adam-ARS) or ``"sgd"`` (ARS's plain ascent).
-        betas, eps: Adam's parameters.
-        normalize_states: ARS-V2 (``True``) or V1 (``False``: the normaliser stays the identity).
-        scenarios_per_direction: ``S``, scenarios each +/- pair is evaluated on (mean reward).
-        shared_scenarios: every direction of an iteration sees the same ``S`` scenarios, not
-            only the two policies of a pair, so the top-``b`` ranking by ``max(r+, r-)``
-            compares directions rather than how hard their scenarios were.
-        max_steps: rollout horizon (env steps); the episode ends earlier at ``done``.
-        reward_shift: subtracted from every step's reward in training (the reference's
-            ``--shift``); evaluation is unshifted.
-        seed: seeds the directions and the scenario draws.
+        policy: the central policy ``theta`` (its ``net`` parameters are optimised).
+        top_directions: ``b``, the directions used in ``g``.
     """
 
-    name = "ars"
-
-    def __init__(
-        self,
-        *,
-        env: EnvBase,
-        policy: DeterministicPolicy,
-        directions: int,
-        top_directions: int | None = None,
-        noise: float,
-        step_size: float,
-        optimizer: str = "sgd",
-        betas: tuple[float, float] = (0.9, 0.999),
-        eps: float = 1e-8,
-        normalize_states: bool = True,
-        scenarios_per_direction: int = 1,
-        shared_scenarios: bool = False,
-        max_steps: int,
-        reward_shift: float = 0.0,
-        seed: int = 0,
-    ) -> None:
-        if directions <= 0:
-            raise ValueError(f"directions must be a positive integer, got {directions}")
-        b = directions if top_directions is None else top_directions
-        if not 1 <= b <= directions:
-            raise ValueError(f"top_directions must be in 1..directions={directions}, got {b}")
-        if scenarios_per_direction <= 0:
-            raise ValueError(
-                f"scenarios_per_direction must be positive, got {scenarios_per_direction}"
-            )
-        if noise <= 0 or step_size <= 0:
-            raise ValueError(f"noise and step_size must be positive, got {noise} and {step_size}")
-        if max_steps <= 0:
-            raise ValueError(f"max_steps must be positive, got {max_steps}")
-        rows = 2 * directions * scenarios_per_direction
-        if tuple(env.batch_size) != (rows,):
-            raise ValueError(
-                f"ARS with {directions} directions x {scenarios_per_direction} scenarios needs an env "
-                f"of batch size [{rows}], got {list(env.batch_size)}"
-            )
-        self.env = env
+    def __init__(self, policy: DeterministicPolicy, *, top_directions: int) -> None:
+        super().__init__()
         self.policy = policy
-        self.directions = int(directions)
-        self.b = int(b)
-        self.noise = float(noise)
-        self.scenarios = int(scenarios_per_direction)
-        self.shared_scenarios = bool(shared_scenarios)
-        self.normalize_states = bool(normalize_states)
-        self.max_steps = int(max_steps)
-        self.reward_shift = float(reward_shift)
-        self.seed = int(seed)
-        params = list(policy.net.parameters())
-        if optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(
-                params, lr=step_size, betas=betas, eps=eps
-            )
-        elif optimizer == "sgd":
-            self.optimizer = torch.optim.SGD(params, lr=step_size)
-        else:
-            raise ValueError(f"unknown optimizer {optimizer!r}: expected 'adam' or 'sgd'")
-        self.name = "adam-ars" if optimizer == "adam" else "ars"
-        self.population = PopulationPolicy(policy)
-        self._population_module = to_module(self.population)
-        self.generator = torch.Generator().manual_seed(self.seed)
-        self.iteration = 0
-        self.env_steps = 0
+        self.top_directions = int(top_directions)
 
-    # --------------------------------------------------------------------- one step
-    def population_parameters(self, deltas: Tensor) -> Tensor:
-        """``[2N, n]``: rows ``2k`` and ``2k + 1`` are ``theta + nu delta_k`` and ``theta - nu delta_k``."""
-        theta = parameters_to_vector(self.policy.net.parameters()).detach()
-        signs = torch.tensor([1.0, -1.0], dtype=theta.dtype).view(1, 2, 1)
-        return (theta + self.noise * signs * deltas.unsqueeze(1)).reshape(-1, theta.numel())
-
-    def scenario_seeds(self) -> Tensor:
-        """``[2N * S]`` int64 seeds: fresh per iteration, shared by the two rows of a +/- pair
-        (and by every direction with ``shared_scenarios``)."""
-        seeds = torch.randint(
-            0,
-            2**31 - 1,
-            (1 if self.shared_scenarios else self.directions, 1, self.scenarios),
-            generator=self.generator,
-            dtype=torch.int64,
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        g, info = ars_gradient(
+            tensordict["r_plus"], tensordict["r_minus"], tensordict["deltas"], self.top_directions
         )
-        return seeds.expand(self.directions, 2, -1).reshape(-1)
-
-    def step(self) -> dict[str, float]:
-        """Run one ARS iteration; return its training metrics."""
-        n = self.directions
-        indices = range(self.iteration * n, (self.iteration + 1) * n)
-        deltas = sample_directions(self.seed, indices, self.population.num_params)
-        self.population.set_population(self.population_parameters(deltas))
-        batch = run_episodes(
-            self.env,
-            self._population_module,
-            max_steps=self.max_steps,
-            scenario_seeds=self.scenario_seeds(),
+        theta = parameters_to_vector(self.policy.net.parameters())
+        return TensorDict(
+            {
+                "loss_ars": -(g.to(theta.dtype) * theta).sum(),
+                "sigma_r": torch.tensor(info["sigma_r"]),
+                "g_norm": g.norm().detach(),
+            },
+            batch_size=[],
         )
-        # Per member: mean over its S scenarios; members are interleaved (+, -) per direction.
-        returns = batch.returns.reshape(2 * n, self.scenarios)
-        shifted = (
-            (batch.returns - self.reward_shift * batch.steps).reshape(2 * n, self.scenarios).mean(1)
-        )
-        g, info = ars_gradient(shifted[0::2], shifted[1::2], deltas, self.b)
-        self.apply_ascent(g)
-        if self.normalize_states:
-            self.policy.normalizer.update(batch.observations())
-            self.policy.normalizer.sync()
-        self.iteration += 1
-        self.env_steps += batch.frames
-        return {
-            "train/reward": float(returns.mean()),
-            "train/reward_max": float(returns.mean(1).max()),
-            "train/sigma_r": info["sigma_r"],
-            "train/grad_norm": float(g.norm()),
-            "time/env_steps": float(self.env_steps),
-        }
-
-    def apply_ascent(self, g: Tensor) -> None:
-        """One optimiser step that *increases* the reward along ``g``: ``.grad = -g``, ``step()``."""
-        offset = 0
-        for p in self.policy.net.parameters():
-            k = p.numel()
-            p.grad = -g[offset : offset + k].view_as(p).to(p.dtype)
-            offset += k
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-
-    # ------------------------------------------------------------------ interfaces
-    def policy_module(self):
-        """The current (central) deterministic policy as a TensorDictModule."""
-        return to_module(self.policy)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "policy": self.policy.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-            "iteration": self.iteration,
-            "env_steps": self.env_steps,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.generator.set_state(state["generator"])
-        self.iteration = int(state["iteration"])
-        self.env_steps = int(state["env_steps"])

@@ -47,7 +47,7 @@ __all__ = [
 POLICY_FORMAT = "derbench.policy"
 POLICY_VERSION = 1
 CHECKPOINT_FORMAT = "derbench.checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the state of torchrl's Trainer (derbench.algos.trainer.EpochTrainer)
 IDENTITY_KEYS = ("algo", "task", "feeder", "seed", "config_sha256")
 _ARCH_KEYS = (
     "kind",
@@ -189,9 +189,9 @@ def load_checkpoint(
         or not isinstance(epoch, int)
         or isinstance(epoch, bool)
         or epoch < 0
-        or not isinstance(data.get("algorithm"), dict)
+        or not isinstance(data.get("trainer"), dict)
     ):
-        raise DerbenchError(f"{path}: malformed checkpoint (identity/epoch/algorithm)")
+        raise DerbenchError(f"{path}: malformed checkpoint (identity/epoch/trainer)")
     if expect_identity is not None:
         mismatch = identity_mismatch(identity, expect_identity)
         if mismatch:

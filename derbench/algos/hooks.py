@@ -1,12 +1,14 @@
-"""Trainer hooks: evaluation, logging, checkpoints and the progress bar.
+"""Trainer hooks: the normaliser, the epoch's metrics, evaluation, logging, checkpoints, progress.
 
-Each hook is a :class:`torchrl.trainers.TrainerHookBase`: ``hook.register(trainer)`` registers
-it at its stage (``post_epoch``, plus ``setup``/``shutdown`` where needed) and in the trainer's
-checkpointed modules. Register them in this order: evaluation, logging, checkpoint, progress.
+Each hook is a :class:`torchrl.trainers.TrainerHookBase` registered on an
+:class:`~derbench.algos.trainer.EpochTrainer` (a TorchRL ``Trainer``) at TorchRL's own stages,
+so TorchRL's hooks and these mix freely. :func:`derbench.algos.run.make_trainer` registers
+them in this order: the algorithm's (normaliser or GAE + replay buffer, train and loss
+metrics), then evaluation, logging, checkpoint and progress bar.
 
 Metric names: ``train/reward``, ``eval/reward``, ``eval/vo_max``, ``eval/vi_max``,
-``time/epoch_s`` (wall time of the training step), ``time/env_steps`` (cumulative env
-transitions, rows x steps), plus algorithm-specific extras.
+``time/epoch_s`` (wall time of collection and update), ``time/env_steps`` (cumulative env
+transitions, rows x steps: the trainer's collected frames), plus algorithm-specific extras.
 """
 
 from __future__ import annotations
@@ -18,15 +20,26 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import TrainerHookBase
 
 from derbench.algos.checkpoint import save_checkpoint, save_policy
-from derbench.algos.trainer import Trainer
+from derbench.algos.normalizer import RunningNorm
+from derbench.algos.trainer import EpochTrainer
 from derbench.files import write_text_atomic
 
-__all__ = ["CheckpointHook", "EvaluationHook", "LogHook", "METRIC_COLUMNS", "ProgressHook"]
+__all__ = [
+    "CheckpointHook",
+    "EvaluationHook",
+    "LogHook",
+    "LossMetricsHook",
+    "METRIC_COLUMNS",
+    "NormalizerHook",
+    "ProgressHook",
+    "TrainMetricsHook",
+]
 
 #: Columns that lead ``metrics.csv`` (algorithm-specific ones follow).
 METRIC_COLUMNS = (
@@ -41,9 +54,9 @@ METRIC_COLUMNS = (
 
 
 class _Hook(TrainerHookBase):
-    """A stateless hook registered at ``post_epoch``."""
+    """A stateless hook; ``register`` puts :meth:`post_steps_log` at that stage."""
 
-    trainer: Trainer
+    trainer: EpochTrainer
 
     def state_dict(self) -> dict[str, Any]:
         return {}
@@ -51,13 +64,73 @@ class _Hook(TrainerHookBase):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         pass
 
-    def register(self, trainer: Trainer, name: str | None = None) -> None:
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
         self.trainer = trainer
-        trainer.register_op("post_epoch", self.post_epoch)
+        trainer.register_op("post_steps_log", self.post_steps_log)
         trainer.register_module(name or type(self).__name__, self)
 
-    def post_epoch(self) -> None:  # pragma: no cover - overridden
+    def post_steps_log(self, batch: TensorDictBase) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
+
+
+class NormalizerHook(TrainerHookBase):
+    """ARS-V2: fold the batch's ``observations`` into the running normaliser (``batch_process``).
+
+    The statistics apply from the next batch on; the update of this batch does not read them.
+    """
+
+    def __init__(self, normalizer: RunningNorm) -> None:
+        self.normalizer = normalizer
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        self.normalizer.update(batch["observations"])
+        self.normalizer.sync()
+        return batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}  # the statistics are buffers of the policy, saved with the objective
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        pass
+
+    def register(self, trainer: EpochTrainer, name: str = "normalizer") -> None:
+        trainer.register_op("batch_process", self)
+        trainer.register_module(name, self)
+
+
+class TrainMetricsHook(_Hook):
+    """Start the epoch's metrics from the collected batch (``pre_steps_log``):
+    ``{"epoch": e, **metrics_fn(batch)}``."""
+
+    def __init__(self, metrics_fn: Callable[[TensorDictBase], dict[str, float]]) -> None:
+        self.metrics_fn = metrics_fn
+
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
+        self.trainer = trainer
+        trainer.register_op("pre_steps_log", self.pre_steps_log)
+        trainer.register_module(name or "train_metrics", self)
+
+    def pre_steps_log(self, batch: TensorDictBase) -> None:
+        self.trainer.metrics = {"epoch": self.trainer.epoch, **self.metrics_fn(batch)}
+
+
+class LossMetricsHook(_Hook):
+    """Add the objective's outputs averaged over the epoch's optimisation steps
+    (``post_optim_complete_log``), renamed by ``names`` (objective key -> metric)."""
+
+    def __init__(self, names: dict[str, str]) -> None:
+        self.names = dict(names)
+
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
+        self.trainer = trainer
+        trainer.register_op("post_optim_complete_log", self.post_optim_complete_log)
+        trainer.register_module(name or "loss_metrics", self)
+
+    def post_optim_complete_log(self, optim_steps: int, losses: TensorDictBase | None) -> None:
+        if losses is None:
+            return
+        for key, metric in self.names.items():
+            self.trainer.metrics[metric] = float(losses[key].detach())
 
 
 class EvaluationHook(_Hook):
@@ -73,9 +146,9 @@ class EvaluationHook(_Hook):
         self.evaluate_fn = evaluate_fn
         self.every = int(every)
 
-    def post_epoch(self) -> None:
+    def post_steps_log(self, batch: TensorDictBase) -> None:
         if self.trainer.due(self.every):
-            self.trainer.metrics.update(self.evaluate_fn(self.trainer.algorithm.policy_module()))
+            self.trainer.metrics.update(self.evaluate_fn(self.trainer.policy_module()))
 
 
 class LogHook(_Hook):
@@ -94,7 +167,7 @@ class LogHook(_Hook):
         self.csv_path = Path(csv_path) if csv_path is not None else None
         self.columns: list[str] | None = None
 
-    def register(self, trainer: Trainer, name: str | None = None) -> None:
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
         super().register(trainer, name)
         trainer.register_op("setup", self.setup)
 
@@ -121,7 +194,7 @@ class LogHook(_Hook):
         writer.writerows(rows[k] for k in sorted(rows))
         write_text_atomic(self.csv_path, buf.getvalue())
 
-    def post_epoch(self) -> None:
+    def post_steps_log(self, batch: TensorDictBase) -> None:
         metrics = self.trainer.metrics
         epoch = int(metrics["epoch"])
         if self.logger is not None:
@@ -171,12 +244,12 @@ class CheckpointHook(_Hook):
     def policy_path(self) -> Path:
         return self.directory / "policy.pt"
 
-    def post_epoch(self) -> None:
+    def post_steps_log(self, batch: TensorDictBase) -> None:
         if not (self.trainer.due(self.every) or self.trainer.is_last_epoch):
             return
         save_checkpoint(self.checkpoint_path, self.trainer.state_dict(), identity=self.identity)
         meta = {**self.metadata, "epoch": self.trainer.epoch}
-        save_policy(self.policy_path, self.trainer.algorithm.policy, meta)
+        save_policy(self.policy_path, self.trainer.policy, meta)
 
 
 class ProgressHook(_Hook):
@@ -187,7 +260,7 @@ class ProgressHook(_Hook):
         self.disable = disable
         self.bar = None
 
-    def register(self, trainer: Trainer, name: str | None = None) -> None:
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
         super().register(trainer, name)
         trainer.register_op("setup", self.setup)
         trainer.register_op("shutdown", self.shutdown)
@@ -203,7 +276,7 @@ class ProgressHook(_Hook):
             disable=self.disable,
         )
 
-    def post_epoch(self) -> None:
+    def post_steps_log(self, batch: TensorDictBase) -> None:
         if self.bar is None:
             return
         metrics = self.trainer.metrics

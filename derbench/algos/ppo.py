@@ -5,10 +5,14 @@
   a :class:`torchrl.modules.ProbabilisticActor` with :class:`torchrl.modules.TanhNormal` over
   the action bounds;
 * critic: :class:`torchrl.modules.ValueOperator` around a :class:`torchrl.modules.MLP`;
-* data: a :class:`torchrl.collectors.Collector` gathering one episode per env row per epoch,
-  :class:`torchrl.objectives.value.GAE`, and minibatches from a
-  :class:`torchrl.data.ReplayBuffer` (``SamplerWithoutReplacement``);
-* objective: :class:`torchrl.objectives.ClipPPOLoss`, optimised by ``torch.optim.Adam``.
+* data: a :class:`torchrl.collectors.Collector` gathering one episode per env row per epoch
+  (:class:`EpisodeCollector`, the trainer's data source), :class:`torchrl.objectives.value.GAE`
+  over the batch, and minibatches from a :class:`torchrl.data.ReplayBuffer`
+  (``SamplerWithoutReplacement``) through TorchRL's
+  :class:`~torchrl.trainers.ReplayBufferTrainer` hook;
+* objective: :class:`torchrl.objectives.ClipPPOLoss`, optimised by ``torch.optim.Adam`` in
+  :class:`~derbench.algos.trainer.EpochTrainer` (``update_epochs * frames // minibatch_size``
+  steps per epoch, gradient norm clipped by TorchRL's optimisation stepper).
 
 The deterministic policy used for evaluation and saved to ``policy.pt`` is ``tanh(loc)`` mapped
 into the bounds, i.e. ``TanhNormal``'s deterministic sample; it is an ordinary
@@ -18,6 +22,7 @@ policies load the same way.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -33,13 +38,15 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from derbench.algos.policies import ACTIVATIONS, make_policy, policy_arch, to_module
+from derbench.algos.policies import ACTIVATIONS, make_policy, policy_arch
 
-__all__ = ["PPO"]
+__all__ = ["PPO", "EpisodeCollector"]
 
 
 class PPO:
-    """Clipped PPO on a batched env of ``episodes_per_epoch`` rows (one episode each per epoch).
+    """The pieces of clipped PPO on a batched env of ``episodes_per_epoch`` rows (one episode
+    each per epoch): ``actor``, ``critic``, ``advantage`` (GAE), ``loss``, ``optimizer``,
+    ``buffer``, ``collector`` and the deterministic ``policy``.
 
     Args:
         env: the training env, batch size ``[E]``.
@@ -53,8 +60,6 @@ class PPO:
         init_log_std: initial log std of the pre-tanh Gaussian.
         episode_steps: env steps per episode: an epoch collects ``E * episode_steps`` frames.
     """
-
-    name = "ppo"
 
     def __init__(
         self,
@@ -138,72 +143,69 @@ class PPO:
             sampler=SamplerWithoutReplacement(drop_last=True),
             batch_size=int(minibatch_size),
         )
-        self.update_epochs = int(update_epochs)
-        self.minibatch_size = int(minibatch_size)
-        self.max_grad_norm = float(max_grad_norm)
-        self.iteration = 0
-        self.env_steps = 0
+        self.collector = EpisodeCollector(env, self.actor, frames_per_batch=self.frames_per_batch)
+        # update_epochs passes over the batch, each of frames // minibatch_size minibatches
+        self.optim_steps = int(update_epochs) * (self.frames_per_batch // int(minibatch_size))
+        self.clip_norm = float(max_grad_norm) if max_grad_norm > 0 else None
 
-    def _collect(self) -> TensorDictBase:
-        """One epoch of episodes from a fresh :class:`Collector` (so a resumed run replays exactly)."""
-        collector = Collector(
-            self.env,
-            self.actor,
-            frames_per_batch=self.frames_per_batch,
-            total_frames=self.frames_per_batch,
-            auto_register_policy_transforms=False,  # a feed-forward policy needs no InitTracker
-        )
-        try:
-            return next(iter(collector))
-        finally:
-            collector.shutdown(close_env=False)
-
-    def step(self) -> dict[str, float]:
-        """Collect one epoch of episodes and run the PPO updates on it."""
-        batch = self._collect()
-        with torch.no_grad():
-            self.advantage(batch)
+    def batch_metrics(self, batch: TensorDictBase) -> dict[str, float]:
+        """``train/reward``: the mean return of the batch's episodes."""
         episodes = max(1, int(batch["next", "done"].sum()))
-        reward = float(batch["next", "reward"].sum()) / episodes
-        self.buffer.empty()
-        self.buffer.extend(batch.reshape(-1))
-        totals: dict[str, float] = {}
-        updates = 0
-        for _ in range(self.update_epochs):
-            for minibatch in self.buffer:
-                losses = self.loss(minibatch)
-                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if self.max_grad_norm > 0:
-                    nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
-                self.optimizer.step()
-                for key in ("loss_objective", "loss_critic", "loss_entropy"):
-                    totals[key] = totals.get(key, 0.0) + float(losses[key].detach())
-                updates += 1
-        self.iteration += 1
-        self.env_steps += batch.numel()
-        out = {"train/reward": reward, "time/env_steps": float(self.env_steps)}
-        out.update({f"loss/{k[5:]}": v / max(1, updates) for k, v in totals.items()})
-        return out
+        return {"train/reward": float(batch["next", "reward"].sum()) / episodes}
 
-    # ------------------------------------------------------------------ interfaces
-    def policy_module(self) -> TensorDictModule:
-        """The deterministic policy (``tanh(loc)`` in the bounds) as a TensorDictModule."""
-        return to_module(self.policy)
+    def advantage_op(self, batch: TensorDictBase) -> TensorDictBase:
+        """GAE over the whole batch (a ``batch_process`` op, before the replay buffer)."""
+        with torch.no_grad():
+            return self.advantage(batch)
+
+
+    def empty_buffer(self, batch: TensorDictBase) -> TensorDictBase:
+        """Drop the last epoch's transitions and the sampler's order (a ``batch_process`` op):
+        each epoch's minibatches are drawn from its own batch only."""
+        self.buffer.empty()
+        return batch
+
+
+class EpisodeCollector:
+    """PPO's data source: one :class:`torchrl.collectors.Collector` batch per epoch.
+
+    A fresh collector each epoch starts every row at a reset, so an epoch is ``E`` whole
+    episodes and a resumed run replays exactly (a long-lived collector would reset the rows
+    for the next epoch before the checkpoint is written).
+    """
+
+    init_random_frames = 0  # read by torchrl's Trainer
+
+    def __init__(self, env: EnvBase, actor, *, frames_per_batch: int, iterations: int = 1) -> None:
+        self.env = env
+        self.actor = actor
+        self.frames_per_batch = int(frames_per_batch)
+        self.iterations = int(iterations)
+        self.iteration = 0
+        self.started_at: float | None = None
+
+    def __iter__(self):
+        while self.iteration < self.iterations:
+            self.started_at = time.perf_counter()
+            collector = Collector(
+                self.env,
+                self.actor,
+                frames_per_batch=self.frames_per_batch,
+                total_frames=self.frames_per_batch,
+                auto_register_policy_transforms=False,  # a feed-forward policy needs no InitTracker
+            )
+            try:
+                batch = next(iter(collector))
+            finally:
+                collector.shutdown(close_env=False)
+            self.iteration += 1
+            yield batch
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "iteration": self.iteration,
-            "env_steps": self.env_steps,
-        }
+        return {"iteration": self.iteration}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
         self.iteration = int(state["iteration"])
-        self.env_steps = int(state["env_steps"])
+
+    def shutdown(self) -> None:
+        """Nothing to release: each epoch's collector is shut down after its batch."""

@@ -22,8 +22,9 @@ import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.trainers import ReplayBufferTrainer
 
-from derbench.algos.ars import ARS
+from derbench.algos.ars import ARSLoss
 from derbench.algos.checkpoint import load_checkpoint
 from derbench.algos.config import (
     AdamARSConfig,
@@ -35,20 +36,30 @@ from derbench.algos.config import (
     to_dict,
     to_toml,
 )
-from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
+from derbench.algos.hooks import (
+    CheckpointHook,
+    EvaluationHook,
+    LogHook,
+    LossMetricsHook,
+    NormalizerHook,
+    ProgressHook,
+    TrainMetricsHook,
+)
 from derbench.algos.policies import make_policy, policy_arch
+from derbench.algos.population import PopulationCollector
 from derbench.algos.ppo import PPO
 from derbench.algos.rollout import evaluate_policy
-from derbench.algos.trainer import Trainer
+from derbench.algos.trainer import EpochTrainer
 from derbench.errors import DerbenchError
 from derbench.files import write_text_atomic
 from derbench.rundir import RunFolderLock, clear_results, guard_results, prepare_folder
 
 __all__ = [
     "EnvFactory",
+    "add_run_hooks",
+    "ars_batch_metrics",
     "build_run",
     "feeder_env_factory",
-    "make_algorithm",
     "make_evaluator",
     "make_trainer",
     "policy_metadata",
@@ -79,61 +90,80 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
     return make
 
 
-def make_algorithm(cfg: TrainConfig, env_factory: EnvFactory) -> ARS | PPO:
-    """Build the training env (batch ``[2 N S]`` for ARS, ``[episodes_per_epoch]`` for PPO)
-    and the algorithm described by ``cfg``."""
+def make_trainer(cfg: TrainConfig, env_factory: EnvFactory) -> EpochTrainer:
+    """The training env (batch ``[2 N S]`` for ARS, ``[episodes_per_epoch]`` for PPO) and the
+    TorchRL trainer of ``cfg``'s algorithm, with the algorithm's own hooks registered (the
+    run's evaluation, logging and checkpoint hooks are :func:`add_run_hooks`)."""
     if isinstance(cfg, ARSConfig):
-        rows = 2 * cfg.directions * cfg.scenarios_per_direction
-        env = env_factory((rows,), seed=cfg.seed)
-        spec = env.action_spec_unbatched
-        arch = policy_arch(
-            kind=cfg.policy,
-            obs_dim=env.observation_spec["observation"].shape[-1],
-            action_low=spec.space.low,
-            action_high=spec.space.high,
-            hidden=cfg.hidden,
-            activation=cfg.activation,
-            squash=cfg.squash,
-            std_floor=cfg.std_floor,
-            std_min=cfg.std_min,
-        )
-        adam = isinstance(cfg, AdamARSConfig)
-        return ARS(
-            env=env,
-            policy=make_policy(arch, zero_init=True),
-            directions=cfg.directions,
-            top_directions=cfg.top_directions,
-            noise=cfg.noise,
-            step_size=cfg.step_size,
-            optimizer=cfg.optimizer,
-            betas=(cfg.adam_beta1, cfg.adam_beta2) if adam else (0.9, 0.999),
-            eps=cfg.adam_eps if adam else 1e-8,
-            normalize_states=cfg.normalize_states,
-            scenarios_per_direction=cfg.scenarios_per_direction,
-            shared_scenarios=cfg.shared_scenarios,
-            max_steps=cfg.episode_steps,
-            reward_shift=cfg.reward_shift,
-            seed=cfg.seed,
-        )
+        return _ars_trainer(cfg, env_factory)
     if isinstance(cfg, PPOConfig):
-        env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
-        return PPO(
-            env=env,
-            hidden=cfg.hidden,
-            activation=cfg.activation,
-            lr=cfg.lr,
-            gamma=cfg.gamma,
-            lmbda=cfg.lmbda,
-            clip_epsilon=cfg.clip_epsilon,
-            update_epochs=cfg.update_epochs,
-            minibatch_size=cfg.minibatch_size,
-            entropy_coeff=cfg.entropy_coeff,
-            critic_coeff=cfg.critic_coeff,
-            max_grad_norm=cfg.max_grad_norm,
-            init_log_std=cfg.init_log_std,
-            episode_steps=cfg.episode_steps,
-        )
+        return _ppo_trainer(cfg, env_factory)
     raise ValueError(f"no algorithm for config {type(cfg).__name__}")
+
+
+def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory) -> EpochTrainer:
+    env = env_factory((2 * cfg.directions * cfg.scenarios_per_direction,), seed=cfg.seed)
+    spec = env.action_spec_unbatched
+    arch = policy_arch(
+        kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
+        action_low=spec.space.low, action_high=spec.space.high, hidden=cfg.hidden,
+        activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
+    )
+    policy = make_policy(arch, zero_init=True)
+    collector = PopulationCollector(
+        env=env, policy=policy, directions=cfg.directions, noise=cfg.noise,
+        scenarios_per_direction=cfg.scenarios_per_direction,
+        shared_scenarios=cfg.shared_scenarios, max_steps=cfg.episode_steps,
+        reward_shift=cfg.reward_shift, seed=cfg.seed, iterations=cfg.epochs,
+    )
+    params = policy.net.parameters()
+    if isinstance(cfg, AdamARSConfig):
+        optimizer: torch.optim.Optimizer = torch.optim.Adam(
+            params, lr=cfg.step_size, betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_eps
+        )
+    else:
+        optimizer = torch.optim.SGD(params, lr=cfg.step_size)
+    trainer = EpochTrainer(
+        name=cfg.algo, collector=collector, optimizer=optimizer, policy=policy, env=env,
+        loss_module=ARSLoss(policy, top_directions=cfg.top_directions or cfg.directions),
+        epochs=cfg.epochs,
+    )
+    if cfg.normalize_states:
+        NormalizerHook(policy.normalizer).register(trainer)
+    TrainMetricsHook(ars_batch_metrics).register(trainer)
+    LossMetricsHook({"sigma_r": "train/sigma_r", "g_norm": "train/grad_norm"}).register(trainer)
+    return trainer
+
+
+def ars_batch_metrics(batch) -> dict[str, float]:
+    """``train/reward`` (mean return of the population) and ``train/reward_max`` (best member)."""
+    returns = batch["returns"]
+    return {"train/reward": float(returns.mean()), "train/reward_max": float(returns.mean(1).max())}
+
+
+def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory) -> EpochTrainer:
+    env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
+    ppo = PPO(
+        env=env, hidden=cfg.hidden, activation=cfg.activation, lr=cfg.lr, gamma=cfg.gamma,
+        lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon, update_epochs=cfg.update_epochs,
+        minibatch_size=cfg.minibatch_size, entropy_coeff=cfg.entropy_coeff,
+        critic_coeff=cfg.critic_coeff, max_grad_norm=cfg.max_grad_norm,
+        init_log_std=cfg.init_log_std, episode_steps=cfg.episode_steps,
+    )
+    trainer = EpochTrainer(
+        name="ppo", collector=ppo.collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
+        policy=ppo.policy, env=env, epochs=cfg.epochs, optim_steps_per_batch=ppo.optim_steps,
+        clip_norm=ppo.clip_norm,
+    )
+    trainer.register_op("batch_process", ppo.advantage_op)
+    trainer.register_op("batch_process", ppo.empty_buffer)
+    buffer = ReplayBufferTrainer(ppo.buffer, flatten_tensordicts=True)
+    trainer.register_op("batch_process", buffer.extend)
+    trainer.register_op("process_optim_batch", buffer.sample)
+    trainer.register_module("replay_buffer", buffer)
+    TrainMetricsHook(ppo.batch_metrics).register(trainer)
+    LossMetricsHook({f"loss_{k}": f"loss/{k}" for k in ("objective", "critic", "entropy")}).register(trainer)
+    return trainer
 
 
 def make_evaluator(
@@ -161,18 +191,17 @@ def policy_metadata(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
-def make_trainer(
+def add_run_hooks(
     cfg: TrainConfig,
-    algorithm: ARS | PPO,
+    trainer: EpochTrainer,
     *,
     out_dir: str | Path,
     evaluate_fn: Callable[[TensorDictModule], dict[str, float]] | None = None,
     logger: Logger | None = None,
     progress: bool = True,
-) -> Trainer:
-    """A :class:`Trainer` with evaluation, logging, checkpoint and progress hooks, in that order."""
+) -> EpochTrainer:
+    """Register the run's hooks: evaluation, logging, checkpoint, progress bar."""
     out_dir = Path(out_dir)
-    trainer = Trainer(algorithm, epochs=cfg.epochs)
     if evaluate_fn is not None and cfg.eval_every > 0:
         EvaluationHook(evaluate_fn, every=cfg.eval_every).register(trainer, "evaluation")
     LogHook(logger, out_dir / "metrics.csv").register(trainer, "log")
@@ -238,7 +267,7 @@ def resume_state(cfg: TrainConfig, out_dir: str | Path) -> tuple[TrainConfig, di
     return saved, load_checkpoint(checkpoint, expect_identity=run_identity(cfg))
 
 
-def restore(trainer: Trainer, state: dict[str, Any], path: str | Path) -> None:
+def restore(trainer: EpochTrainer, state: dict[str, Any], path: str | Path) -> None:
     """``trainer.load_state_dict(state)``; a state that does not fit is one DerbenchError."""
     try:
         trainer.load_state_dict(state)
@@ -255,7 +284,7 @@ def build_run(
     logger: Logger | None = None,
     progress: bool = True,
     write_config: bool = True,
-) -> tuple[Trainer, Callable[[TensorDictModule], dict[str, float]] | None]:
+) -> tuple[EpochTrainer, Callable[[TensorDictModule], dict[str, float]] | None]:
     """Seed, build the algorithm, its hooked trainer and the trainer's evaluation function
     (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
     are built (so a feeder that fails to load leaves no config behind).
@@ -268,15 +297,14 @@ def build_run(
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
     env_factory = env_factory or feeder_env_factory(cfg)
-    algorithm = make_algorithm(cfg, env_factory)
+    trainer = make_trainer(cfg, env_factory)
     evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
     if write_config:
         write_text_atomic(out_dir / "config.toml", to_toml(cfg))
     if logger is None:
         logger = CSVLogger(exp_name="logs", log_dir=str(out_dir))
-    trainer = make_trainer(
-        cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress
-    )
+    add_run_hooks(cfg, trainer, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger,
+                  progress=progress)
     return trainer, evaluate_fn
 
 

@@ -1,96 +1,105 @@
-"""An epoch loop with registered hooks, shared by ARS, Adam-ARS and PPO.
+"""TorchRL's :class:`~torchrl.trainers.Trainer`, counted in epochs, for ARS, Adam-ARS and PPO.
 
-It follows :class:`torchrl.trainers.Trainer`'s design at the scale this project needs: the
-algorithm owns collection and optimisation (``algorithm.step()`` = one epoch, returning its
-metrics), and everything else (evaluation, logging, checkpoints, the progress bar) is a hook
-registered with :meth:`Trainer.register_op` at a stage, or a
-:class:`torchrl.trainers.TrainerHookBase` whose ``register`` does that
-(:mod:`derbench.algos.hooks`). Hooks run in the order they were registered.
+Every algorithm is the same four pieces in TorchRL's own trainer: a data source (``collector``:
+:class:`~derbench.algos.population.PopulationCollector` for ARS, one
+:class:`torchrl.collectors.Collector` batch per epoch for PPO), an objective (``loss_module``:
+:class:`~derbench.algos.ars.ARSLoss` or :class:`torchrl.objectives.ClipPPOLoss`), an optimiser,
+and hooks registered at TorchRL's stages (:mod:`derbench.algos.hooks`; TorchRL's own hooks
+register the same way). One epoch is one collected batch:
 
-A training algorithm provides::
+    batch_process (normaliser / GAE + replay buffer) -> pre_steps_log (train metrics)
+    -> optimisation steps (torchrl's DefaultOptimizationStepper) -> post_optim_complete_log
+    (loss metrics) -> post_steps (epoch time, env steps) -> post_steps_log (evaluation,
+    metrics.csv, checkpoint, progress bar)
 
-    name: str                       # "ars", "adam-ars", "ppo"
-    env: EnvBase                    # its training env
-    policy: DeterministicPolicy     # the policy saved to policy.pt
-    step() -> dict[str, float]      # one epoch; metrics such as "train/reward"
-    policy_module() -> TensorDictModule   # deterministic, for evaluation
-    state_dict() / load_state_dict()
+:class:`EpochTrainer` adds what a run folder needs on top: the epoch counter (the data
+source's iteration), the epoch's metrics, the deterministic policy saved to ``policy.pt``, and
+checkpoints that also hold the RNG states, so a resumed run is bitwise the uninterrupted one.
 """
 
 from __future__ import annotations
 
+import sys
 import time
-from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.envs import EnvBase
+from torchrl.trainers import DefaultOptimizationStepper, Trainer
 
-from derbench.algos.policies import DeterministicPolicy
+from derbench.algos.policies import DeterministicPolicy, to_module
 
-__all__ = ["STAGES", "Algorithm", "Trainer"]
-
-#: Hook stages: ``setup`` and ``shutdown`` run once; ``pre_epoch`` / ``post_epoch`` every epoch.
-STAGES = ("setup", "pre_epoch", "post_epoch", "shutdown")
+__all__ = ["EpochTrainer"]
 
 
-class Algorithm(Protocol):
-    name: str
-    env: EnvBase
-    policy: DeterministicPolicy
-
-    def step(self) -> dict[str, float]: ...
-
-    def policy_module(self) -> TensorDictModule: ...
-
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
-
-
-class Trainer:
-    """Run ``algorithm.step()`` until ``epochs`` epochs are done, calling hooks around it.
-
-    After each step ``trainer.metrics`` holds ``{"epoch": e, **step_metrics, "time/epoch_s": s}``;
-    ``post_epoch`` hooks read it and may add to it (evaluation does) before later hooks log it.
+class EpochTrainer(Trainer):
+    """A :class:`torchrl.trainers.Trainer` that runs ``epochs`` batches of its ``collector``.
 
     Args:
-        algorithm: see the module docstring.
-        epochs: total number of epochs (a resumed run continues up to it).
+        name: algorithm name (``"ars"``, ``"adam-ars"``, ``"ppo"``).
+        collector: iterable of batches with ``iteration`` / ``iterations`` counters and
+            ``state_dict``; it stops after ``epochs`` batches.
+        loss_module, optimizer: TorchRL's objective and the optimiser of its parameters.
+        policy: the deterministic policy evaluated and saved to ``policy.pt``.
+        env: the training env (its generator is checkpointed).
+        epochs: total epochs (a resumed run continues up to it).
+        optim_steps_per_batch, num_epochs: optimisation steps per pass, passes per batch
+            (``None`` steps: until the ``process_optim_batch`` hook raises StopIteration).
+        clip_norm: gradient-norm clip (``None``: none).
 
-    Examples:
-        >>> trainer = Trainer(algo, epochs=10)            # doctest: +SKIP
-        >>> trainer.register_op("post_epoch", lambda: print(trainer.metrics["train/reward"]))
-        >>> trainer.train()
+    After each epoch ``trainer.metrics`` holds ``{"epoch": e, ...}``; hooks add to it.
     """
 
-    def __init__(self, algorithm: Algorithm, *, epochs: int) -> None:
+    def __init__(
+        self,
+        *,
+        name: str,
+        collector,
+        loss_module: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        policy: DeterministicPolicy,
+        env: EnvBase,
+        epochs: int,
+        optim_steps_per_batch: int | None = 1,
+        num_epochs: int = 1,
+        clip_norm: float | None = None,
+    ) -> None:
         if epochs <= 0:
             raise ValueError(f"epochs must be positive, got {epochs}")
-        self.algorithm = algorithm
+        super().__init__(
+            collector=collector,
+            total_frames=sys.maxsize,  # the collector stops after `epochs` batches
+            frame_skip=1,
+            optim_steps_per_batch=optim_steps_per_batch,
+            num_epochs=num_epochs,
+            loss_module=loss_module,
+            optimizer=optimizer,
+            optimization_stepper=DefaultOptimizationStepper(),
+            clip_grad_norm=True,
+            clip_norm=clip_norm,
+            progress_bar=False,  # derbench.algos.hooks.ProgressHook counts epochs
+            auto_log_optim_steps=False,  # metrics go through the epoch's metrics dict
+        )
+        self.name = name
+        self.policy = policy
+        self.env = env
         self.epochs = int(epochs)
-        self.epoch = 0
+        collector.iterations = self.epochs
         self.metrics: dict[str, float] = {}
-        self._ops: dict[str, list[Callable[[], None]]] = {stage: [] for stage in STAGES}
-        self._modules: dict[str, Any] = {}
+        self.register_op("post_steps", self._clock)
 
-    # ------------------------------------------------------------------- hooks
-    def register_op(self, dest: str, op: Callable[[], None]) -> None:
-        """Call ``op()`` at stage ``dest`` (one of :data:`STAGES`)."""
-        if dest not in self._ops:
-            raise ValueError(f"unknown hook stage {dest!r}: expected one of {STAGES}")
-        self._ops[dest].append(op)
+    def _clock(self) -> None:
+        """``time/epoch_s`` (since the data source began the batch) and ``time/env_steps``
+        (the collected frames: env transitions) once the update is done."""
+        self.metrics["time/epoch_s"] = time.perf_counter() - self.collector.started_at
+        self.metrics["time/env_steps"] = float(self.collected_frames)
 
-    def register_module(self, name: str, module: Any) -> None:
-        """Include ``module.state_dict()`` in the trainer's checkpoints under ``name``."""
-        if name in self._modules:
-            raise ValueError(f"a hook named {name!r} is already registered")
-        self._modules[name] = module
-
-    def _run(self, stage: str) -> None:
-        for op in self._ops[stage]:
-            op()
+    @property
+    def epoch(self) -> int:
+        """Epochs done so far."""
+        return self.collector.iteration
 
     @property
     def is_last_epoch(self) -> bool:
@@ -100,44 +109,36 @@ class Trainer:
         """Whether a periodic hook with period ``every`` (0: never) fires at this epoch."""
         return every > 0 and (self.epoch % every == 0 or self.is_last_epoch)
 
-    # -------------------------------------------------------------------- loop
+    def policy_module(self) -> TensorDictModule:
+        """The current deterministic policy as a TensorDictModule (for evaluation)."""
+        return to_module(self.policy)
+
     def train(self) -> dict[str, float]:
         """Train up to ``epochs`` epochs; returns the last epoch's metrics."""
-        self._run("setup")
-        try:
-            while self.epoch < self.epochs:
-                self._run("pre_epoch")
-                start = time.perf_counter()
-                step_metrics = self.algorithm.step()
-                elapsed = time.perf_counter() - start
-                self.epoch += 1
-                self.metrics = {"epoch": self.epoch, **step_metrics, "time/epoch_s": elapsed}
-                self._run("post_epoch")
-        finally:
-            self._run("shutdown")
+        if self.epoch < self.epochs:
+            super().train()
         return self.metrics
+
+    def step(self) -> dict[str, float]:
+        """Train one more epoch (raising ``epochs``); its metrics. For benchmarks and tests."""
+        self.epochs = self.collector.iterations = self.epoch + 1
+        return self.train()
 
     # ------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything a resumed run needs: epoch, algorithm, hooks and the RNG states."""
+        """TorchRL's trainer state (collector, objective, optimiser, hooks, counters), the
+        epoch, and the RNG states."""
         rng: dict[str, Any] = {"torch": torch.get_rng_state()}
-        env_rng = getattr(self.algorithm.env, "rng", None)
+        env_rng = getattr(self.env, "rng", None)
         if isinstance(env_rng, torch.Generator):
             rng["env"] = env_rng.get_state()
-        return {
-            "epoch": self.epoch,
-            "algorithm": self.algorithm.state_dict(),
-            "hooks": {name: module.state_dict() for name, module in self._modules.items()},
-            "rng": rng,
-        }
+        return {"epoch": self.epoch, "algorithm": self.name, "trainer": super().state_dict(), "rng": rng}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.epoch = int(state["epoch"])
-        self.algorithm.load_state_dict(state["algorithm"])
-        for name, module_state in state.get("hooks", {}).items():
-            if name in self._modules:
-                self._modules[name].load_state_dict(module_state)
+        if state.get("algorithm") != self.name:
+            raise ValueError(f"the checkpoint is for {state.get('algorithm')!r}, not {self.name!r}")
+        super().load_state_dict(state["trainer"])
         torch.set_rng_state(state["rng"]["torch"])
-        env_rng = getattr(self.algorithm.env, "rng", None)
+        env_rng = getattr(self.env, "rng", None)
         if "env" in state["rng"] and isinstance(env_rng, torch.Generator):
             env_rng.set_state(state["rng"]["env"])

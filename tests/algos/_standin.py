@@ -248,11 +248,21 @@ def crash_after_epoch(monkeypatch, epoch: int) -> None:
     checkpoint; ``monkeypatch.undo()`` lets the next run train normally."""
     from derbench.algos import hooks
 
-    original = hooks.LogHook.post_epoch
+    original = hooks.LogHook.post_steps_log
 
-    def crash(self):
-        original(self)
+    def crash(self, batch):
+        original(self, batch)
         if self.trainer.epoch == epoch:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(hooks.LogHook, "post_epoch", crash)
+    monkeypatch.setattr(hooks.LogHook, "post_steps_log", crash)
+
+
+def trainer_on(env, algo: str = "adam-ars", **fields):
+    """``make_trainer`` for ``algo`` with config ``fields`` (1 epoch, no evaluation), training
+    on the stand-in ``env``."""
+    from derbench.algos.config import config_class
+    from derbench.algos.run import make_trainer
+
+    cfg = config_class(algo)(**{"epochs": 1, "eval_every": 0, **fields})
+    return make_trainer(cfg, lambda batch_size, *, seed, scenarios=None: env)

@@ -2,11 +2,20 @@ import pytest
 import torch
 from torch.nn.utils import parameters_to_vector
 
-from derbench.algos.ars import ARS, ars_gradient, direction_seed, sample_directions, top_directions
+from derbench.algos.ars import (
+    ARSLoss,
+    ars_gradient,
+    direction_seed,
+    sample_directions,
+    top_directions,
+)
+from derbench.algos.config import ARSConfig
 from derbench.algos.policies import make_policy, policy_arch, to_module
+from derbench.algos.population import PopulationCollector
 from derbench.algos.rollout import evaluate_policy
+from derbench.errors import DerbenchError
 
-from ._standin import BanditEnv, ContextBanditEnv, LQREnv
+from ._standin import BanditEnv, ContextBanditEnv, LQREnv, trainer_on
 
 
 class TestDirections:
@@ -79,25 +88,16 @@ class TestUpdate:
 
     def _ars(self, optimizer):
         env = BanditEnv(batch_size=(2 * self.N,))
-        policy = make_policy(
-            policy_arch(
-                kind="linear",
-                obs_dim=2,
-                action_low=[-10.0] * 3,
-                action_high=[10.0] * 3,
-                squash="clip",
-            )
-        )
-        ars = ARS(
-            env=env,
-            policy=policy,
+        ars = trainer_on(
+            env,
+            "adam-ars" if optimizer == "adam" else "ars",
             directions=self.N,
             top_directions=self.B,
             noise=self.NU,
             step_size=self.ALPHA,
-            optimizer=optimizer,
+            squash="clip",
             normalize_states=False,
-            max_steps=1,
+            episode_steps=1,
             seed=self.SEED,
         )
         return env, ars
@@ -125,7 +125,7 @@ class TestUpdate:
             ars.step()
             got = parameters_to_vector(ars.policy.net.parameters()).detach()
             torch.testing.assert_close(got, theta, rtol=1e-5, atol=1e-6)
-        assert ars.iteration == 3
+        assert ars.epoch == 3
 
     def test_ars_update_is_plain_ascent(self):
         env, ars = self._ars("sgd")
@@ -141,11 +141,8 @@ class TestUpdate:
     def _seeds_of_two_iterations(s: int, **kw) -> tuple[torch.Tensor, torch.Tensor]:
         """The scenario seeds the env saw in two ARS iterations of 3 directions x ``s``."""
         env = BanditEnv(batch_size=(2 * 3 * s,))
-        policy = make_policy(
-            policy_arch(kind="linear", obs_dim=2, action_low=[-10.0] * 3, action_high=[10.0] * 3)
-        )
-        ars = ARS(env=env, policy=policy, directions=3, noise=0.1, step_size=0.1, max_steps=1,
-                  scenarios_per_direction=s, seed=0, **kw)
+        ars = trainer_on(env, "ars", directions=3, noise=0.1, step_size=0.1, episode_steps=1,
+                         scenarios_per_direction=s, seed=0, **kw)
         ars.step()
         ars.step()
         first, second = env.seen_seeds
@@ -170,14 +167,10 @@ class TestUpdate:
 
     def test_normaliser_updates_from_training_rollouts_and_applies_next_iteration(self):
         env = LQREnv(batch_size=(8,), horizon=5, obs_offset=2.0, obs_scale=3.0)
-        policy = make_policy(
-            policy_arch(kind="linear", obs_dim=4, action_low=[-1.0] * 2, action_high=[1.0] * 2)
-        )
-        ars = ARS(
-            env=env, policy=policy, directions=4, noise=0.05, step_size=0.01, max_steps=50, seed=0
-        )
+        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, episode_steps=50,
+                         std_min=0.0, seed=0)
         seen = []
-        ars.population.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
+        ars.collector.population.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
         ars.step()
         obs = torch.cat(seen)
         assert ars.policy.normalizer.count.item() == 8 * 5 == obs.shape[0]
@@ -188,18 +181,8 @@ class TestUpdate:
 
     def test_v1_keeps_identity_normaliser(self):
         env = LQREnv(batch_size=(8,), horizon=5, obs_offset=2.0)
-        policy = make_policy(
-            policy_arch(kind="linear", obs_dim=4, action_low=[-1.0] * 2, action_high=[1.0] * 2)
-        )
-        ars = ARS(
-            env=env,
-            policy=policy,
-            directions=4,
-            noise=0.05,
-            step_size=0.01,
-            max_steps=50,
-            normalize_states=False,
-        )
+        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, episode_steps=50,
+                         normalize_states=False)
         ars.step()
         assert ars.policy.normalizer.count.item() == 0
         assert torch.all(ars.policy.normalizer.inv_std == 1) and torch.all(
@@ -208,33 +191,45 @@ class TestUpdate:
 
 
 class TestBadInput:
-    def _kwargs(self, **kw):
+    @pytest.mark.parametrize("directions", [0, -2])
+    def test_non_positive_directions(self, directions):
+        with pytest.raises(DerbenchError, match="directions must be positive"):
+            ARSConfig(directions=directions)
+
+    def test_b_larger_than_n(self):
+        with pytest.raises(DerbenchError, match="top_directions must be in 1..directions=4"):
+            ARSConfig(directions=4, top_directions=5)
+
+    def test_env_batch_must_match_the_population(self):
         env = BanditEnv(batch_size=(8,))
         policy = make_policy(
             policy_arch(kind="linear", obs_dim=2, action_low=[-1.0] * 3, action_high=[1.0] * 3)
         )
-        base = dict(env=env, policy=policy, directions=4, noise=0.1, step_size=0.1, max_steps=1)
-        base.update(kw)
-        return base
-
-    @pytest.mark.parametrize("directions", [0, -2])
-    def test_non_positive_directions(self, directions):
-        with pytest.raises(ValueError, match="directions must be a positive integer"):
-            ARS(**self._kwargs(directions=directions))
-
-    def test_b_larger_than_n(self):
-        with pytest.raises(ValueError, match="top_directions must be in 1..directions=4"):
-            ARS(**self._kwargs(top_directions=5))
-
-    def test_env_batch_must_match_the_population(self):
         with pytest.raises(ValueError, match=r"batch size \[16\]"):
-            ARS(**self._kwargs(scenarios_per_direction=2))
+            PopulationCollector(env=env, policy=policy, directions=4, noise=0.1,
+                                scenarios_per_direction=2, max_steps=1, iterations=1)
 
-    def test_unknown_optimizer_and_bad_noise(self):
-        with pytest.raises(ValueError, match="unknown optimizer"):
-            ARS(**self._kwargs(optimizer="rmsprop"))
-        with pytest.raises(ValueError, match="must be positive"):
-            ARS(**self._kwargs(noise=0.0))
+    def test_bad_noise(self):
+        with pytest.raises(DerbenchError, match="noise must be positive"):
+            ARSConfig(noise=0.0)
+
+
+class TestObjective:
+    def test_the_surrogate_leaves_minus_g_as_the_gradient_bit_for_bit(self):
+        policy = make_policy(policy_arch(kind="mlp", obs_dim=3, action_low=[-1.0] * 2,
+                                         action_high=[1.0] * 2, hidden=(4,)), zero_init=False)
+        n = policy.num_params
+        batch = {"r_plus": torch.randn(5), "r_minus": torch.randn(5), "deltas": torch.randn(5, n)}
+        from tensordict import TensorDict
+
+        td = TensorDict(batch, batch_size=[])
+        out = ARSLoss(policy, top_directions=3)(td)
+        out["loss_ars"].backward()
+        g, info = ars_gradient(batch["r_plus"], batch["r_minus"], batch["deltas"], 3)
+        grad = parameters_to_vector([p.grad for p in policy.net.parameters()])
+        assert torch.equal(grad, -g)
+        assert out["sigma_r"].item() == pytest.approx(info["sigma_r"])
+        assert out["g_norm"].item() == pytest.approx(float(g.norm()))
 
 
 def _lqr_gain(env):
@@ -268,20 +263,20 @@ class TestConvergence:
 
         zero, best = score(make_policy(arch)), score(lqr)
         assert best > zero + 10  # the control problem is not trivial
-        ars = ARS(
-            env=env,
-            policy=make_policy(arch),
+        ars = trainer_on(
+            env,
+            "adam-ars" if optimizer == "adam" else "ars",
             directions=8,
             top_directions=4,
             noise=0.05,
             step_size=step_size,
-            optimizer=optimizer,
+            squash="clip",
             normalize_states=False,
-            max_steps=50,
+            episode_steps=50,
             seed=0,
+            epochs=60,
         )
-        for _ in range(60):
-            ars.step()
+        ars.train()
         reached = score(ars.policy)
         assert reached > best - 0.05 * abs(best), (zero, best, reached)
 
@@ -294,21 +289,21 @@ class TestConvergence:
         )
         results = {}
         for v2 in (True, False):
-            ars = ARS(
-                env=ContextBanditEnv(batch_size=(64,)),
-                policy=make_policy(arch),
+            ars = trainer_on(
+                ContextBanditEnv(batch_size=(64,)),
+                "adam-ars" if optimizer == "adam" else "ars",
                 directions=8,
                 top_directions=4,
                 noise=0.05,
                 step_size=0.05,
-                optimizer=optimizer,
+                squash="clip",
                 normalize_states=v2,
                 scenarios_per_direction=4,
-                max_steps=1,
+                episode_steps=1,
                 seed=0,
+                epochs=100,
             )
-            for _ in range(100):
-                ars.step()
+            ars.train()
             results[v2] = evaluate_policy(
                 eval_env, ars.policy_module(), max_steps=1, scenario_seeds=seeds
             )["eval/reward"]

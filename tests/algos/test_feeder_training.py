@@ -5,13 +5,13 @@ import torch
 
 from derbench.algos.checkpoint import load_policy
 from derbench.algos.config import paper_config
-from derbench.algos.run import make_algorithm, train
+from derbench.algos.run import make_trainer, train
 
 
 def test_adam_ars_step_on_the_ieee37_feeder():
     """One Adam-ARS iteration with 2 directions x 2 decisions on the batched feeder env."""
     cfg = paper_config("adam-ars", "oscillation", directions=2, top_directions=1, episode_steps=2)
-    algo = make_algorithm(cfg, _feeder_factory(cfg))
+    algo = make_trainer(cfg, _feeder_factory(cfg))
     assert tuple(algo.env.batch_size) == (4,)
     metrics = algo.step()
     assert torch.isfinite(torch.tensor(metrics["train/reward"])) and metrics["train/reward"] < 0

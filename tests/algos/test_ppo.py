@@ -6,10 +6,11 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from derbench.algos.policies import to_module
 from derbench.algos.ppo import PPO
 from derbench.algos.rollout import evaluate_policy
 
-from ._standin import ContextBanditEnv, LQREnv
+from ._standin import ContextBanditEnv, LQREnv, trainer_on
 
 
 def _ppo(**kw):
@@ -48,7 +49,7 @@ class TestPPO:
         assert sampled["action"].abs().max() <= 0.1 and "action_log_prob" in sampled.keys()
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             det = ppo.actor(td.clone())["action"]
-        torch.testing.assert_close(ppo.policy_module()(td.clone())["action"], det)
+        torch.testing.assert_close(to_module(ppo.policy)(td.clone())["action"], det)
         torch.testing.assert_close(det, 0.1 * torch.tanh(ppo.policy.net(td["observation"])))
 
     def test_tiny_training_runs_and_improves(self):
@@ -56,21 +57,23 @@ class TestPPO:
         kw = dict(
             offset=(0.0, 0.0, 0.0), scale=(1.0, 1.0, 1.0)
         )  # -||a - W z||^2, one-step episodes
-        ppo = PPO(
-            env=ContextBanditEnv(batch_size=(64,), **kw),
+        ppo = trainer_on(
+            ContextBanditEnv(batch_size=(64,), **kw),
+            "ppo",
+            episodes_per_epoch=64,
             episode_steps=1,
             update_epochs=4,
             minibatch_size=32,
             lr=3e-3,
+            epochs=10,
         )
         eval_env = ContextBanditEnv(batch_size=(256,), **kw)
         seeds = torch.arange(1000, 1256)
         before = evaluate_policy(eval_env, ppo.policy_module(), max_steps=1, scenario_seeds=seeds)[
             "eval/reward"
         ]
-        params = [p.detach().clone() for p in ppo.loss.parameters()]
-        for _ in range(10):
-            metrics = ppo.step()
+        params = [p.detach().clone() for p in ppo.loss_module.parameters()]
+        metrics = ppo.train()
         assert all(torch.isfinite(torch.tensor(v)) for v in metrics.values())
         assert {
             "train/reward",
@@ -82,7 +85,7 @@ class TestPPO:
         assert metrics["time/env_steps"] == 10 * 64
         assert any(
             not torch.equal(a, b.detach())
-            for a, b in zip(params, ppo.loss.parameters(), strict=True)
+            for a, b in zip(params, ppo.loss_module.parameters(), strict=True)
         )
         after = evaluate_policy(eval_env, ppo.policy_module(), max_steps=1, scenario_seeds=seeds)[
             "eval/reward"

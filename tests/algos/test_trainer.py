@@ -4,14 +4,15 @@ from functools import partial
 import pytest
 import torch
 from torchrl.record.loggers import Logger
+from torchrl.trainers import Trainer as TorchRLTrainer
 
 from derbench.algos.checkpoint import load_file, load_policy
 from derbench.algos.config import apply_overrides, paper_config
 from derbench.algos.hooks import METRIC_COLUMNS
 from derbench.algos.run import train
-from derbench.algos.trainer import Trainer
+from derbench.algos.trainer import EpochTrainer
 
-from ._standin import crash_after_epoch, make_lqr_env
+from ._standin import LQREnv, crash_after_epoch, make_lqr_env, trainer_on
 
 # The feeder env's layout (obs 9, 3 actions in [-0.1, 0.1]) on a tiny LQR: 4-step episodes.
 FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound=0.1)
@@ -60,45 +61,42 @@ def _same_policy(a, b):
 
 
 class TestTrainerLoop:
-    def test_hooks_run_in_registration_order_and_see_the_metrics(self):
-        class Algo:
-            name, env, policy = "dummy", None, None
-
-            def __init__(self):
-                self.n = 0
-
-            def step(self):
-                self.n += 1
-                return {"train/reward": float(self.n)}
-
-        trainer = Trainer(Algo(), epochs=3)
+    def test_an_epoch_is_one_batch_of_torchrl_trainer_with_hooks_in_stage_order(self):
+        trainer = trainer_on(LQREnv(batch_size=(8,), horizon=4), "ars", directions=4,
+                             episode_steps=4, epochs=3)
+        assert isinstance(trainer, TorchRLTrainer)
         calls = []
         trainer.register_op("setup", lambda: calls.append("setup"))
-        trainer.register_op("pre_epoch", lambda: calls.append(f"pre{trainer.epoch}"))
-        trainer.register_op("post_epoch", lambda: trainer.metrics.update(extra=1.0))
-        trainer.register_op(
-            "post_epoch",
-            lambda: calls.append(f"post{trainer.metrics['epoch']}:{trainer.metrics['extra']}"),
-        )
+        trainer.register_op("batch_process", lambda b: calls.append(f"batch{trainer.epoch}"))
+        trainer.register_op("pre_steps_log", lambda b: calls.append(
+            f"train{trainer.metrics['epoch']}"))
+        trainer.register_op("post_steps_log", lambda b: calls.append(
+            f"log{trainer.epoch}:{trainer.metrics['time/env_steps']:g}"))
         trainer.register_op("shutdown", lambda: calls.append("shutdown"))
         last = trainer.train()
-        assert calls == [
-            "setup",
-            "pre0",
-            "post1:1.0",
-            "pre1",
-            "post2:1.0",
-            "pre2",
-            "post3:1.0",
-            "shutdown",
-        ]
-        assert last["train/reward"] == 3.0 and last["epoch"] == 3 and last["time/epoch_s"] >= 0
+        assert calls == ["setup", "batch1", "train1", "log1:32", "batch2", "train2", "log2:64",
+                         "batch3", "train3", "log3:96", "shutdown"]
+        assert last["epoch"] == 3 and last["time/epoch_s"] >= 0
+        assert {"train/reward", "train/reward_max", "train/sigma_r", "train/grad_norm"} <= set(last)
+        assert trainer.train() == last  # nothing left to do
 
-    def test_unknown_stage_and_bad_epochs(self):
-        with pytest.raises(ValueError, match="unknown hook stage 'post_optim'"):
-            Trainer(object(), epochs=1).register_op("post_optim", lambda: None)
+    def test_torchrl_hooks_plug_in_as_they_are(self):
+        """TorchRL's own LogScalar hook logs the batch reward through the trainer's logger."""
+        from torchrl.trainers import LogScalar
+
+        trainer = trainer_on(LQREnv(batch_size=(4,), horizon=4), "ppo", episodes_per_epoch=4,
+                             episode_steps=4, update_epochs=1, minibatch_size=8, epochs=2)
+        trainer.logger = RecordingLogger()
+        trainer._log_interval = 0
+        LogScalar(key=("next", "reward"), logname="r_training").register(trainer)
+        trainer.train()
+        logged = [v for name, v, _ in trainer.logger.records if name == "r_training"]
+        assert len(logged) == 2 and all(v < 0 for v in logged)
+
+    def test_bad_epochs(self):
         with pytest.raises(ValueError, match="epochs must be positive"):
-            Trainer(object(), epochs=0)
+            EpochTrainer(name="ars", collector=None, loss_module=None, optimizer=None,
+                         policy=None, env=None, epochs=0)
 
 
 class TestTrainRuns:
@@ -146,8 +144,8 @@ class TestTrainRuns:
         a, _ = load_policy(tmp_path / "full" / "policy.pt")
         b, _ = load_policy(tmp_path / "part" / "policy.pt")
         assert _same_policy(a, b)
-        ca = load_file(tmp_path / "full" / "checkpoint.pt")["algorithm"]["optimizer"]["state"]
-        cb = load_file(tmp_path / "part" / "checkpoint.pt")["algorithm"]["optimizer"]["state"]
+        ca = load_file(tmp_path / "full" / "checkpoint.pt")["trainer"]["optimizer"]["state"]
+        cb = load_file(tmp_path / "part" / "checkpoint.pt")["trainer"]["optimizer"]["state"]
         assert all(
             torch.equal(ca[k][s], cb[k][s]) for k in ca for s in ca[k] if torch.is_tensor(ca[k][s])
         )

@@ -82,15 +82,15 @@ def test_resumed_ars_training_equals_the_uninterrupted_run():
     on a new env (fresh OpenDSS contexts, as after a restart): reward, policy, normaliser,
     optimiser and generator state bitwise."""
     from derbench.algos.config import paper_config
-    from derbench.algos.run import make_algorithm
+    from derbench.algos.run import make_trainer
 
     cfg = paper_config("adam-ars", "imbalance", directions=2, top_directions=1, episode_steps=2)
-    full = make_algorithm(cfg, _short_env_factory)
+    full = make_trainer(cfg, _short_env_factory)
     full.step()
     second = full.step()
-    part = make_algorithm(cfg, _short_env_factory)
+    part = make_trainer(cfg, _short_env_factory)
     part.step()
-    resumed = make_algorithm(cfg, _short_env_factory)
+    resumed = make_trainer(cfg, _short_env_factory)
     resumed.load_state_dict(copy.deepcopy(part.state_dict()))
     assert resumed.step()["train/reward"] == second["train/reward"]
     _equal_state(full.state_dict(), resumed.state_dict())
