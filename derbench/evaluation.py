@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,10 +32,10 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from derbench.algos.rollout import EpisodeBatch, step_episodes
 from derbench.envs.feeder_env import FeederEnv, make_env
 from derbench.errors import DerbenchError
 from derbench.files import write_json_atomic
+from derbench.rollout import Rollout, rollout
 
 METRICS = (
     "vo_pre_max", "vo_pre_mean", "vo_attack_max", "vo_attack_mean", "vo_steady_max", "vo_steady_mean",
@@ -44,68 +43,10 @@ METRICS = (
     "reward",
 )
 STEADY_AFTER_S = 40  # the steady-state window starts this long after the launch
-TRACE_KEYS = (
-    "sim_time", "active", "v", "vo_worst", "vi_worst", "worst_bus", "v_worst_bus", "offsets",
-    "p_def", "q_def", "p_att", "q_att", "attack_active",
-)
-
-
-@dataclass
-class Rollout:
-    """One batched rollout: per-step TensorDict ``[n, steps]`` and per-second trace ``[n, T]``."""
-
-    steps: TensorDict
-    trace: TensorDict
-    scenarios: list
-    wall_s: float
-
-
-def zero_policy(td: TensorDict) -> TensorDict:
-    """No defence: the defending inverters keep their default curves."""
-    obs = td.get("observation")
-    return td.set("action", torch.zeros(*obs.shape[:-1], 3, dtype=obs.dtype, device=obs.device))
-
-
-def rollout(
-    env: FeederEnv,
-    policy: Callable[[TensorDict], TensorDict] | None,
-    scenario_seeds: torch.Tensor,
-    *,
-    trace_keys: tuple[str, ...] = TRACE_KEYS,
-    on_second: Callable[[TensorDict], None] | None = None,
-) -> Rollout:
-    """Run one full episode per row of ``env``; record the per-second quantities.
-
-    ``on_second`` additionally receives every second's full TensorDict (for live streaming).
-    """
-    policy = policy or zero_policy
-    seconds: list[TensorDict] = []
-
-    def hook(td: TensorDict) -> None:
-        seconds.append(td.select(*trace_keys).clone())
-        if on_second is not None:
-            on_second(td)
-
-    env.sim.second_hooks.append(hook)
-    t0 = time.perf_counter()
-    try:
-        td = env.reset(TensorDict({"scenario_seed": scenario_seeds}, batch_size=env.batch_size))
-        with torch.no_grad():
-            steps = step_episodes(env, policy, td, max_steps=env.cfg.n_steps)
-    finally:
-        env.sim.second_hooks.remove(hook)
-    wall = time.perf_counter() - t0
-    trace = torch.stack(seconds, dim=1) if seconds else TensorDict({}, batch_size=[env.n, 0])
-    return Rollout(steps=steps, trace=trace, scenarios=list(env.sim.scenarios), wall_s=wall)
 
 
 def episode_metrics(ro: Rollout, cfg) -> list[dict]:
     """The per-episode metrics of a rollout (see the module docstring)."""
-    if "sim_time" not in ro.trace.keys():  # no second simulated: every first power flow failed
-        n = len(ro.scenarios)
-        ro.trace = TensorDict({"sim_time": torch.zeros(n, 0, dtype=torch.long),
-                               "active": torch.zeros(n, 0, dtype=torch.bool),
-                               "vo_worst": torch.zeros(n, 0), "vi_worst": torch.zeros(n, 0)}, batch_size=[n, 0])
     t = ro.trace["sim_time"]
     active = ro.trace["active"]
     start = cfg.attack_start_s
@@ -113,12 +54,11 @@ def episode_metrics(ro: Rollout, cfg) -> list[dict]:
     pre = active & (t < start)
     attack = active & (t >= start) & (t < end)
     steady = attack & (t >= start + STEADY_AFTER_S)
-    reward = EpisodeBatch(ro.steps).returns  # up to and including the first done
-    ok = ro.steps["next", "info", "converged"]
-    converged = ok.all(-1)
-    # A row's clock stops at the second whose power flow failed: the first failed step's time.
-    first_bad = (~ok).long().argmax(-1, keepdim=True)
-    failed_at = ro.steps["next", "info", "sim_time"].gather(-1, first_bad).squeeze(-1)
+    batch = ro.batch  # each row's episode: up to and including its first done
+    reward = batch.returns
+    converged = batch.at_end(("next", "info", "converged"))
+    # A row's clock stops at the second whose power flow failed: the time of its last step.
+    failed_at = batch.at_end(("next", "info", "sim_time"))
     out = []
     for i, sc in enumerate(ro.scenarios):
         row = {"episode": i, **asdict(sc)}
@@ -176,10 +116,12 @@ def evaluate(
     scenarios: str = "eval",
     backend: str = "opendss",
     env: FeederEnv | None = None,
-    on_second: Callable[[TensorDict], None] | None = None,
+    on_step: Callable[[TensorDict], None] | None = None,
     **overrides,
 ) -> EvalResult:
-    """Evaluate ``policy`` (None: no defence) on ``episodes`` episodes run as one batch."""
+    """Evaluate ``policy`` (None: no defence) on ``episodes`` episodes run as one batch
+    (``env``: one built with ``record_seconds=True``; ``on_step``: see
+    :func:`derbench.rollout.step_episodes`)."""
     if episodes < 1:
         raise DerbenchError(f"episodes must be >= 1, got {episodes}")
     if not 0 <= seed or (seed + 1) * episodes > 2**63 - 1:  # scenario seeds are int64
@@ -187,10 +129,10 @@ def evaluate(
     if env is None:
         env = make_env(
             feeder=feeder, task=task, batch_size=(episodes,), seed=seed, backend=backend,
-            scenarios=scenarios, attack_share=attack_share, **overrides,
+            scenarios=scenarios, attack_share=attack_share, record_seconds=True, **overrides,
         )
     seeds = torch.arange(episodes, dtype=torch.int64) + seed * episodes
-    ro = rollout(env, policy, seeds, on_second=on_second)
+    ro = rollout(env, policy, seeds, on_step=on_step)
     eps = episode_metrics(ro, env.cfg)
     config = dict(
         feeder=env.feeder.name, task=env.task, attack_share=attack_share, episodes=episodes,

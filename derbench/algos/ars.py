@@ -33,7 +33,7 @@ from torch.nn.utils import parameters_to_vector
 from torchrl.envs import EnvBase
 
 from derbench.algos.policies import DeterministicPolicy, PopulationPolicy, to_module
-from derbench.algos.rollout import run_episodes
+from derbench.rollout import run_episodes
 
 __all__ = ["ARS", "ars_gradient", "direction_seed", "sample_directions", "top_directions"]
 

@@ -38,10 +38,10 @@ from derbench.algos.config import (
 from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
 from derbench.algos.policies import make_policy, policy_arch
 from derbench.algos.ppo import PPO
-from derbench.algos.rollout import evaluate_policy
 from derbench.algos.trainer import Trainer
 from derbench.errors import DerbenchError
 from derbench.files import write_text_atomic
+from derbench.rollout import evaluate_policy
 from derbench.rundir import RunFolderLock, clear_results, guard_results, prepare_folder
 
 __all__ = [

@@ -22,6 +22,11 @@ A step whose power flow fails ends the episode (truncated, ``info/converged`` Fa
 costs ``failure_penalty``; a reset whose power flow fails is done straight away and its
 first step costs the penalty. Diagnostics that are not part of the observation sit under
 ``"info"``.
+
+With ``record_seconds=True`` every output also holds ``"seconds"``, the step's simulated
+seconds ``[*B, step_s]`` (:meth:`FeederSimulator.second`, float64 as simulated): columns
+past the seconds a step simulated (the episode's last step, a finished row, a reset) have
+``solved`` False and zeros. Off (the default), nothing per second is kept.
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ class FeederEnv(EnvBase):
         config: an :class:`EnvConfig`; keyword ``overrides`` update it.
         backend: power-flow backend, ``"opendss"`` or ``"torch"``.
         device: device of the tensors (the OpenDSS backend itself runs on the CPU).
+        record_seconds: add the per-second ``"seconds"`` entry (see the module docstring).
 
     Reset accepts ``TensorDict({"scenario_seed": int64 [*B]})`` to choose each row's
     scenario; ``"_reset"`` (bool ``[*B, 1]``) resets only some rows.
@@ -95,6 +101,7 @@ class FeederEnv(EnvBase):
         config: EnvConfig | None = None,
         backend: str = "opendss",
         device: torch.device | str = "cpu",
+        record_seconds: bool = False,
         **overrides,
     ):
         batch_size = torch.Size(batch_size or ())
@@ -104,7 +111,7 @@ class FeederEnv(EnvBase):
         if task not in TASKS + ("none",):
             raise ValueError(f"unknown task {task!r}; choose from {TASKS + ('none',)}")
         self.cfg = EnvConfig.from_overrides(config, **overrides)
-        self.task, self.backend_name = task, backend
+        self.task, self.backend_name, self.record_seconds = task, backend, bool(record_seconds)
         self.feeder = load_feeder(feeder, self.cfg.regulator)
         self.n = math.prod(batch_size) if len(batch_size) else 1
         backend_obj = make_backend(backend, self.feeder, self.n, self.cfg, self.device)
@@ -143,6 +150,8 @@ class FeederEnv(EnvBase):
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*B, OBS_DIM), **f32), info=info, shape=B
         )
+        if self.record_seconds:
+            self.observation_spec["seconds"] = self._seconds_spec()
         a = self.cfg.action_max
         self.action_spec = Bounded(low=-a, high=a, shape=(*B, ACT_DIM), **f32)
         self.reward_spec = Unbounded(shape=(*B, 1), **f32)
@@ -151,6 +160,24 @@ class FeederEnv(EnvBase):
             terminated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
             truncated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
             shape=B,
+        )
+
+    def _seconds_spec(self) -> Composite:
+        """The spec of :meth:`FeederSimulator.second`'s entries, one per second of a step."""
+        sim, dev = self.sim, self.device
+        S = (*self.batch_size, self.cfg.step_s)
+        n_vo = sim.n_inv if sim.per_device_vo else sim.n_monitored
+        f64 = lambda *tail: Unbounded(shape=(*S, *tail), dtype=torch.float64, device=dev)  # noqa: E731
+        i64 = lambda: Unbounded(shape=S, dtype=torch.int64, device=dev)  # noqa: E731
+        flag = lambda: Categorical(2, shape=S, dtype=torch.bool, device=dev)  # noqa: E731
+        parts = (2, sim.n_inv)  # defending, attacking part of each inverter
+        return Composite(
+            sim_time=i64(), solved=flag(), active=flag(), v=f64(sim.n_monitored), vo=f64(n_vo), vo_mean=f64(),
+            vi_bus=f64(len(sim.imb_index)), vo_worst=f64(), vi_worst=f64(), worst_bus=i64(), v_worst_bus=f64(3),
+            offsets=f64(3), p_def=f64(3), q_def=f64(3), p_att=f64(3), q_att=f64(3), inv_p=f64(*parts),
+            inv_q=f64(*parts), inv_p_set=f64(*parts), p_avail=f64(sim.n_inv), att_kva=f64(sim.n_inv),
+            attack_active=flag(), **({} if sim.tap_control is None else {"reg_tap": i64()}),
+            shape=S,
         )
 
     # -- TorchRL template methods ------------------------------------------------------
@@ -194,7 +221,7 @@ class FeederEnv(EnvBase):
         action = action.clamp(-a, a)  # out-of-bound actions are clipped to the spec
         running = (self.sim.t < self.cfg.episode_s) & ~self.sim.failed  # rows whose episode goes on
         self.sim.apply_action(action, running)
-        stats = self.sim.run(running, self.cfg.step_s)
+        stats = self.sim.run(running, self.cfg.step_s, keep_seconds=self.record_seconds)
         c = self.cfg
         vo = self._vo_signal(stats)
         frames = torch.cat([self._vo_frames[:, 1:], vo.view(-1, 1)], dim=-1)
@@ -256,6 +283,10 @@ class FeederEnv(EnvBase):
         }
         if reward is not None:
             out["reward"] = f(reward, 1)
+        if self.record_seconds:  # a reset simulated no controlled second: all padding
+            per_second = stats.per_second
+            out["seconds"] = (self.observation_spec["seconds"].zero() if per_second is None
+                              else per_second.reshape(*B, cfg.step_s))
         return TensorDict(out, batch_size=B, device=self.device)
 
 
@@ -267,7 +298,7 @@ def make_env(
     **overrides,
 ) -> FeederEnv:
     """Build a :class:`FeederEnv`; ``overrides`` set :class:`EnvConfig` fields or
-    ``backend`` / ``device``."""
+    ``backend`` / ``device`` / ``record_seconds``."""
     if isinstance(batch_size, int):
         batch_size = (batch_size,)
     return FeederEnv(feeder=feeder, task=task, batch_size=batch_size, seed=seed, **overrides)

@@ -21,7 +21,6 @@ keeps the per-second tensor work small next to the power flow.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -78,6 +77,7 @@ class StepStats:
     attack_active: torch.Tensor
     converged: torch.Tensor
     seconds: torch.Tensor  # seconds simulated in this step
+    per_second: TensorDict | None = None  # [n, step_s] when asked for (see ``run``)
 
 
 class FeederSimulator:
@@ -159,7 +159,6 @@ class FeederSimulator:
             self._sense_nodes = torch.as_tensor(feeder.regulator_sense_nodes, device=device)
             self.sense_node = self._sense_nodes[0].expand(n).clone()
         self.scenarios: list[Scenario | None] = [None] * n
-        self.second_hooks: list[Callable[[TensorDict], None]] = []
         self.snap: dict = {}  # latest per-second quantities, [n, ...] each
 
     # ---------------------------------------------------------------------------------
@@ -298,11 +297,13 @@ class FeederSimulator:
         self._switch_seconds = self.cfg.delay_max_s + 1
 
     # ---------------------------------------------------------------------------------
-    def run(self, rows_mask: torch.Tensor, seconds: int, *, record: bool = True) -> StepStats:
+    def run(self, rows_mask: torch.Tensor, seconds: int, *, record: bool = True,
+            keep_seconds: bool = False) -> StepStats:
         """Simulate up to ``seconds`` for the rows in ``rows_mask``.
 
         ``record=False`` is the warm-up: rows run up to controlled second 0. Otherwise each
-        row stops at the end of its episode.
+        row stops at the end of its episode. ``keep_seconds`` returns every simulated second
+        in ``StepStats.per_second`` (:meth:`second`), zero-padded to ``seconds`` columns.
         """
         limit = (self.cfg.episode_s - self.t) if record else -self.t
         remaining = torch.where(rows_mask & ~self.failed, limit.clamp(0, seconds), 0)
@@ -310,6 +311,7 @@ class FeederSimulator:
         vi_max, vo_sum, ratio_sum = torch.zeros_like(vo_max), torch.zeros_like(vo_max), torch.zeros_like(vo_max)
         converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
         done_s = torch.zeros_like(remaining)
+        kept: list[TensorDict] = []
         for _ in range(int(remaining.max())):
             active = (done_s < remaining) & ~self.failed
             all_on = bool(active.all())
@@ -320,6 +322,7 @@ class FeederSimulator:
                 self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
                 self._switch_seconds -= 1
             vmag, ok, p_avail = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
+            solved = active
             if self.tap_control is not None:
                 vmag, ok = self._regulate(active, vmag, ok)
             if not bool(ok.all()):
@@ -349,13 +352,19 @@ class FeederSimulator:
             vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
             vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
             ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
-            if record and self.second_hooks:
-                self._emit(active)
+            if keep_seconds:
+                kept.append(self.second(solved, active).clone())  # state may change in place later
             step = active.long()
             self.t += step
             done_s += step
         per_s = done_s.clamp_min(1).to(torch.float64)
-        return self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s)
+        stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s)
+        if keep_seconds:
+            if len(kept) < seconds:  # the episode's last step, or rows already done
+                none = torch.zeros(self.n, dtype=torch.bool, device=self.device)
+                kept += [torch.zeros_like(self.second(none, none))] * (seconds - len(kept))
+            stats.per_second = torch.stack(kept, dim=1)
+        return stats
 
     def _p_ratio(self, p_avail: torch.Tensor) -> torch.Tensor:
         """Mean over sunny defending inverters of |p_set| / p_max (1 when none has sun)."""
@@ -409,11 +418,14 @@ class FeederSimulator:
         zero = torch.zeros(self.n, dtype=torch.long, device=self.device)
         return self._stats(self.snap["vo_worst"], self.snap["vi_worst"], ~self.failed, zero)
 
-    def _emit(self, active: torch.Tensor) -> None:
+    def second(self, solved: torch.Tensor, active: torch.Tensor) -> TensorDict:
+        """The present second's quantities, ``[n]``: ``solved`` rows had their power flow run,
+        ``active`` ones also converged (only those count; the others keep earlier values)."""
         snap, bank = self.snap, self.bank
-        td = TensorDict(
+        return TensorDict(
             {
                 "sim_time": self.t.clone(),
+                "solved": solved,
                 "active": active,
                 "v": snap["v_mon"],
                 "vo": snap["vo"],  # per VO observer (bus: ``vo_bus``)
@@ -432,10 +444,9 @@ class FeederSimulator:
                 "inv_q": -bank.q,
                 "inv_p_set": -bank.u_p,  # the curves' active-power setpoints, before H_o
                 "p_avail": snap["p_avail"],
+                "att_kva": self.share.view(-1, 1) * self.s_rated,  # rated kVA of the attacker parts
                 "attack_active": self.attack.active(self.t),
                 **({} if self.tap_control is None else {"reg_tap": self.tap_control.tap.clone()}),
             },
             batch_size=[self.n],
         )
-        for hook in self.second_hooks:
-            hook(td)

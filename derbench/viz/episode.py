@@ -50,7 +50,8 @@ import rerun as rr
 import torch
 from tensordict import TensorDict
 
-from derbench.evaluation import episode_metrics, rollout, zero_policy
+from derbench.evaluation import episode_metrics
+from derbench.rollout import rollout, zero_policy
 from derbench.viz.feedermap import (
     FeederMap,
     nice_ceil,
@@ -525,7 +526,7 @@ def record_episodes(
     roots = episode_roots_for(labels)
     if env is None:
         env = make_env(feeder=feeder, task=task, batch_size=(len(episodes),), seed=seed, backend=backend,
-                       scenarios=scenarios, attack_share=attack_share, **overrides)
+                       scenarios=scenarios, attack_share=attack_share, record_seconds=True, **overrides)
     elif env.n != len(episodes):
         raise ValueError(f"env has {env.n} rows for {len(episodes)} episodes")
     seeds = torch.full((len(episodes),), int(seed), dtype=torch.int64)
@@ -537,8 +538,14 @@ def record_episodes(
         for k, (e, lab, root) in enumerate(zip(episodes, labels, roots, strict=True))
     ]
     hook = _BlockHook(env, streams, flush_every or env.cfg.step_s)
+    def on_step(td):  # the step's seconds, one at a time
+        seconds = td["next", "seconds"]
+        for k in range(seconds.shape[1]):
+            if bool(seconds["solved"][:, k].any()):
+                hook(seconds[:, k])
+
     ro = rollout(env, RowPolicy([e.policy for e in episodes]), seeds, trace_keys=("sim_time", "active", "vo_worst", "vi_worst"),
-                 on_second=hook)
+                 on_step=on_step)
     hook.flush()
     if with_map and rec is not None:  # one colour scale for all episodes, so they compare
         tops = np.array([s.stress_max() for s in streams], dtype=np.float64)

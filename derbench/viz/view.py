@@ -76,7 +76,7 @@ def view_episodes(
     labels = unique_labels([s.label for s in specs])
     roots = episode_roots_for(labels)
     env = make_env(feeder=feeder, task=task, batch_size=(len(specs),), seed=seed, backend=backend,
-                   scenarios=scenarios, attack_share=attack_share, **overrides)
+                   scenarios=scenarios, attack_share=attack_share, record_seconds=True, **overrides)
     cfg = env.cfg  # built (and checked) before any destination is opened
     end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s
     blueprint = episode_blueprint(roots, task=task, labels=labels, attack_window=(cfg.attack_start_s, end),

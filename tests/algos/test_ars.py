@@ -4,7 +4,7 @@ from torch.nn.utils import parameters_to_vector
 
 from derbench.algos.ars import ARS, ars_gradient, direction_seed, sample_directions, top_directions
 from derbench.algos.policies import make_policy, policy_arch, to_module
-from derbench.algos.rollout import evaluate_policy
+from derbench.rollout import evaluate_policy
 
 from ._standin import BanditEnv, ContextBanditEnv, LQREnv
 

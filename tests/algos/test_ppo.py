@@ -7,7 +7,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from derbench.algos.ppo import PPO
-from derbench.algos.rollout import evaluate_policy
+from derbench.rollout import evaluate_policy
 
 from ._standin import ContextBanditEnv, LQREnv
 

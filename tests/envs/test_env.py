@@ -38,6 +38,22 @@ def test_check_env_specs(batch_size):
     assert float(env.action_spec.space.high.max()) == pytest.approx(0.1)
 
 
+@pytest.mark.parametrize("batch_size", [(), (3,)])
+def test_check_env_specs_with_the_per_second_record(batch_size):
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=batch_size, seed=0, record_seconds=True, **SHORT)
+    check_env_specs(env)
+    spec = env.observation_spec["seconds"]
+    assert spec.shape == (*batch_size, env.cfg.step_s)
+    assert spec["inv_p"].shape == (*batch_size, env.cfg.step_s, 2, env.feeder.n_inverters)
+    # the 150 s episode: four full steps and one of 30 s; a reset simulates no controlled second
+    td = env.rollout(5)
+    solved = td["next", "seconds", "solved"].reshape(-1, 5 * env.cfg.step_s)
+    assert bool(solved.all()) and not bool(td["seconds", "solved"][..., 0, :].any())
+    t = td["next", "seconds", "sim_time"].reshape(-1, 5 * env.cfg.step_s)
+    assert torch.equal(t, torch.arange(150).expand_as(t))
+    assert "seconds" not in make_env(feeder="ieee37", task="imbalance", **SHORT).observation_spec.keys()
+
+
 @pytest.mark.filterwarnings("ignore:.*Box observation space .* infinity:UserWarning")
 def test_gymnasium_registration_passes_the_env_checker():
     env = gymnasium.make("derbench/IEEE37-Oscillation-v0", **SHORT)

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from derbench import make_env
-from derbench.evaluation import evaluate, rollout
+from derbench.evaluation import evaluate
+from derbench.rollout import rollout
 
 
 def constant_policy(offsets):
@@ -34,7 +35,7 @@ def imbalance_30():
 
 
 def test_steady_feeder_settles_without_oscillation():
-    env = make_env(feeder="ieee37", task="none", batch_size=(1,), seed=0, freeze_profile=True, **FIXED)
+    env = make_env(feeder="ieee37", task="none", batch_size=(1,), seed=0, freeze_profile=True, record_seconds=True, **FIXED)
     ro = rollout(env, None, torch.tensor([3]))
     v = ro.trace["v"][0]  # [T, channels]
     step = (v[1:] - v[:-1]).abs().amax(dim=-1)
@@ -116,7 +117,7 @@ def test_the_earlier_model_stays_available_as_a_named_variant():
 
 
 def test_controlled_regulator_walks_to_its_band_and_the_feeder_then_settles():
-    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, freeze_profile=True)
+    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, freeze_profile=True, record_seconds=True)
     ro = rollout(env, None, torch.tensor([3, 3]), trace_keys=("v", "reg_tap", "vo_worst"))
     taps = ro.trace["reg_tap"]  # [2, T]: the same scenario in both rows
     moves = (taps[0, 1:] != taps[0, :-1]).nonzero().flatten()

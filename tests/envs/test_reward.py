@@ -18,23 +18,23 @@ from derbench import make_env
 ZERO = dict(s_u=0.0, s_y=0.0, s_a=0.0, s_0=0.0, s_p=0.0)
 
 
-def _env(task="imbalance", **weights):
+def _env(task="imbalance", record_seconds=False, **weights):
     return make_env(feeder="ieee37", task=task, batch_size=(1,), seed=0, scenarios="eval",
-                    attack_share=0.3, **{**ZERO, **weights})
+                    attack_share=0.3, record_seconds=record_seconds, **{**ZERO, **weights})
 
 
-def _steps(env, actions, *, seconds=False):
-    """Rewards of the episode's first steps under ``actions``; per-second records if asked."""
-    rec = []
-    if seconds:
-        env.sim.second_hooks.append(lambda td: rec.append(td.clone()))
+def _steps(env, actions):
+    """Rewards of the episode's first steps under ``actions``, and (with ``record_seconds``)
+    the row's seconds, ``[steps * step_s]``."""
     td = env.reset(TensorDict({"scenario_seed": torch.tensor([2])}, batch_size=[1]))
-    rewards = []
+    rewards, seconds = [], []
     for a in actions:
         td = env.step(td.set("action", torch.tensor([a], dtype=torch.float32)))
         rewards.append(float(td["next", "reward"]))
+        if env.record_seconds:
+            seconds.append(td["next", "seconds"][0])
         td = td["next"]
-    return rewards, rec
+    return rewards, (torch.cat(seconds) if seconds else None)
 
 
 def _phase_weights(env) -> np.ndarray:
@@ -70,34 +70,34 @@ def test_distance_term_is_the_l2_distance_of_the_curve_from_its_default():
 def test_curtailment_term_is_one_minus_the_mean_setpoint_ratio_squared():
     # (1 - |mean over the step's seconds and sunny defenders of p_set / p_max|)^2, computed
     # here from the recorded setpoints; offsets down by 0.1 pu make Volt-Watt curtail.
-    env = _env(s_p=1.0)
-    rewards, rec = _steps(env, [[-0.1, -0.1, -0.1]] * 3, seconds=True)
+    env = _env(s_p=1.0, record_seconds=True)
+    rewards, rec = _steps(env, [[-0.1, -0.1, -0.1]] * 3)
     share_def = 1.0 - env.sim.share[0]
     ratios = []
     for r in rec:
-        p_max = r["p_avail"][0] * share_def
+        p_max = r["p_avail"] * share_def
         sun = p_max > 1e-6
-        ratios.append(float((r["inv_p_set"][0, 0][sun] / p_max[sun]).mean()))
+        ratios.append(float((r["inv_p_set"][0][sun] / p_max[sun]).mean()))
     per_step = np.array(ratios).reshape(3, env.cfg.step_s).mean(-1)
     assert per_step.min() < 0.9  # Volt-Watt curtails
     np.testing.assert_allclose(rewards, -((1 - np.abs(per_step)) ** 2), rtol=1e-6)
 
 
 def test_vo_term_is_the_mean_over_devices_and_seconds():
-    env = _env(task="oscillation", s_y=300.0)
-    rewards, rec = _steps(env, [[0.0] * 3] * 10, seconds=True)
-    y = torch.stack([r["vo_mean"][0] for r in rec])  # per second, the device mean
+    env = _env(task="oscillation", s_y=300.0, record_seconds=True)
+    rewards, rec = _steps(env, [[0.0] * 3] * 10)
+    y = rec["vo_mean"]  # per second, the device mean
     per_step = y.view(10, env.cfg.step_s).mean(-1)
     assert float(per_step.max()) > 1e-3  # the attack (at 200 s) is on in the last steps
     np.testing.assert_allclose(rewards, (-300.0 * per_step).numpy(), rtol=1e-5, atol=1e-6)
     # the per-device VO itself is recorded each second; its mean is vo_mean
-    torch.testing.assert_close(rec[-1]["vo"][0].mean(), rec[-1]["vo_mean"][0])
+    torch.testing.assert_close(rec[-1]["vo"].mean(), rec[-1]["vo_mean"])
 
 
 def test_vi_term_is_the_worst_imbalance_at_the_steps_last_second():
-    env = _env(s_u=300.0)
-    rewards, rec = _steps(env, [[0.0] * 3] * 9, seconds=True)
-    vi = torch.stack([r["vi_worst"][0] for r in rec]).view(9, env.cfg.step_s)[:, -1]
+    env = _env(s_u=300.0, record_seconds=True)
+    rewards, rec = _steps(env, [[0.0] * 3] * 9)
+    vi = rec["vi_worst"].view(9, env.cfg.step_s)[:, -1]
     assert float(vi[-1]) > 0.02  # attacked by then
     np.testing.assert_allclose(rewards, (-300.0 * vi).numpy(), rtol=1e-5)
 

@@ -305,13 +305,15 @@ def test_float32_accuracy(name):
 # -- whole episodes through the environment ------------------------------------------------
 def run_episode(backend: str, task: str, seeds: torch.Tensor, **kw):
     env = make_env(feeder="ieee37", task=task, batch_size=(len(seeds),), seed=0, backend=backend,
-                   attack_share=0.3, scenarios="eval", **kw)
+                   attack_share=0.3, scenarios="eval", record_seconds=True, **kw)
     vo, vi = [], []
-    env.sim.second_hooks.append(lambda td: (vo.append(td["vo_worst"].clone()), vi.append(td["vi_worst"].clone())))
     td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=[len(seeds)]))
     obs0 = td["observation"].clone()
     while not td["done"].all():
         td = env.step(td.set("action", torch.zeros(len(seeds), 3)))["next"]
+        solved = td["seconds", "solved"].any(0)  # the seconds the step simulated
+        vo += td["seconds", "vo_worst"][:, solved].unbind(1)
+        vi += td["seconds", "vi_worst"][:, solved].unbind(1)
     assert bool(td["info", "converged"].all())
     return torch.stack(vo), torch.stack(vi), obs0, env
 

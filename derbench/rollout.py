@@ -1,15 +1,24 @@
-"""Batched episodes: reset rows with chosen scenarios, roll out, and sum the rewards.
+"""Batched episodes: reset rows to scenario seeds, roll out, sum the rewards, keep the seconds.
 
-All algorithms here run whole episodes on a natively batched TorchRL env. A row's scenario is
-picked by the ``"scenario_seed"`` entry of the reset TensorDict (see the env contract); the
-episode of a row ends at its first ``done``. Rewards after that step are ignored.
+Training, evaluation, the viewer and the leaderboard all run episodes here, on a natively
+batched TorchRL env. A row's scenario is picked by the ``"scenario_seed"`` entry of the reset
+TensorDict (see the env contract); the episode of a row ends at its first ``done``
+(:class:`EpisodeBatch`, the one mask every return, step count and failure second comes from).
+Rewards after that step are ignored.
 
 Rows are never reset mid-rollout (:func:`step_episodes`): TorchRL's ``env.rollout`` resets a
 done row to a new scenario, which would replace the scenario a failed row reports and spend
 simulation on an episode nobody counts.
+
+:func:`rollout` also keeps the per-second trace: the ``("next", "seconds")`` entries of an
+env built with ``record_seconds=True``, without their padding.
 """
 
 from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -18,10 +27,26 @@ from torch import Tensor
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-__all__ = ["EpisodeBatch", "evaluate_policy", "run_episodes", "step_episodes"]
+from derbench.errors import DerbenchError
+
+__all__ = [
+    "INFO_MAXIMA", "TRACE_KEYS", "EpisodeBatch", "Rollout", "evaluate_policy", "rollout", "run_episodes",
+    "step_episodes", "zero_policy",
+]
 
 #: Diagnostics reported as ``eval/<name>_max`` when the env writes them (max over rows and steps).
 INFO_MAXIMA = {"vo_max": ("next", "info", "vo_worst"), "vi_max": ("next", "info", "vi_worst")}
+#: The per-second quantities :func:`rollout` keeps by default.
+TRACE_KEYS = (
+    "sim_time", "active", "v", "vo_worst", "vi_worst", "worst_bus", "v_worst_bus", "offsets",
+    "p_def", "q_def", "p_att", "q_att", "attack_active",
+)
+
+
+def zero_policy(td: TensorDictBase) -> TensorDictBase:
+    """No defence: the defending inverters keep their default curves."""
+    obs = td.get("observation")
+    return td.set("action", torch.zeros(*obs.shape[:-1], 3, dtype=obs.dtype, device=obs.device))
 
 
 class EpisodeBatch:
@@ -34,6 +59,8 @@ class EpisodeBatch:
         seen = done.long().cumsum(-1) - done.long()
         # [B, T]: steps up to and including the row's first done (none if done straight after reset)
         self.alive: Tensor = (seen == 0) & ~done_at_start
+        # [B]: each row's last step, its first done (the rollout's last step if never done)
+        self.last: Tensor = (seen == 0).sum(-1) - 1
         reward = rollout["next", "reward"].reshape(*rollout.shape[:2], -1).sum(-1)
         # A row done straight after reset still earns its first step's reward: the env charges
         # a failed reset there, so such an episode is not a free 0.
@@ -50,6 +77,10 @@ class EpisodeBatch:
         obs = self.rollout[key]
         return obs[self.alive]
 
+    def at_end(self, key: str | tuple[str, ...]) -> Tensor:
+        """``key`` at each row's last step (:attr:`last`): ``[B, ...]``."""
+        return self.rollout[key][torch.arange(len(self.last)), self.last]
+
     def info_max(self, key: tuple[str, ...]) -> float | None:
         """Max of a per-row diagnostic over alive steps, or ``None`` when the env lacks it."""
         if key not in self.rollout.keys(include_nested=True):
@@ -65,19 +96,32 @@ def step_episodes(
     *,
     max_steps: int,
     break_when_all_done: bool = True,
+    on_step: Callable[[TensorDictBase], None] | None = None,
 ) -> TensorDictBase:
     """Step ``env`` from ``tensordict`` (a reset's output) with ``policy`` for up to
     ``max_steps`` steps, like ``env.rollout`` but never resetting a row: a done row keeps its
     scenario and is stepped on (the env simulates nothing for it). Stops early once every
-    row is done when ``break_when_all_done``. Returns the stacked steps, ``[*B, T]``."""
+    row is done when ``break_when_all_done``. ``on_step`` sees each step's TensorDict as it
+    comes (live streaming). Returns the stacked steps, ``[*B, T]``."""
     steps, td = [], tensordict
     for _ in range(max_steps):
         td = env.step(td.update(policy(td)))
         steps.append(td)
+        if on_step is not None:
+            on_step(td)
         if break_when_all_done and bool(td["next", "done"].all()):
             break
         td = step_mdp(td, keep_other=True, exclude_action=True)
     return torch.stack(steps, dim=len(env.batch_size))
+
+
+def _reset(env: EnvBase, scenario_seeds: Tensor | None) -> TensorDictBase:
+    if len(env.batch_size) != 1:
+        raise DerbenchError(f"episodes need an env with batch size [B], got {tuple(env.batch_size)}")
+    if scenario_seeds is None:
+        return env.reset()
+    seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64).reshape(env.batch_size)
+    return env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
 
 
 @torch.no_grad()
@@ -95,15 +139,7 @@ def run_episodes(
     (e.g. a failed power flow) keeps being stepped, never reset, and its later steps are
     masked out.
     """
-    if len(env.batch_size) != 1:
-        raise ValueError(
-            f"run_episodes needs an env with batch size [B], got {tuple(env.batch_size)}"
-        )
-    if scenario_seeds is None:
-        td = env.reset()
-    else:
-        seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64).reshape(env.batch_size)
-        td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
+    td = _reset(env, scenario_seeds)
     return EpisodeBatch(step_episodes(env, policy, td, max_steps=max_steps))
 
 
@@ -130,3 +166,48 @@ def evaluate_policy(
         if value is not None:
             out[f"eval/{name}"] = value
     return out
+
+
+@dataclass
+class Rollout:
+    """One batched episode: per-step TensorDict ``[n, steps]`` and per-second trace ``[n, T]``."""
+
+    steps: TensorDict
+    trace: TensorDict
+    scenarios: list
+    wall_s: float
+
+    @property
+    def batch(self) -> EpisodeBatch:
+        return EpisodeBatch(self.steps)
+
+
+def seconds_trace(steps: TensorDictBase, keys: tuple[str, ...] = TRACE_KEYS) -> TensorDictBase:
+    """The per-second trace of a rollout ``[n, steps]``: its ``("next", "seconds")`` blocks
+    end to end, ``[n, T]``, without the padding (seconds that no row simulated)."""
+    seconds = steps["next", "seconds"]
+    seconds = seconds.reshape(seconds.shape[0], -1)
+    return seconds[:, seconds["solved"].any(0)].select(*keys)
+
+
+def rollout(
+    env,
+    policy: Callable[[TensorDictBase], TensorDictBase] | None,
+    scenario_seeds: Tensor,
+    *,
+    trace_keys: tuple[str, ...] = TRACE_KEYS,
+    on_step: Callable[[TensorDictBase], None] | None = None,
+) -> Rollout:
+    """Run one full episode per row of ``env`` (a ``FeederEnv`` built with
+    ``record_seconds=True``) from ``scenario_seeds`` (int64 ``[n]``); keep the per-second
+    quantities ``trace_keys``. ``policy`` None: no defence. ``on_step``: see
+    :func:`step_episodes`."""
+    if not getattr(env, "record_seconds", False):
+        raise DerbenchError("rollout needs an env that records its seconds: make_env(..., record_seconds=True)")
+    t0 = time.perf_counter()
+    td = _reset(env, scenario_seeds)
+    with torch.no_grad():
+        steps = step_episodes(env, policy or zero_policy, td, max_steps=env.cfg.n_steps, on_step=on_step)
+    wall = time.perf_counter() - t0
+    return Rollout(steps=steps, trace=seconds_trace(steps, trace_keys), scenarios=list(env.sim.scenarios),
+                   wall_s=wall)

@@ -1,12 +1,17 @@
+import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from derbench.algos.policies import make_policy, policy_arch, to_module
-from derbench.algos.rollout import evaluate_policy, run_episodes
+from derbench.errors import DerbenchError
+from derbench.rollout import evaluate_policy, rollout, run_episodes
 
-from ._standin import done_spec
+
+def done_spec(bs: torch.Size) -> Composite:
+    flag = Categorical(2, shape=(*bs, 1), dtype=torch.bool)
+    return Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=bs)
 
 
 class StaggeredEnv(EnvBase):
@@ -69,6 +74,8 @@ def test_rows_that_finish_early_are_masked_and_the_rest_keep_running():
     assert batch.returns.tolist() == [-1.0, -2.0, -3.0, -4.0]
     assert batch.frames == 10
     assert batch.observations().shape == (10, 2)
+    assert batch.last.tolist() == [0, 1, 2, 3]  # each row's first done
+    assert batch.at_end(("next", "observation"))[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0]
     assert evaluate_policy(env, policy, max_steps=50)["eval/reward"] == -2.5
 
 
@@ -79,3 +86,8 @@ def test_max_steps_caps_the_rollout():
     )
     batch = run_episodes(env, policy, max_steps=2)
     assert batch.steps.tolist() == [1, 2, 2, 2]
+
+
+def test_the_per_second_rollout_needs_an_env_that_records_its_seconds():
+    with pytest.raises(DerbenchError, match="record_seconds=True"):
+        rollout(StaggeredEnv(rows=2), None, torch.zeros(2, dtype=torch.int64))
