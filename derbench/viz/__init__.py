@@ -1,7 +1,9 @@
 """Inspection: rerun streams of episodes and training, the feeder map, static figures.
 
 * :func:`view_episodes` (:mod:`.view`): episodes on one scenario -> an .rrd / a viewer;
-* :func:`record_episodes`, :class:`EpisodeTrace` (:mod:`.episode`): the streaming itself;
+* :func:`record_episodes` (:mod:`.episode`): the streaming itself, one module per job
+  (:mod:`.entities` paths and colours, :mod:`.stream` one episode, :mod:`.mapstream` its map);
+* :class:`EpisodeTrace` (:mod:`.trace`): an episode's series, streamed or read back;
 * :class:`FeederMap` (:mod:`.feedermap`), :func:`episode_blueprint` (:mod:`.blueprint`);
 * :class:`RerunLogger` (:mod:`.logger`): a TorchRL logger backed by rerun;
 * :func:`plot_episode`, :func:`plot_training` (:mod:`.plots`, needs matplotlib);
@@ -16,7 +18,7 @@ import importlib
 
 _EXPORTS = {
     "view_episodes": "view", "ViewResult": "view",
-    "record_episodes": "episode", "EpisodeSpec": "episode", "EpisodeTrace": "episode",
+    "record_episodes": "episode", "EpisodeSpec": "episode", "EpisodeTrace": "trace",
     "FeederMap": "feedermap",
     "episode_blueprint": "blueprint", "training_blueprint": "blueprint",
     "RerunLogger": "logger",

@@ -15,7 +15,7 @@ columns, every view visible at once (no tabs: a tab bar hides views behind an ov
 Every time-series view shows the whole episode (visible time range: the whole timeline;
 x axis: 0 to the episode's length), not a window around the time cursor. Legends are off
 (they cover the curves); the series' colours are in the view names, and the attack window
-is a magenta step series in every plot (:func:`derbench.viz.episode.attack_marks`), which
+is a magenta step series in every plot (:func:`derbench.viz.trace.attack_marks`), which
 is data, so it does not depend on the viewer's cursor or on the order things load in.
 """
 
@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import rerun.blueprint as rrb
 from rerun.blueprint.components import LinkAxis
 
-from derbench.viz.episode import MAP_BACKGROUND, MARKS_ROOT, TIMELINE
+from derbench.viz.entities import MAP_BACKGROUND, MARKS_ROOT, TIMELINE
 
 PHASES = "a blue, b orange, c green"
 

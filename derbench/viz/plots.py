@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from derbench.viz.episode import EpisodeTrace
+from derbench.viz.trace import EpisodeTrace
 
 PHASE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c")
 ATTACK_COLOR = "#d62728"

@@ -2,7 +2,7 @@
 
 :func:`read_rrd` gives, per entity path, its static components and its time-indexed rows
 (concatenated over chunks, sorted by time). :func:`load_traces` rebuilds the
-:class:`~derbench.viz.episode.EpisodeTrace` of every episode root in a recording (the time
+:class:`~derbench.viz.trace.EpisodeTrace` of every episode root in a recording (the time
 series, not the map), e.g. to plot a saved recording without re-running it.
 """
 
@@ -16,7 +16,8 @@ import numpy as np
 import pyarrow as pa
 from rerun.chunk import RrdReader
 
-from derbench.viz.episode import TIMELINE, EpisodeTrace
+from derbench.viz.entities import SERIES, TIMELINE
+from derbench.viz.trace import EpisodeTrace, episode_trace
 
 
 @dataclass
@@ -102,7 +103,7 @@ def load_traces(path: str | os.PathLike) -> list[EpisodeTrace]:
         def series(rel: str, root=root) -> tuple[np.ndarray, np.ndarray]:
             return ents[f"/{root}/{rel}"].series()
 
-        t, v_bus = series("voltage/worst_bus")
+        t = series("voltage/worst_bus")[0]
         bus_ent = ents.get(f"/{root}/worst_bus")
         worst = [""] * len(t)
         if bus_ent is not None and bus_ent.rows.get("StateChange:state"):
@@ -110,16 +111,9 @@ def load_traces(path: str | os.PathLike) -> list[EpisodeTrace]:
             pos = np.searchsorted(times, t, side="right") - 1
             worst = [states[i] if i >= 0 else "" for i in pos]
         summary = ents.get(f"/{root}/summary")
-        traces.append(EpisodeTrace(
-            label=meta["label"], root=root, feeder=meta["feeder"], task=meta["task"], policy=meta["policy"],
-            scenario=meta["scenario"], attack_start_s=meta["attack_start_s"], attack_end_s=meta["attack_end_s"],
-            episode_s=meta["episode_s"], t=t.round().astype(np.int64), v_worst_bus=v_bus,
-            v_range=series("voltage/range")[1], vo_worst=series("vo_worst")[1][:, 0],
-            vi_worst=series("vi_worst")[1][:, 0], worst_bus=worst, offsets=series("offsets")[1],
-            p_def=series("power/p_def")[1], q_def=series("power/q_def")[1], p_att=series("power/p_att")[1],
-            q_att=series("power/q_att")[1], attack_active=series("attack/active")[1][:, 0] > 0.5,
-            metrics=json.loads(_first(summary.static["metrics_json"])) if summary and "metrics_json" in summary.static else {},
-        ))
+        metrics = json.loads(_first(summary.static["metrics_json"])) if summary and "metrics_json" in summary.static else {}
+        cols = {key: series(rel)[1] for rel, (key, _) in SERIES.items()}
+        traces.append(episode_trace(meta, root, t, cols, worst, metrics))
     return traces
 
 

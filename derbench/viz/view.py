@@ -16,15 +16,11 @@ from pathlib import Path
 from tensordict import TensorDict
 
 from derbench.viz.blueprint import episode_blueprint
-from derbench.viz.episode import (
-    EpisodeSpec,
-    EpisodeTrace,
-    episode_roots_for,
-    record_episodes,
-    unique_labels,
-)
+from derbench.viz.entities import episode_roots_for, unique_labels
+from derbench.viz.episode import EpisodeSpec, record_episodes
 from derbench.viz.feedermap import FeederMap
 from derbench.viz.recording import FALLBACK_FILE, open_recording
+from derbench.viz.trace import EpisodeTrace
 
 Policy = Callable[[TensorDict], TensorDict] | None
 

@@ -7,7 +7,7 @@ import pytest
 import rerun.blueprint as rrb
 
 from derbench.viz.blueprint import episode_blueprint
-from derbench.viz.episode import ATTACK_MARKS, MARKS_ROOT, episode_roots_for
+from derbench.viz.entities import ATTACK_MARKS, MARKS_ROOT, episode_roots_for
 from derbench.viz.feedermap import nice_ceil
 from derbench.viz.readback import read_rrd
 

@@ -8,7 +8,7 @@ import pytest
 from derbench.cli import main
 from derbench.evaluation import evaluate
 from derbench.grid.feeder import load_feeder
-from derbench.viz.episode import MAP_ENTITIES, SERIES
+from derbench.viz.entities import MAP_ENTITIES, SERIES
 from derbench.viz.readback import episode_roots, load_traces, read_rrd
 
 from ._helpers import SHORT, write_policy
