@@ -5,6 +5,8 @@ policies and the batched population), ``population`` (ARS's data source: directi
 population rollout), ``ars`` (ARS's update as a TorchRL objective), ``ppo`` (TorchRL PPO's
 pieces), ``trainer`` (TorchRL's Trainer counted in epochs), ``hooks``, ``checkpoint`` (atomic
 files, ``load_policy``), ``config`` (typed configs) and ``run`` (config -> finished run).
+Batched episodes and their evaluation are :mod:`derbench.rollout`, shared with the rest of
+derbench.
 """
 
 from derbench.algos.ars import ARSLoss, ars_gradient, sample_directions, top_directions

@@ -137,7 +137,7 @@ class EvaluationHook(_Hook):
     """Every ``every`` epochs (and after the last), add ``evaluate_fn(policy)`` to the metrics.
 
     ``evaluate_fn`` receives the deterministic policy module and returns ``{"eval/...": value}``
-    (:func:`derbench.algos.rollout.evaluate_policy` bound to an evaluation env, typically).
+    (:func:`derbench.rollout.evaluate_policy` bound to an evaluation env, typically).
     """
 
     def __init__(

@@ -30,7 +30,7 @@ from torchrl.envs import EnvBase
 
 from derbench.algos.ars import sample_directions
 from derbench.algos.policies import DeterministicPolicy, PopulationPolicy, to_module
-from derbench.algos.rollout import run_episodes
+from derbench.rollout import run_episodes
 
 __all__ = ["PopulationCollector"]
 

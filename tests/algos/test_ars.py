@@ -12,8 +12,8 @@ from derbench.algos.ars import (
 from derbench.algos.config import ARSConfig
 from derbench.algos.policies import make_policy, policy_arch, to_module
 from derbench.algos.population import PopulationCollector
-from derbench.algos.rollout import evaluate_policy
 from derbench.errors import DerbenchError
+from derbench.rollout import evaluate_policy
 
 from ._standin import BanditEnv, ContextBanditEnv, LQREnv, trainer_on
 

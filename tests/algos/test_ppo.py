@@ -8,7 +8,7 @@ from torchrl.objectives.value import GAE
 
 from derbench.algos.policies import to_module
 from derbench.algos.ppo import PPO
-from derbench.algos.rollout import evaluate_policy
+from derbench.rollout import evaluate_policy
 
 from ._standin import ContextBanditEnv, LQREnv, trainer_on
 
