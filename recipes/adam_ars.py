@@ -1,30 +1,138 @@
-"""Adam-ARS: the paper's Algorithm 2 (ARS-V2-t with the gradient estimate fed to Adam).
+"""Adam-ARS: the paper's Algorithm 2 (ARS-V2-t with the gradient estimate fed to Adam), written out.
 
 Each epoch perturbs the zero-initialised policy along N random directions, evaluates the 2N
 policies theta +- nu * delta_k in ONE batched feeder env (the + and - policy of a direction
 see the same scenario), keeps the b best directions, and takes an Adam step (lr alpha,
 betas 0.9/0.999, eps 1e-8) along  g = 1/(b sigma_R) sum (r+ - r-) delta.  States are
-normalised by the running mean/std of every state seen so far. The code is
-derbench/algos/ars.py; the values come from recipes/configs/<task>.toml, table [adam-ars]:
+normalised by the running mean/std of every state seen so far. The paper's values
+(derbench.algos.config.paper_config, the same as recipes/configs/<task>.toml, table [adam-ars]):
 
-    oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8
-    imbalance:   MLP (16, 16) tanh, alpha 5e-2, nu 3e-2, N 16
+    oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8, b 4, 100 epochs
+    imbalance:   MLP (16, 16) tanh, alpha 5e-2, nu 3e-2, N 16, b 8, 100 epochs
 
-Run (writes OUT/config.toml, OUT/metrics.csv, OUT/checkpoint.pt, OUT/policy.pt):
+Run (writes OUT/config.toml, OUT/metrics.csv and, at the end, OUT/policy.pt):
 
     python recipes/adam_ars.py --task oscillation --out runs/adam_ars_oscillation
-    python recipes/adam_ars.py --task imbalance --seed 3 --out runs/adam_ars_imb_s3 --set eval_every=10
-    python recipes/adam_ars.py --resume runs/adam_ars_oscillation --epochs 150
+    python recipes/adam_ars.py --task imbalance --seed 3 --backend torch --set directions=32
 
-Same as `derbench train --algo adam-ars ...`.
+`derbench train --algo adam-ars` runs these same pieces inside TorchRL's Trainer
+(derbench.algos.run.make_trainer) and gives the same numbers for the same config and seed; it
+also writes checkpoints and resumes (--resume). This recipe does not resume: it trains from
+scratch into OUT (a folder holding results is refused unless --force).
 """
 
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
-from derbench.cli.train import recipe_main
+import torch
 
-CONFIGS = Path(__file__).resolve().parent / "configs"
+from derbench.algos.ars import ARSLoss
+from derbench.algos.checkpoint import save_policy
+from derbench.algos.config import apply_overrides, paper_config, to_toml
+from derbench.algos.policies import make_policy, policy_arch, to_module
+from derbench.algos.population import PopulationCollector
+from derbench.algos.run import (
+    ars_batch_metrics,
+    feeder_env_factory,
+    make_evaluator,
+    policy_metadata,
+)
+from derbench.files import write_text_atomic
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import MetricsCSV, main, run_folder  # noqa: E402  (recipes/_common.py)
+
+
+@dataclass(frozen=True)
+class Args:
+    task: Literal["oscillation", "imbalance"] = "oscillation"
+    """attack to defend against: 'oscillation' (VO) or 'imbalance' (VI)"""
+    feeder: str = "ieee37"
+    """feeder name passed to derbench.make_env"""
+    seed: int = 0
+    """seeds the directions, the scenarios, the torch RNG and the envs"""
+    epochs: int | None = None
+    """ARS iterations (None: the paper's, 100)"""
+    backend: Literal["opendss", "torch"] = "opendss"
+    """power-flow backend of the training and evaluation envs"""
+    out: str | None = None
+    """run folder (default runs/adam_ars_<task>_s<seed>)"""
+    eval_every: int = 5
+    """evaluate the deterministic policy every this many epochs and after the last (0: never)"""
+    eval_episodes: int = 8
+    """episodes per evaluation (the fixed evaluation scenarios 0..eval_episodes-1)"""
+    force: bool = False
+    """clear the results OUT already holds (without it such a folder is refused)"""
+    set: tuple[str, ...] = ()
+    """config overrides FIELD=VALUE (repeatable), e.g. --set directions=16 --set noise=0.02"""
+
+
+def train(args: Args) -> int:
+    # ---- config: the paper's values, then the command line (every value type-checked)
+    epochs = {"epochs": args.epochs} if args.epochs is not None else {}
+    cfg = paper_config("adam-ars", args.task, feeder=args.feeder, seed=args.seed, backend=args.backend,
+                       eval_every=args.eval_every, eval_episodes=args.eval_episodes, **epochs)
+    cfg = apply_overrides(cfg, list(args.set))
+    out = run_folder(args.out or f"runs/adam_ars_{cfg.task}_s{cfg.seed}", force=args.force)
+    torch.manual_seed(cfg.seed)  # ARS seeds its own generators; this is for anything else
+    torch.set_num_threads(1)  # small per-second tensors: one thread is fastest
+
+    # ---- the pieces: one env of 2 N S rows, the zero policy, its population, the objective
+    N, S = cfg.directions, cfg.scenarios_per_direction
+    env = feeder_env_factory(cfg)((2 * N * S,), seed=cfg.seed)
+    bounds = env.action_spec_unbatched.space
+    policy = make_policy(policy_arch(
+        kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
+        action_low=bounds.low, action_high=bounds.high, hidden=cfg.hidden, activation=cfg.activation,
+        squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
+    ), zero_init=True)  # theta = 0: the paper's initial policy
+    # iteration j: directions delta_k (k = jN .. jN+N-1), the 2N policies theta +- nu delta_k
+    # rolled out for one episode each; the batch holds deltas, r_plus, r_minus, returns, states
+    collector = PopulationCollector(
+        env=env, policy=policy, directions=N, noise=cfg.noise, scenarios_per_direction=S,
+        shared_scenarios=cfg.shared_scenarios, max_steps=cfg.episode_steps,
+        reward_shift=cfg.reward_shift, seed=cfg.seed, iterations=cfg.epochs,
+    )
+    # loss_ars = -(g . theta) with g = 1/(b sigma_R) sum_top-b (r+ - r-) delta held constant:
+    # its gradient is -g, so the minimising Adam ascends along g
+    loss_fn = ARSLoss(policy, top_directions=cfg.top_directions or N)
+    optimizer = torch.optim.Adam(policy.net.parameters(), lr=cfg.step_size,
+                                 betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_eps)
+    evaluate = make_evaluator(cfg, feeder_env_factory(cfg)) if cfg.eval_every > 0 else None
+    write_text_atomic(out / "config.toml", to_toml(cfg))
+    metrics_csv, env_steps = MetricsCSV(out / "metrics.csv"), 0
+
+    # ---- the loop: one population rollout and one Adam step per epoch
+    for batch in collector:
+        epoch = collector.iteration  # 1-based: the rollout just done
+        if cfg.normalize_states:  # ARS-V2: every visited state updates the running mean/std,
+            policy.normalizer.update(batch["observations"])  # used from the next rollout on
+            # (the step below does not read it: the trainer's NormalizerHook order, batch_process)
+            policy.normalizer.sync()
+        env_steps += int(batch["collector", "mask"].sum())
+        row = {"epoch": epoch, **ars_batch_metrics(batch)}  # mean and best population return
+
+        losses = loss_fn(batch)
+        losses["loss_ars"].backward()  # .grad = -g on every parameter
+        optimizer.step()
+        optimizer.zero_grad()
+        row["train/sigma_r"] = float(losses["sigma_r"])
+        row["train/grad_norm"] = float(losses["g_norm"])
+        row["time/epoch_s"] = time.perf_counter() - collector.started_at
+        row["time/env_steps"] = float(env_steps)
+
+        if evaluate is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+            row.update(evaluate(to_module(policy)))  # deterministic, fixed eval scenarios
+        metrics_csv.write(row)
+        print(f"epoch {epoch}/{cfg.epochs}  train {row['train/reward']:.2f}"
+              + (f"  eval {row['eval/reward']:.2f}" if "eval/reward" in row else ""), flush=True)
+
+    save_policy(out / "policy.pt", policy, {**policy_metadata(cfg), "epoch": collector.iteration})
+    return 0
+
 
 if __name__ == "__main__":
-    sys.exit(recipe_main("adam-ars", doc=__doc__, config_dir=CONFIGS))
+    sys.exit(main(train, Args, __doc__))

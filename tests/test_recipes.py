@@ -101,16 +101,36 @@ def test_recipe_matches_derbench_train(tmp_path, monkeypatch, capsys, script, al
 def test_recipe_is_short_and_its_arguments_document_themselves(script, capsys):
     assert len((RECIPES / script).read_text().splitlines()) <= 200
     module = _load_recipe(script)
-    args = module.parse_args(module.Args, module.__doc__, ["--task", "imbalance", "--seed", "3",
+    parse_args = _common().parse_args
+    args = parse_args(module.Args, module.__doc__, ["--task", "imbalance", "--seed", "3",
                                                            "--set", "noise=0.02", "--set", "hidden=8,8"])
     assert args == module.Args(task="imbalance", seed=3, set=("noise=0.02", "hidden=8,8"))
     assert args.feeder == "ieee37" and args.epochs is None and args.backend == "opendss"
     with pytest.raises(SystemExit):
-        module.parse_args(module.Args, module.__doc__, ["--help"])
+        parse_args(module.Args, module.__doc__, ["--help"])
     help_text = capsys.readouterr().out
     for field in dataclasses.fields(module.Args):
         assert f"--{field.name.replace('_', '-')}" in help_text
     assert help_text.count("\n  --") == len(dataclasses.fields(module.Args))  # each with its help
     with pytest.raises(SystemExit):
-        module.parse_args(module.Args, None, ["--task", "flicker"])
+        parse_args(module.Args, None, ["--task", "flicker"])
     assert "expects 'oscillation' | 'imbalance', got 'flicker'" in capsys.readouterr().err
+
+
+def _common():
+    sys.path.insert(0, str(RECIPES))
+    import _common
+
+    return _common
+
+
+def test_a_folder_with_results_is_refused_and_a_bad_field_is_one_line(tmp_path, capsys, monkeypatch):
+    (tmp_path / "metrics.csv").write_text("epoch\n1\n")
+    module = _load_recipe("ars.py")
+    monkeypatch.setattr(sys, "argv", ["ars.py", "--out", str(tmp_path)])
+    assert _common().main(module.train, module.Args, None) == 2
+    assert "already holds a run" in capsys.readouterr().err and (tmp_path / "metrics.csv").exists()
+    monkeypatch.setattr(sys, "argv", ["ars.py", "--out", str(tmp_path / "new"), "--set", "nosie=1"])
+    assert _common().main(module.train, module.Args, None) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "did you mean 'noise'" in err

@@ -1,13 +1,11 @@
 import csv
-import runpy
-import sys
 from functools import partial
 from pathlib import Path
 
 import pytest
 
 from derbench.algos import run as train_module
-from derbench.algos.config import load_toml, paper_config
+from derbench.algos.config import load_toml
 from derbench.cli import main
 
 from ._standin import make_lqr_env
@@ -135,25 +133,3 @@ class TestTrainCommand:
         assert main(args) == 0
         cfg = load_toml(out / "config.toml")
         assert cfg.lr == 1e-3 and cfg.gamma == 0.5 and cfg.minibatch_size == 8
-
-
-class TestRecipes:
-    @pytest.mark.parametrize(
-        "script,algo", [("adam_ars.py", "adam-ars"), ("ars.py", "ars"), ("ppo.py", "ppo")]
-    )
-    def test_recipe_runs_with_its_task_config(self, tmp_path, monkeypatch, script, algo):
-        out = tmp_path / algo
-        argv = [script, "--task", "oscillation", "--epochs", "1", "--out", str(out), *SMALL]
-        if algo == "ppo":
-            argv += ["--set", "minibatch_size=8", "--set", "update_epochs=1"]
-        monkeypatch.setattr(sys, "argv", argv)
-        with pytest.raises(SystemExit) as exc:
-            runpy.run_path(str(RECIPES / script), run_name="__main__")
-        assert exc.value.code == 0
-        cfg = load_toml(out / "config.toml")
-        paper = paper_config(algo, "oscillation")
-        assert cfg.algo == algo
-        for name in ("step_size", "noise", "directions", "lr", "gamma", "clip_epsilon"):
-            if hasattr(paper, name):
-                assert getattr(cfg, name) == getattr(paper, name)
-        assert (out / "policy.pt").is_file()
