@@ -53,7 +53,15 @@ from typing import Any
 
 import torch
 
-from derbench.algos.config import TrainConfig, apply_overrides, preset_config, to_dict, to_toml
+from derbench.algos.config import (
+    ALGOS,
+    TASKS,
+    TrainConfig,
+    apply_overrides,
+    preset_config,
+    to_dict,
+    to_toml,
+)
 from derbench.algos.run import build_run, feeder_env_factory, restore, resume_state
 from derbench.errors import DerbenchError
 from derbench.evaluation import evaluate
@@ -77,8 +85,6 @@ __all__ = [
     "write_csv",
 ]
 
-ALGOS = ("adam-ars", "ars", "ppo")
-TASKS = ("oscillation", "imbalance")
 EVAL_SEED = 1000
 """``evaluate(seed=...)`` of the final evaluations: scenario seeds 8000..8007, never drawn in
 training (random 'train' scenarios) nor by the trainer's curve evaluation (seeds 0..7)."""
@@ -395,7 +401,7 @@ def _evaluate(policy, cfg: TrainConfig, eval_seed: int):
 
 def _suites(policy, cfg: TrainConfig, eval_seed: int) -> dict:
     return suite_summaries(policy, feeder=cfg.feeder, task=cfg.task, eval_seed=eval_seed,
-                           backend=cfg.backend, regulator=cfg.regulator)
+                           backend=cfg.backend, regulator=cfg.env.get("regulator"))
 
 
 def _reusable(record_path: Path, cfg: TrainConfig, eval_seed: int) -> RunRecord | None:
@@ -654,7 +660,7 @@ def _run_leaderboard(
     for task in tasks:
         # the baseline runs on the regulator the runs' configs name (parsed as theirs are)
         regulator = budget_config(algos[0], task, budget, feeder=feeder, backend=backend,
-                                  overrides=overrides, preset=preset).regulator
+                                  overrides=overrides, preset=preset).env.get("regulator")
         path = out_dir / f"baseline_{task}.json"
         cached = _read_json(path) if path.is_file() else None
         cached = cached if isinstance(cached, dict) else None  # torn or foreign: recompute

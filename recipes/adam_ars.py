@@ -5,7 +5,7 @@ policies theta +- nu * delta_k in ONE batched feeder env (the + and - policy of 
 see the same scenario), keeps the b best directions, and takes an Adam step (lr alpha,
 betas 0.9/0.999, eps 1e-8) along  g = 1/(b sigma_R) sum (r+ - r-) delta.  States are
 normalised by the running mean/std of every state seen so far. The code is
-derbench/algos/ars.py; the values come from recipes/configs/<task>.toml, table [adam-ars]:
+derbench/algos/ars.py; the values come from derbench/configs/<task>.toml, table [adam-ars]:
 
     oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8
     imbalance:   MLP (16, 16) tanh, alpha 5e-2, nu 3e-2, N 16
@@ -20,11 +20,9 @@ Same as `derbench train --algo adam-ars ...`.
 """
 
 import sys
-from pathlib import Path
 
+from derbench.algos.config import CONFIG_DIR
 from derbench.cli.train import recipe_main
 
-CONFIGS = Path(__file__).resolve().parent / "configs"
-
 if __name__ == "__main__":
-    sys.exit(recipe_main("adam-ars", doc=__doc__, config_dir=CONFIGS))
+    sys.exit(recipe_main("adam-ars", doc=__doc__, config_dir=CONFIG_DIR))

@@ -4,7 +4,7 @@ Each epoch perturbs the zero-initialised policy along N random directions, evalu
 policies theta +- nu * delta_k in ONE batched feeder env (common scenarios per +/- pair),
 keeps the b best directions by max(r+, r-) and ascends  theta += alpha/(b sigma_R) sum (r+ - r-) delta
 (torch.optim.SGD). `--set normalize_states=false` gives ARS-V1 (no state normalisation).
-The code is derbench/algos/ars.py; the values come from recipes/configs/<task>.toml, table [ars]:
+The code is derbench/algos/ars.py; the values come from derbench/configs/<task>.toml, table [ars]:
 
     oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8
     imbalance:   MLP (16, 16) tanh, alpha 1e-2, nu 3e-2, N 16
@@ -18,11 +18,9 @@ Same as `derbench train --algo ars ...`.
 """
 
 import sys
-from pathlib import Path
 
+from derbench.algos.config import CONFIG_DIR
 from derbench.cli.train import recipe_main
 
-CONFIGS = Path(__file__).resolve().parent / "configs"
-
 if __name__ == "__main__":
-    sys.exit(recipe_main("ars", doc=__doc__, config_dir=CONFIGS))
+    sys.exit(recipe_main("ars", doc=__doc__, config_dir=CONFIG_DIR))

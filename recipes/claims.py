@@ -7,7 +7,7 @@
 
 ``run`` trains one (configuration, algorithm, task) on each seed with
 ``derbench.leaderboard.train_and_evaluate``: the paper's hyperparameters (``--preset paper``)
-or derbench's configuration (``--preset derbench``, ``recipes/configs/derbench.toml``), the
+or derbench's configuration (``--preset derbench``, ``derbench/configs/derbench.toml``), the
 deterministic policy evaluated every ``--eval-every`` epochs on the 8 evaluation scenarios,
 then the final policy on the evaluation set, the same at a 30 % share and the generalisation
 suite (16 fresh training-like scenarios at 25 / 35 / 45 %, seeds never drawn in training).
@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from derbench.algos.config import ALGOS, PRESETS, TASKS
 from derbench.files import write_json_atomic
 from derbench.leaderboard import (
     EVAL_SEED,
@@ -56,7 +57,7 @@ def run(args) -> None:
     for seed in parse_seeds(args.seeds):
         cfg = budget_config(args.algo, args.task, budget, seed=seed, backend=args.backend,
                             preset=args.preset,
-                            overrides={"regulator": args.regulator} if args.regulator else None)
+                            overrides={"env.regulator": args.regulator} if args.regulator else None)
         out = args.out / "runs" / f"{args.preset}_{args.algo}_{args.task}_s{seed}"
         rec = train_and_evaluate(cfg, out_dir=out, eval_seed=EVAL_SEED)
         print(f"{args.preset} {args.algo} {args.task} seed {seed}: eval reward "
@@ -163,8 +164,8 @@ def _claims_table(g: dict, base: dict) -> list[str]:
 def report(args) -> None:
     groups = _records(args.out)
     first = next(iter(groups.values()))[0].config if groups else {}
-    backend, regulator = first.get("backend", "opendss"), first.get("regulator")
-    if any(r.config.get("regulator") != regulator for recs in groups.values() for r in recs):
+    backend, regulator = first.get("backend", "opendss"), first.get("env", {}).get("regulator")
+    if any(r.config.get("env", {}).get("regulator") != regulator for recs in groups.values() for r in recs):
         raise SystemExit(f"{args.out}: runs on different regulator models; report each folder alone")
     base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend, regulator=regulator)
             for task in sorted({k[2] for k in groups})}
@@ -195,7 +196,7 @@ def report(args) -> None:
             write_convergence_csv,
         )
 
-        runs = {a: groups[("paper", a, "imbalance")] for a in ("adam-ars", "ars", "ppo")
+        runs = {a: groups[("paper", a, "imbalance")] for a in ALGOS
                 if ("paper", a, "imbalance") in groups}
         rows = convergence_table(runs)
         args.figures.mkdir(parents=True, exist_ok=True)
@@ -217,9 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="train one (preset, algorithm, task) on each seed")
     r.add_argument("--out", type=Path, required=True)
-    r.add_argument("--preset", choices=("paper", "derbench"), default="paper")
-    r.add_argument("--algo", choices=("adam-ars", "ars", "ppo"), required=True)
-    r.add_argument("--task", choices=("oscillation", "imbalance"), required=True)
+    r.add_argument("--preset", choices=PRESETS, default="paper")
+    r.add_argument("--algo", choices=ALGOS, required=True)
+    r.add_argument("--task", choices=TASKS, required=True)
     r.add_argument("--seeds", default="100-109", help="e.g. 100-109 or 100,103")
     r.add_argument("--epochs", type=int, required=True)
     r.add_argument("--eval-every", type=int, default=5)

@@ -4,7 +4,7 @@ Actor: MLP (16, 16) tanh -> loc, state-independent scale, TanhNormal over the ac
 critic: ValueOperator around an MLP (16, 16). Each epoch collects 8 episodes (one per env row),
 computes GAE (gamma 0.5, lambda 0.95) and runs `update_epochs` passes of clipped-PPO minibatch
 updates (clip 0.1, Adam lr 1e-3). The saved policy is the deterministic tanh(loc).
-The code is derbench/algos/ppo.py; the values come from recipes/configs/<task>.toml, table [ppo].
+The code is derbench/algos/ppo.py; the values come from derbench/configs/<task>.toml, table [ppo].
 
 Run (writes OUT/config.toml, OUT/metrics.csv, OUT/checkpoint.pt, OUT/policy.pt):
 
@@ -15,11 +15,9 @@ Same as `derbench train --algo ppo ...`.
 """
 
 import sys
-from pathlib import Path
 
+from derbench.algos.config import CONFIG_DIR
 from derbench.cli.train import recipe_main
 
-CONFIGS = Path(__file__).resolve().parent / "configs"
-
 if __name__ == "__main__":
-    sys.exit(recipe_main("ppo", doc=__doc__, config_dir=CONFIGS))
+    sys.exit(recipe_main("ppo", doc=__doc__, config_dir=CONFIG_DIR))

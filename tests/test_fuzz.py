@@ -155,12 +155,16 @@ class TestLoaders:
     @FUZZ
     @given(algo=st.sampled_from(sorted(ALGOS)), data=st.dictionaries(
         st.sampled_from(["epochs", "seed", "step_size", "hidden", "noise", "gamma", "lr", "task",
-                         "directions", "top_directions", "attack_share", "feeder", "bogus"]),
-        plain, max_size=5), feeder=st.one_of(st.none(), st.text(max_size=10)))
-    def test_config_tables(self, files, algo, data, feeder):
+                         "directions", "top_directions", "attack_share", "feeder", "bogus", "env"]),
+        plain, max_size=5), feeder=st.one_of(st.none(), st.text(max_size=10)),
+        env=st.one_of(st.none(), st.dictionaries(st.sampled_from(
+            ["attack_share", "s_u", "episode_s", "regulator", "imb_shift", "extra", "nosuch"]), plain, max_size=3)))
+    def test_config_tables(self, files, algo, data, feeder, env):
         path = files["root"] / "table.toml"
         if feeder is not None:
             data = {**data, "feeder": feeder}
+        if env is not None:
+            data = {**data, "env": env}
         try:
             cfg = from_dict(None, {"algo": algo, **data})
         except DerbenchError:
@@ -187,7 +191,8 @@ text_arg = st.text(alphabet=string.printable + "é\u2028", max_size=12).filter(l
 number_arg = st.one_of(text_arg, st.integers(-(2**70), 2**70).map(str),
                        st.sampled_from(["nan", "inf", "-inf", "1e400", "0", "-1", "1.5", ""]))
 field = st.sampled_from(["step_size", "noise", "directions", "hidden", "seed", "epochs", "lr", "gamma",
-                         "top_directions", "attack_share", "policy", "nosuch", ""])
+                         "top_directions", "attack_share", "env.attack_share", "env.s_u",
+                         "env.episode_s", "env.nosuch", "env", "policy", "nosuch", ""])
 set_arg = st.builds(lambda k, v, sep: f"{k}{sep}{v}", field, number_arg, st.sampled_from(["=", "=", ":", ""]))
 
 

@@ -46,11 +46,11 @@ from derbench.typed import check_ranges
 
 REPO = Path(__file__).resolve().parents[1]
 FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=3, action_bound=0.1)
-SMALL = ["--set", "episode_steps=3", "--set", "eval_episodes=2", "--no-progress"]
+SMALL = ["--set", "env.episode_s=90", "--set", "eval_episodes=2", "--no-progress"]
 
 
 def _cfg(algo="adam-ars", **kw):
-    base = dict(epochs=3, episode_steps=3, eval_every=1, eval_episodes=2)
+    base = dict(epochs=3, env={"episode_s": 90}, eval_every=1, eval_episodes=2)  # 3 steps
     if algo == "ppo":
         base.update(update_epochs=1, minibatch_size=8)
     base.update(kw)
@@ -297,7 +297,7 @@ class TestRunIdentity:
     def test_another_tasks_checkpoint_is_one_line_not_a_traceback(self, tmp_path, capsys, standin):
         a, b = tmp_path / "a", tmp_path / "b"
         _train(_cfg(), a)
-        _train(paper_config("adam-ars", "oscillation", epochs=3, episode_steps=3, eval_every=1,
+        _train(paper_config("adam-ars", "oscillation", epochs=3, env={"episode_s": 90}, eval_every=1,
                             eval_episodes=2), b)
         shutil.copy(b / "checkpoint.pt", a / "checkpoint.pt")
         assert main(["train", "--resume", str(a), "--epochs", "5", "--no-progress"]) == 2

@@ -2,8 +2,12 @@
 
 * :class:`ARSConfig` (``algo = "ars"``) and :class:`AdamARSConfig` (``algo = "adam-ars"``) and
   :class:`PPOConfig` (``algo = "ppo"``) share :class:`TrainConfig`'s fields.
-* :func:`paper_config` gives the paper's values for an algorithm and a task (Tables 1 and 2 of
-  the appendix); ``recipes/configs/<task>.toml`` hold the same values (a test checks it).
+* :func:`paper_config` reads the paper's values for an algorithm and a task (Tables 1 and 2 of
+  the appendix) from ``derbench/configs/<task>.toml``, the only copy; :func:`preset_config`
+  adds a named configuration's (``derbench/configs/derbench.toml``).
+* ``TrainConfig.env`` holds the run's :class:`~derbench.envs.config.EnvConfig` overrides
+  (``env.<field>=value``, an ``[env]`` table), checked by ``EnvConfig.from_overrides``; the
+  rollout horizon ``episode_steps`` is derived from them.
 * :func:`apply_overrides` takes ``field=value`` strings (the CLI's ``--set``), :func:`from_dict`
   takes TOML tables; both type-check every value and reject unknown fields with a suggestion.
 * :func:`to_toml` / :func:`load_toml` write and read a config file.
@@ -20,18 +24,22 @@ import dataclasses
 import difflib
 import hashlib
 import json
-import tomllib
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from derbench.envs.config import EnvConfig
+from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
+from derbench.tomlfile import dumps, read_toml
 from derbench.typed import check_ranges, coerce_value, parse_string
 
 __all__ = [
     "ALGOS",
     "TASKS",
+    "CONFIG_DIR",
+    "ENV_FIELDS",
     "ARSConfig",
     "AdamARSConfig",
     "PPOConfig",
@@ -49,7 +57,11 @@ __all__ = [
     "to_toml",
 ]
 
-TASKS = ("oscillation", "imbalance")
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""The package's config files: ``<task>.toml`` (the paper's values, one ``[<algo>]`` table
+each) and ``<preset>.toml`` (a named configuration's fields, ``[<task>.<algo>]`` tables)."""
+ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name != "extra")
+"""The EnvConfig fields a training config may set (``extra``, backend options, has no TOML form)."""
 SEED_MAX = 2**32 - 1
 """Largest seed: numpy's and torch's generators take it, and ``seed * episodes`` stays far
 from int64's limit."""
@@ -64,14 +76,12 @@ class TrainConfig:
     RANGES: ClassVar[dict[str, str]] = {
         "epochs": "(0, inf)",
         "seed": f"[0, {SEED_MAX}]",
-        "attack_share": "[0, 0.5]",
-        "episode_steps": "(0, inf)",
         "eval_every": "[0, inf)",
         "eval_episodes": "(0, inf)",
         "checkpoint_every": "[0, inf)",
     }
 
-    task: Literal["oscillation", "imbalance"] = "oscillation"
+    task: str = "oscillation"
     """attack to defend against: 'oscillation' (VO) or 'imbalance' (VI)"""
     feeder: str = "ieee37"
     """feeder name passed to derbench.make_env"""
@@ -79,15 +89,12 @@ class TrainConfig:
     """training epochs (ARS: one iteration of 2N rollouts; PPO: one collector batch)"""
     seed: int = 0
     """seeds the algorithm's generators, the torch RNG and the training env"""
-    attack_share: float | None = None
-    """fixed compromised share in [0, 0.5]; None draws it per scenario (10..50 %)"""
     backend: Literal["opendss", "torch"] = "opendss"
     """power-flow backend of the training and evaluation envs"""
-    regulator: Literal["control", "fixed"] | None = None
-    """the env's regulator (EnvConfig.regulator): 'control' time-mode tap control, 'fixed'
-    fixed taps; None the feeder manifest's ('control' on IEEE 37)"""
-    episode_steps: int = 24
-    """env steps per episode (700 s / 30 s per agent action); rollout horizon"""
+    env: dict[str, Any] = field(default_factory=dict, hash=False)
+    """EnvConfig overrides of the training and evaluation envs, e.g. ``{"attack_share": 0.3,
+    "regulator": "fixed"}`` (a fixed compromised share; fixed regulator taps); fields left
+    out keep EnvConfig's defaults"""
     eval_every: int = 5
     """evaluate the deterministic policy every this many epochs (and after the last one); 0: never"""
     eval_episodes: int = 8
@@ -97,13 +104,19 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_types(self)
+        object.__setattr__(self, "env", _checked_env(self.env))
         if self.task not in TASKS:
             raise DerbenchError(f"unknown task {self.task!r}: expected one of {TASKS}")
         check_ranges(self, self.RANGES)
 
+    @property
+    def episode_steps(self) -> int:
+        """Env steps per episode, the rollout horizon: the run's ``EnvConfig.n_steps``."""
+        return EnvConfig.from_overrides(**self.env).n_steps
+
     def env_overrides(self) -> dict[str, Any]:
-        """The environment fields this config sets (those left None keep the env's default)."""
-        return {k: v for k, v in (("attack_share", self.attack_share), ("regulator", self.regulator)) if v is not None}
+        """The EnvConfig fields this config sets (keyword arguments of ``make_env``)."""
+        return dict(self.env)
 
 
 @dataclass(frozen=True)
@@ -245,65 +258,38 @@ class PPOConfig(TrainConfig):
             raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
 
 
-ALGOS: dict[str, type[TrainConfig]] = {
+_CLASSES: dict[str, type[TrainConfig]] = {
     "adam-ars": AdamARSConfig,
     "ars": ARSConfig,
     "ppo": PPOConfig,
 }
-
-# The paper's appendix: Table 2 (oscillation) and Table 1 (imbalance); "episodes" there is the
-# number of directions N for ARS. Not stated in the paper: ``top_directions`` (it uses the "-t"
-# variant, b < N; we keep the better half, b = N / 2) and ``epochs`` (ARS converges in ~80 epochs,
-# PPO needs > 3x as many: 100 and 300).
-_OSC_ARS = dict(epochs=100, policy="linear", noise=1e-2, directions=8, top_directions=4)
-_IMB_ARS = dict(
-    epochs=100,
-    policy="mlp",
-    hidden=(16, 16),
-    activation="tanh",
-    noise=3e-2,
-    directions=16,
-    top_directions=8,
-)
-_PPO = dict(
-    epochs=300,
-    hidden=(16, 16),
-    activation="tanh",
-    lr=1e-3,
-    gamma=0.5,
-    lmbda=0.95,
-    clip_epsilon=0.1,
-    episodes_per_epoch=8,
-)
-_PAPER: dict[tuple[str, str], dict[str, Any]] = {
-    ("adam-ars", "oscillation"): dict(_OSC_ARS, step_size=3e-3),
-    ("ars", "oscillation"): dict(_OSC_ARS, step_size=3e-3),
-    ("adam-ars", "imbalance"): dict(_IMB_ARS, step_size=5e-2),
-    ("ars", "imbalance"): dict(_IMB_ARS, step_size=1e-2),
-    ("ppo", "oscillation"): dict(_PPO),
-    ("ppo", "imbalance"): dict(_PPO),
-}
+ALGOS = tuple(_CLASSES)
 
 
 def config_class(algo: str) -> type[TrainConfig]:
     """The config dataclass of ``algo`` ('adam-ars', 'ars' or 'ppo')."""
     try:
-        return ALGOS[algo]
+        return _CLASSES[algo]
     except KeyError:
         raise DerbenchError(f"unknown algorithm {algo!r}: expected one of {sorted(ALGOS)}") from None
 
 
 def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
-    """The paper's hyperparameters for ``algo`` on ``task``, with keyword overrides."""
+    """The paper's hyperparameters for ``algo`` on ``task`` (the ``[<algo>]`` table of
+    ``CONFIG_DIR/<task>.toml``), with keyword overrides."""
     cls = config_class(algo)
     if task not in TASKS:
         raise DerbenchError(f"unknown task {task!r}: expected one of {TASKS}")
-    return from_dict(cls, {"task": task, **_PAPER[(algo, task)], **overrides})
+    path = CONFIG_DIR / f"{task}.toml"
+    table = read_toml(path).get(algo)
+    if not isinstance(table, dict):
+        raise DerbenchError(f"{path} has no [{algo}] table")
+    return from_dict(cls, {**table, "task": task, **overrides})
 
 
 PRESETS = ("paper", "derbench")
 """Named configurations: the paper's hyperparameters, and derbench's (the paper's plus the
-fields of ``recipes/configs/derbench.toml`` for the targets the paper's setting misses)."""
+fields of ``derbench/configs/derbench.toml`` for the targets the paper's setting misses)."""
 
 
 def preset_overrides(preset: str, algo: str, task: str) -> dict[str, Any]:
@@ -312,12 +298,7 @@ def preset_overrides(preset: str, algo: str, task: str) -> dict[str, Any]:
         raise DerbenchError(f"unknown configuration {preset!r}: expected one of {PRESETS}")
     if preset == "paper":
         return {}
-    path = Path(__file__).resolve().parents[2] / "recipes" / "configs" / f"{preset}.toml"
-    try:
-        table = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise DerbenchError(f"configuration {preset!r}: cannot read {path}: {err}") from err
-    return dict(table.get(task, {}).get(algo, {}))
+    return dict(read_toml(CONFIG_DIR / f"{preset}.toml").get(task, {}).get(algo, {}))
 
 
 def preset_config(preset: str, algo: str, task: str, **overrides: Any) -> TrainConfig:
@@ -327,12 +308,17 @@ def preset_config(preset: str, algo: str, task: str, **overrides: Any) -> TrainC
 
 # ------------------------------------------------------------------------- conversion
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
-    """``{"algo": ..., field: value}`` with tuples as lists (JSON/TOML friendly)."""
+    """``{"algo": ..., field: value, "env": {...}}`` with tuples as lists (JSON/TOML friendly)."""
     out: dict[str, Any] = {"algo": cfg.algo}
     for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        out[f.name] = list(value) if isinstance(value, tuple) else value
+        out[f.name] = _plain(getattr(cfg, f.name))
     return out
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return list(value) if isinstance(value, tuple) else value
 
 
 def from_dict(cls: type[TrainConfig] | None, data: dict[str, Any]) -> TrainConfig:
@@ -358,32 +344,41 @@ def from_dict(cls: type[TrainConfig] | None, data: dict[str, Any]) -> TrainConfi
 
 
 def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> TrainConfig:
-    """A copy of ``cfg`` with ``["field=value", ...]`` (strings, parsed by type) or a dict applied."""
+    """A copy of ``cfg`` with ``["field=value", "env.field=value", ...]`` (strings, parsed by
+    type) or a dict (``{"seed": 3, "env.s_u": 0.5}``; an ``"env"`` dict) applied. Env fields
+    are added to the config's own."""
     if isinstance(overrides, dict):
         items = dict(overrides)
     else:
-        items = {}
-        hints = typing.get_type_hints(type(cfg))
-        for text in overrides:
-            key, sep, raw = text.partition("=")
-            key = key.strip()
-            if not sep or not key:
-                raise DerbenchError(f"override {text!r} is not of the form field=value")
-            if key not in hints or key == "algo":
-                raise DerbenchError(_unknown_field(type(cfg), key))
-            items[key] = parse_string(key, raw.strip(), hints[key])
+        items = dict(_parse_override(type(cfg), text) for text in overrides)
     base = to_dict(cfg)
+    if isinstance(items.get("env"), dict):
+        base["env"].update(items.pop("env"))
+    for key in [k for k in items if isinstance(k, str) and k.startswith("env.")]:
+        base["env"][key.removeprefix("env.")] = items.pop(key)
     base.update(items)
     return from_dict(type(cfg), base)
 
 
+def _parse_override(cls: type[TrainConfig], text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise DerbenchError(f"override {text!r} is not of the form field=value")
+    if key.startswith("env."):
+        name = key.removeprefix("env.")
+        if name not in ENV_FIELDS:
+            raise DerbenchError(_unknown_env_field(name))
+        return key, parse_string(key, raw, typing.get_type_hints(EnvConfig)[name])
+    if key not in {f.name for f in dataclasses.fields(cls)} or key == "env":
+        raise DerbenchError(_unknown_field(cls, key))
+    return key, parse_string(key, raw, typing.get_type_hints(cls)[key])
+
+
 def to_toml(cfg: TrainConfig) -> str:
-    """The config as a TOML document (``None`` fields are left out: they are the defaults)."""
-    lines = [f"# derbench training config ({cfg.algo})"]
-    for key, value in to_dict(cfg).items():
-        if value is not None:
-            lines.append(f"{key} = {_toml_value(value)}")
-    return "\n".join(lines) + "\n"
+    """The config as a TOML document, its env overrides an ``[env]`` table (``None`` fields are
+    left out: they are the defaults)."""
+    return dumps(to_dict(cfg), header=f"derbench training config ({cfg.algo})")
 
 
 def load_toml(
@@ -401,27 +396,19 @@ def load_toml(
     return from_dict(None, data)
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """The tables of a TOML file; a missing, unreadable or invalid file is one DerbenchError."""
-    path = Path(path)
-    if path.is_dir():
-        raise DerbenchError(f"{path} is a folder, not a TOML file")
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise DerbenchError(f"cannot read {path}: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise DerbenchError(f"{path} is not a text file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise DerbenchError(f"{path}: not valid TOML: {str(err).splitlines()[0]}") from None
-
-
 def run_identity(cfg: TrainConfig) -> dict[str, Any]:
     """What names a run: algorithm, task, feeder, seed and a digest of the whole config.
 
     ``epochs`` is left out of the digest: a resumed run may raise it.
     """
     fields = {k: v for k, v in to_dict(cfg).items() if k != "epochs"}
+    # attack_share, regulator and episode_steps were top-level fields before the env table:
+    # hashed there, a config that sets no other env field keeps its digest (its cached runs)
+    env = fields.pop("env")
+    fields.update(attack_share=env.pop("attack_share", None), regulator=env.pop("regulator", None),
+                  episode_steps=cfg.episode_steps)
+    if env:
+        fields["env"] = env
     text = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return {
         "algo": cfg.algo,
@@ -434,10 +421,41 @@ def run_identity(cfg: TrainConfig) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- type checking
 def _unknown_field(cls: type, key: str) -> str:
+    if key == "episode_steps":
+        return ("episode_steps is derived from the env: ceil(env.episode_s / env.step_s); "
+                "set env.episode_s (e.g. env.episode_s=90 for 3 steps)")
+    if key == "env":
+        return "env is a table of env fields: set each as env.<field>=value (e.g. env.s_u=0.5)"
+    if key in ENV_FIELDS:
+        return f"{key!r} is an env field: set it as env.{key} (an [env] table in a TOML file)"
     names = [f.name for f in dataclasses.fields(cls)]
-    close = difflib.get_close_matches(key, names, n=1)
+    close = difflib.get_close_matches(str(key), names, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
     return f"unknown config field {key!r} for {cls.algo}{hint} (fields: {', '.join(names)})"
+
+
+def _unknown_env_field(key: str) -> str:
+    close = difflib.get_close_matches(str(key), ENV_FIELDS, n=1)
+    hint = f"; did you mean 'env.{close[0]}'?" if close else ""
+    return f"unknown env field {key!r}{hint} (fields: {', '.join(ENV_FIELDS)})"
+
+
+def _checked_env(env: dict[str, Any]) -> dict[str, Any]:
+    """``env`` with EnvConfig's checked values, sorted by name: a bad env field fails when the
+    config is made, not when the run builds its env. A None that is EnvConfig's default sets
+    nothing and is dropped; another None has no TOML form."""
+    for key in env:
+        if key not in ENV_FIELDS:
+            raise DerbenchError(_unknown_env_field(key))
+    try:
+        checked = EnvConfig.from_overrides(**env)
+    except ValueError as err:
+        raise DerbenchError(f"env: {err}") from None
+    default = EnvConfig()
+    for key in env:
+        if env[key] is None and getattr(default, key) is not None:
+            raise DerbenchError(f"env.{key} = None cannot be written to a run's config.toml")
+    return {key: getattr(checked, key) for key in sorted(env) if env[key] is not None}
 
 
 def _check_types(cfg: TrainConfig) -> None:
@@ -447,25 +465,3 @@ def _check_types(cfg: TrainConfig) -> None:
         coerced = coerce_value(f.name, value, hints[f.name])
         if coerced is not value:
             object.__setattr__(cfg, f.name, coerced)
-
-
-def _toml_char(c: str) -> str:
-    if c in '"\\':
-        return "\\" + c
-    if ord(c) < 0x20 or ord(c) == 0x7F:
-        return f"\\u{ord(c):04x}"
-    return c
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, str):  # a TOML basic string: escape quotes, backslashes, controls
-        return '"' + "".join(_toml_char(c) for c in value) + '"'
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} to TOML")  # pragma: no cover

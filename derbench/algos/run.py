@@ -73,8 +73,8 @@ EnvFactory = Callable[..., EnvBase]
 
 
 def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
-    """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` (and ``cfg.attack_share``,
-    ``cfg.regulator``)."""
+    """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` with the config's env fields
+    (``cfg.env``)."""
 
     def make(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None) -> EnvBase:
         import derbench

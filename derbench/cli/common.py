@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from derbench.algos.config import SEED_MAX
+from derbench.algos.config import SEED_MAX, TASKS
 from derbench.errors import DerbenchError
 
 #: Most episodes one command runs as a batch (memory runs out long before; it also keeps
@@ -88,7 +88,7 @@ def set_torch_threads() -> int:
 def add_env_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by the commands that run episodes."""
     p.add_argument("--feeder", default="ieee37", help="feeder name (default: ieee37)")
-    p.add_argument("--task", default="imbalance", choices=("oscillation", "imbalance", "none"))
+    p.add_argument("--task", default="imbalance", choices=(*TASKS, "none"))
     p.add_argument("--attack", type=float, default=None, metavar="P",
                    help="compromised share in [0, 0.5] (default: the evaluation set's 10-40 %%)")
     p.add_argument("--policy", default="none",

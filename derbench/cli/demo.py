@@ -15,6 +15,7 @@ import argparse
 import time
 from pathlib import Path
 
+from derbench.algos.config import TASKS
 from derbench.cli.common import positive_int, seed_arg
 from derbench.errors import DerbenchError
 from derbench.files import check_writable, write_json_atomic
@@ -25,7 +26,7 @@ DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
 def register(sub) -> None:
     p = sub.add_parser("demo", help="train Adam-ARS briefly on IEEE 37 and compare it with no defence",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="oscillation", choices=("oscillation", "imbalance"))
+    p.add_argument("--task", default="oscillation", choices=TASKS)
     p.add_argument("--feeder", default="ieee37")
     p.add_argument("--epochs", type=positive_int, default=None,
                    help=f"training epochs (default {DEFAULT_EPOCHS['oscillation']} for oscillation, "

@@ -24,7 +24,8 @@ from derbench.cli.common import seed_arg
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from derbench.leaderboard import ALGOS, BUDGETS, EVAL_SEED, TASKS
+    from derbench.algos.config import ALGOS, PRESETS, TASKS
+    from derbench.leaderboard import BUDGETS, EVAL_SEED
 
     p = subparsers.add_parser(
         "leaderboard",
@@ -45,9 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of every run (repeatable)")
     p.add_argument("--backend", choices=("opendss", "torch"), default="opendss", help="power-flow backend")
-    p.add_argument("--preset", choices=("paper", "derbench"), default="paper",
+    p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="named configuration: the paper's hyperparameters, or derbench's "
-                        "(recipes/configs/derbench.toml on top of them); one --out per configuration")
+                        "(derbench/configs/derbench.toml on top of them); one --out per configuration")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")

@@ -10,9 +10,9 @@ overwrites them, and also takes over a stale lock left by a killed run (with --r
 continue it).
 
 The config starts from the paper's values for the algorithm and task
-(:func:`derbench.algos.config.paper_config`, the same as ``recipes/configs/<task>.toml``) or
-from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set field=value`` are
-applied on top, each type-checked. A resumed run reads ``DIR/config.toml``; only ``--epochs``
+(:func:`derbench.algos.config.paper_config`, read from ``derbench/configs/<task>.toml``) or
+from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set field=value`` (an
+env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resumed run reads ``DIR/config.toml``; only ``--epochs``
 may change. The recipe scripts in ``recipes/`` use these same functions.
 """
 
@@ -69,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         "--config",
         type=Path,
         metavar="FILE",
-        help="TOML config: a flat file, or one with an [<algo>] table (as recipes/configs/<task>.toml)",
+        help="TOML config: a flat file, or one with an [<algo>] table (as derbench/configs/<task>.toml)",
     )
     parser.add_argument(
         "--set",
@@ -77,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override one config field (repeatable), e.g. --set directions=16",
+        help="override one config field (repeatable), e.g. --set directions=16; env fields as "
+        "--set env.attack_share=0.3",
     )
     parser.add_argument(
         "--force",
@@ -100,7 +101,7 @@ def _from_file(path: Path, algo: str, task: str | None) -> TrainConfig:
     data = read_toml(path)
     if isinstance(data.get(algo), dict):
         data = dict(data[algo])
-    elif any(isinstance(v, dict) for v in data.values()):
+    elif any(isinstance(v, dict) for k, v in data.items() if k != "env"):  # [env] is a field
         tables = sorted(k for k, v in data.items() if isinstance(v, dict))
         raise DerbenchError(f"{path} has no [{algo}] table (tables: {tables})")
     data.setdefault("algo", algo)

@@ -29,6 +29,7 @@ from tensordict import TensorDict
 
 from derbench.envs.config import EnvConfig
 from derbench.envs.feeder_env import ACT_DIM, OBS_DIM, FeederEnv
+from derbench.envs.scenario import TASKS
 from derbench.grid.manifest import available_feeders
 
 _TRACE_KEYS = ("sim_time", "v_worst_bus", "vo_worst", "vi_worst", "q_def", "q_att")
@@ -143,7 +144,7 @@ def render_trace(trace: list[dict[str, np.ndarray]], task: str, cfg: EnvConfig) 
     col = {k: np.array([r[k] for r in trace]) for k in (*_TRACE_KEYS, "offsets")} if trace else {}
     t = col.get("sim_time", np.zeros(0))
     end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s
-    if task in ("oscillation", "imbalance"):
+    if task in TASKS:
         for ax in axes:
             ax.axvspan(cfg.attack_start_s, end, color=ATTACK_COLOR, alpha=0.08, lw=0)
     if trace:
@@ -181,7 +182,7 @@ def gym_id(feeder: str, task: str) -> str:
 def register_all() -> None:
     """Register every feeder x task with Gymnasium (idempotent)."""
     for feeder in available_feeders():
-        for task in ("oscillation", "imbalance"):
+        for task in TASKS:
             env_id = gym_id(feeder, task)
             if env_id not in gymnasium.registry:
                 gymnasium.register(

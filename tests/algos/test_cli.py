@@ -7,13 +7,13 @@ from pathlib import Path
 import pytest
 
 from derbench.algos import run as train_module
-from derbench.algos.config import load_toml, paper_config
+from derbench.algos.config import CONFIG_DIR, load_toml, paper_config
 from derbench.cli import main
 
 from ._standin import make_lqr_env
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-SMALL = ["--set", "episode_steps=3", "--set", "eval_episodes=2", "--no-progress"]
+SMALL = ["--set", "env.episode_s=90", "--set", "eval_episodes=2", "--no-progress"]
 
 
 @pytest.fixture(autouse=True)
@@ -66,6 +66,10 @@ class TestTrainCommand:
             (["--set", "top_directions=17"], "top_directions must be in 1..directions=16"),
             (["--set", "nosie=0.1"], "did you mean 'noise'"),
             (["--set", "noise=big"], "'noise' expects float"),
+            (["--set", "env.s_uu=1"], "unknown env field 's_uu'; did you mean 'env.s_u'?"),
+            (["--set", "env.s_u=big"], "'env.s_u' expects float"),
+            (["--set", "s_u=1"], "'s_u' is an env field: set it as env.s_u"),
+            (["--set", "episode_steps=3"], "episode_steps is derived from the env"),
         ],
     )
     def test_bad_fields_give_one_clear_line(self, tmp_path, capsys, extra, match):
@@ -121,7 +125,7 @@ class TestTrainCommand:
             "--task",
             "oscillation",
             "--config",
-            str(RECIPES / "configs" / "oscillation.toml"),
+            str(CONFIG_DIR / "oscillation.toml"),
             "--epochs",
             "1",
             "--out",
@@ -135,6 +139,20 @@ class TestTrainCommand:
         assert main(args) == 0
         cfg = load_toml(out / "config.toml")
         assert cfg.lr == 1e-3 and cfg.gamma == 0.5 and cfg.minibatch_size == 8
+
+    def test_env_fields_from_set_and_from_a_config_files_env_table(self, tmp_path):
+        """``--set env.<field>=value`` adds to the ``[env]`` table of ``--config FILE``; the run's
+        config.toml writes them back as an ``[env]`` table and derives the horizon from them."""
+        flat = tmp_path / "mine.toml"
+        flat.write_text('algo = "ars"\ntask = "imbalance"\ndirections = 2\n\n[env]\ns_u = 0.5\n')
+        out = tmp_path / "run"
+        args = ["train", "--algo", "ars", "--config", str(flat), "--epochs", "1", "--out", str(out),
+                *SMALL, "--set", "env.attack_share=0.3"]
+        assert main(args) == 0
+        text = (out / "config.toml").read_text()
+        assert "[env]\nattack_share = 0.3\nepisode_s = 90\ns_u = 0.5\n" in text
+        cfg = load_toml(out / "config.toml")
+        assert cfg.env == {"attack_share": 0.3, "episode_s": 90, "s_u": 0.5} and cfg.episode_steps == 3
 
 
 class TestRecipes:

@@ -1,10 +1,10 @@
-import tomllib
-from pathlib import Path
+import dataclasses
 
 import pytest
 
 from derbench.algos.config import (
     ALGOS,
+    CONFIG_DIR,
     TASKS,
     AdamARSConfig,
     ARSConfig,
@@ -14,10 +14,11 @@ from derbench.algos.config import (
     from_dict,
     load_toml,
     paper_config,
+    read_toml,
+    run_identity,
     to_toml,
 )
-
-RECIPES = Path(__file__).resolve().parents[2] / "recipes" / "configs"
+from derbench.envs.config import EnvConfig
 
 
 class TestPaperValues:
@@ -59,9 +60,21 @@ class TestPaperValues:
 
     @pytest.mark.parametrize("task", TASKS)
     @pytest.mark.parametrize("algo", sorted(ALGOS))
-    def test_recipe_config_files_hold_the_same_values(self, task, algo):
-        data = tomllib.loads((RECIPES / f"{task}.toml").read_text())
-        assert from_dict(config_class(algo), data[algo]) == paper_config(algo, task)
+    def test_paper_config_reads_the_package_tables(self, task, algo):
+        table = read_toml(CONFIG_DIR / f"{task}.toml")[algo]
+        names = {f.name for f in dataclasses.fields(config_class(algo))}
+        assert set(table) <= names, f"[{algo}] of {task}.toml: unknown fields {set(table) - names}"
+        cfg = paper_config(algo, task)
+        assert cfg.task == task
+        for key, value in table.items():
+            got = getattr(cfg, key)
+            assert (list(got) if isinstance(got, tuple) else got) == value, key
+
+    def test_the_tables_are_package_data(self):
+        from importlib.resources import files
+
+        for name in (*TASKS, "derbench"):
+            assert (files("derbench") / "configs" / f"{name}.toml").is_file()
 
 
 class TestOverrides:
@@ -135,10 +148,19 @@ class TestOverrides:
 class TestToml:
     @pytest.mark.parametrize("algo", sorted(ALGOS))
     def test_round_trip(self, tmp_path, algo):
-        cfg = apply_overrides(paper_config(algo, "imbalance"), {"seed": 3, "attack_share": 0.3})
+        cfg = apply_overrides(paper_config(algo, "imbalance"), {"seed": 3, "env.attack_share": 0.3})
         path = tmp_path / "config.toml"
         path.write_text(to_toml(cfg))
         assert load_toml(path) == cfg
+        assert to_toml(load_toml(path)) == path.read_text()  # a run's config.toml, exactly
+
+    def test_env_table(self, tmp_path):
+        path = tmp_path / "config.toml"
+        path.write_text('algo = "ars"\ntask = "imbalance"\n\n[env]\ns_u = 0.5\nosc_offsets = [0, 0, 0, 0, 0]\n')
+        cfg = load_toml(path)
+        assert cfg.env == {"osc_offsets": (0.0,) * 5, "s_u": 0.5}
+        assert "[env]\nosc_offsets = [0.0, 0.0, 0.0, 0.0, 0.0]\ns_u = 0.5\n" in to_toml(cfg)
+        assert "[env]" not in to_toml(paper_config("ars", "imbalance"))  # no env fields: no table
 
     def test_invalid_toml(self, tmp_path):
         path = tmp_path / "bad.toml"
@@ -158,3 +180,65 @@ def test_named_configurations_paper_and_derbench():
     assert preset_overrides("derbench", "adam-ars", "oscillation") == {}
     with pytest.raises(ValueError, match="unknown configuration 'mine'"):
         preset_config("mine", "adam-ars", "imbalance")
+
+
+class TestEnvFields:
+    def test_cli_form(self):
+        cfg = apply_overrides(paper_config("ars", "oscillation"),
+                              ["env.s_u=0.5", "env.attack_share=0.3", "env.regulator=fixed"])
+        assert cfg.env == {"attack_share": 0.3, "regulator": "fixed", "s_u": 0.5}
+        assert cfg.env_overrides() == cfg.env
+        # later overrides add to the config's env fields
+        cfg = apply_overrides(cfg, ["env.s_u=2", "env.imb_shift=0.1,0,-0.1"])
+        assert cfg.env["s_u"] == 2.0 and cfg.env["attack_share"] == 0.3
+        assert cfg.env["imb_shift"] == (0.1, 0.0, -0.1)
+        assert apply_overrides(cfg, {"env": {"s_u": 1}}).env["s_u"] == 1.0
+        # a None that is EnvConfig's default sets nothing
+        assert "attack_share" not in apply_overrides(cfg, ["env.attack_share=none"]).env
+
+    def test_episode_steps_is_derived_from_the_env(self):
+        assert paper_config("ars", "oscillation").episode_steps == EnvConfig().n_steps == 24
+        cfg = apply_overrides(paper_config("ppo", "imbalance"), ["env.episode_s=600"])
+        assert cfg.episode_steps == 20
+        assert paper_config("ars", "imbalance", env={"episode_s": 90, "step_s": 20}).episode_steps == 5
+        with pytest.raises(ValueError, match="episode_steps is derived from the env.*env.episode_s"):
+            apply_overrides(cfg, ["episode_steps=3"])
+        with pytest.raises(ValueError, match="episode_steps is derived"):
+            paper_config("ars", "imbalance", episode_steps=3)
+
+    @pytest.mark.parametrize(
+        "override,match",
+        [
+            ("env.s_uu=1", "unknown env field 's_uu'; did you mean 'env.s_u'"),
+            ("env.extra=1", "unknown env field 'extra'"),
+            ("env.s_u=big", "'env.s_u' expects float"),
+            ("env.s_u=-1", "s_u must be >= 0"),
+            ("env.attack_share=0.7", r"in \[0, 0.5\]"),
+            ("env.regulator=floating", "'control' | 'fixed'"),
+            ("env.step_s=0", "step_s"),
+            ("env.osc_w_out=none", "cannot be written"),
+            ("s_u=0.5", "'s_u' is an env field: set it as env.s_u"),
+            ("attack_share=0.3", "env.attack_share"),
+            ("env=3", "env.<field>=value"),
+        ],
+    )
+    def test_bad_env_fields(self, override, match):
+        with pytest.raises(ValueError, match=match):
+            apply_overrides(paper_config("ars", "oscillation"), [override])
+
+    def test_bad_env_tables(self):
+        with pytest.raises(ValueError, match="unknown env field 'sensin'; did you mean 'env.sensing'"):
+            from_dict(ARSConfig, {"env": {"sensin": "ll"}})
+        with pytest.raises(ValueError, match="'env' expects dict"):
+            from_dict(ARSConfig, {"env": [1, 2]})
+        with pytest.raises(ValueError, match="expects int"):
+            from_dict(ARSConfig, {"env": {"step_s": 2.5}})
+
+    def test_digest_covers_env_and_keeps_the_old_one_without_it(self):
+        base = paper_config("ars", "imbalance")
+        assert run_identity(base)["config_sha256"] != run_identity(
+            paper_config("ars", "imbalance", env={"s_u": 1.0}))["config_sha256"]
+        # the digest of the paper's ARS imbalance config before the env table existed
+        assert run_identity(base)["config_sha256"].startswith("63bd53e118bd1867")
+        fixed = paper_config("ars", "imbalance", env={"attack_share": 0.3, "regulator": "fixed"})
+        assert run_identity(fixed)["config_sha256"].startswith("f83d60922086f1c0")

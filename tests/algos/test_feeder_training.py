@@ -10,7 +10,8 @@ from derbench.algos.run import make_trainer, train
 
 def test_adam_ars_step_on_the_ieee37_feeder():
     """One Adam-ARS iteration with 2 directions x 2 decisions on the batched feeder env."""
-    cfg = paper_config("adam-ars", "oscillation", directions=2, top_directions=1, episode_steps=2)
+    cfg = paper_config("adam-ars", "oscillation", directions=2, top_directions=1,
+                       env={"episode_s": 60})  # 2 steps
     algo = make_trainer(cfg, _feeder_factory(cfg))
     assert tuple(algo.env.batch_size) == (4,)
     metrics = algo.step()

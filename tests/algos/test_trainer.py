@@ -19,7 +19,7 @@ FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound
 
 
 def _cfg(algo, **kw):
-    base = dict(epochs=6, episode_steps=4, eval_every=2, eval_episodes=4)
+    base = dict(epochs=6, env={"episode_s": 120}, eval_every=2, eval_episodes=4)  # 4 steps
     if algo == "ppo":
         base.update(update_epochs=2, minibatch_size=16)
     base.update(kw)

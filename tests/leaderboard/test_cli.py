@@ -8,7 +8,7 @@ import pytest
 from derbench.cli import main
 
 TINY = ["--tasks", "oscillation", "--algos", "adam-ars", "--seeds", "1", "--epochs", "2",
-        "--set", "directions=2", "--set", "top_directions=1", "--set", "episode_steps=4",
+        "--set", "directions=2", "--set", "top_directions=1", "--set", "env.episode_s=120",
         "--set", "eval_episodes=2"]
 
 
@@ -50,7 +50,7 @@ def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
 
 
 def test_leaderboard_trains_the_named_derbench_configuration(tmp_path):
-    """``--preset derbench`` applies recipes/configs/derbench.toml on top of the paper's values
+    """``--preset derbench`` applies derbench/configs/derbench.toml on top of the paper's values
     (imbalance, Adam-ARS: two scenarios shared by all directions, tanh squash)."""
     tiny = [a if a != "oscillation" else "imbalance" for a in TINY]
     out = tmp_path / "lb"

@@ -58,7 +58,7 @@ def baseline():
 
 def _train(tmp_path_factory, algo: str, task: str, epochs: int, **overrides) -> RunRecord:
     cfg = paper_config(algo, task, epochs=epochs, eval_every=0, checkpoint_every=0, seed=0,
-                       **FIXED, **overrides)
+                       env=FIXED, **overrides)
     out = tmp_path_factory.mktemp(f"{algo}_{task}")
     return train_and_evaluate(cfg, out_dir=out, eval_seed=TEST_EVAL_SEED)
 
@@ -218,7 +218,7 @@ def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios_at_the_defaul
     drawn per scenario; the generalisation scenarios draw it too): the short-budget linear
     Adam-ARS oscillation policy earns more reward than no defence there and cuts the VO."""
     cfg = paper_config("adam-ars", "oscillation", epochs=OSC_EPOCHS, eval_every=0, checkpoint_every=0, seed=0)
-    assert cfg.regulator is None
+    assert "regulator" not in cfg.env
     rec = train_and_evaluate(cfg, out_dir=tmp_path_factory.mktemp("default_model"), eval_seed=TEST_EVAL_SEED)
     base = no_defense("ieee37", "oscillation", eval_seed=TEST_EVAL_SEED)["suites"]["generalisation"]
     gen = rec.suites["generalisation"]

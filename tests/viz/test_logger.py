@@ -54,7 +54,7 @@ def test_receives_the_scalars_of_a_short_training_run(tmp_path):
     from derbench.algos.config import paper_config
     from derbench.envs import make_env
 
-    cfg = paper_config("adam-ars", "imbalance", epochs=2, directions=2, top_directions=1, episode_steps=2,
+    cfg = paper_config("adam-ars", "imbalance", epochs=2, directions=2, top_directions=1, env={"episode_s": 60},
                        eval_every=1, eval_episodes=1)
 
     def factory(batch_size, *, seed, scenarios=None):
