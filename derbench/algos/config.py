@@ -1,7 +1,8 @@
-"""Typed training configs: one dataclass per algorithm, every field documented where it is declared.
+"""Training configs by name, from files and overrides, and a run's identity.
 
 * :class:`ARSConfig` (``algo = "ars"``) and :class:`AdamARSConfig` (``algo = "adam-ars"``) and
-  :class:`PPOConfig` (``algo = "ppo"``) share :class:`TrainConfig`'s fields.
+  :class:`PPOConfig` (``algo = "ppo"``) share :class:`TrainConfig`'s fields (the dataclasses
+  live in :mod:`derbench.algos.trainconfig`; import them from here).
 * :func:`paper_config` reads the paper's values for an algorithm and a task (Tables 1 and 2 of
   the appendix) from ``derbench/configs/<task>.toml``, the only copy; :func:`preset_config`
   adds a named configuration's (``derbench/configs/derbench.toml``).
@@ -11,8 +12,7 @@
 * :func:`apply_overrides` takes ``field=value`` strings (the CLI's ``--set``), :func:`from_dict`
   takes TOML tables; both type-check every value and reject unknown fields with a suggestion.
 * :func:`to_toml` / :func:`load_toml` write and read a config file.
-* Every numeric field is checked (finite, inside the interval of the class's ``RANGES``
-  table) by :func:`derbench.typed.check_ranges`; errors are :class:`DerbenchError` naming the
+* Every value is checked when a config is made; errors are :class:`DerbenchError` naming the
   field.
 * :func:`run_identity` names a run (algorithm, task, feeder, seed, config digest) for its
   checkpoints and policy files.
@@ -25,21 +25,31 @@ import difflib
 import hashlib
 import json
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any
 
+from derbench.algos.trainconfig import (
+    ENV_FIELDS,
+    SEED_MAX,
+    AdamARSConfig,
+    ARSConfig,
+    PPOConfig,
+    TrainConfig,
+    unknown_env_field,
+)
 from derbench.envs.config import EnvConfig
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
 from derbench.tomlfile import dumps, read_toml
-from derbench.typed import check_ranges, coerce_value, parse_string
+from derbench.typed import coerce_value, parse_string
 
 __all__ = [
     "ALGOS",
     "TASKS",
     "CONFIG_DIR",
     "ENV_FIELDS",
+    "PRESETS",
+    "SEED_MAX",
     "ARSConfig",
     "AdamARSConfig",
     "PPOConfig",
@@ -60,204 +70,6 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 """The package's config files: ``<task>.toml`` (the paper's values, one ``[<algo>]`` table
 each) and ``<preset>.toml`` (a named configuration's fields, ``[<task>.<algo>]`` tables)."""
-ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name != "extra")
-"""The EnvConfig fields a training config may set (``extra``, backend options, has no TOML form)."""
-SEED_MAX = 2**32 - 1
-"""Largest seed: numpy's and torch's generators take it, and ``seed * episodes`` stays far
-from int64's limit."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Fields shared by every algorithm."""
-
-    algo: ClassVar[str] = ""
-    #: interval of every numeric field (tuples: of each element); see derbench.typed.interval
-    RANGES: ClassVar[dict[str, str]] = {
-        "epochs": "(0, inf)",
-        "seed": f"[0, {SEED_MAX}]",
-        "eval_every": "[0, inf)",
-        "eval_episodes": "(0, inf)",
-        "checkpoint_every": "[0, inf)",
-    }
-
-    task: str = "oscillation"
-    """attack to defend against: 'oscillation' (VO) or 'imbalance' (VI)"""
-    feeder: str = "ieee37"
-    """feeder name passed to derbench.make_env"""
-    epochs: int = 100
-    """training epochs (ARS: one iteration of 2N rollouts; PPO: one collector batch)"""
-    seed: int = 0
-    """seeds the algorithm's generators, the torch RNG and the training env"""
-    backend: Literal["opendss", "torch"] = "opendss"
-    """power-flow backend of the training and evaluation envs"""
-    env: dict[str, Any] = field(default_factory=dict, hash=False)
-    """EnvConfig overrides of the training and evaluation envs, e.g. ``{"attack_share": 0.3,
-    "regulator": "fixed"}`` (a fixed compromised share; fixed regulator taps); fields left
-    out keep EnvConfig's defaults"""
-    eval_every: int = 5
-    """evaluate the deterministic policy every this many epochs (and after the last one); 0: never"""
-    eval_episodes: int = 8
-    """episodes per evaluation (the fixed evaluation scenarios 0..eval_episodes-1)"""
-    checkpoint_every: int = 1
-    """write checkpoint.pt and policy.pt every this many epochs (and after the last one)"""
-
-    def __post_init__(self) -> None:
-        _check_types(self)
-        object.__setattr__(self, "env", _checked_env(self.env))
-        if self.task not in TASKS:
-            raise DerbenchError(f"unknown task {self.task!r}: expected one of {TASKS}")
-        check_ranges(self, self.RANGES)
-
-    @property
-    def episode_steps(self) -> int:
-        """Env steps per episode, the rollout horizon: the run's ``EnvConfig.n_steps``."""
-        return EnvConfig.from_overrides(**self.env).n_steps
-
-    def env_overrides(self) -> dict[str, Any]:
-        """The EnvConfig fields this config sets (keyword arguments of ``make_env``)."""
-        return dict(self.env)
-
-
-@dataclass(frozen=True)
-class ARSConfig(TrainConfig):
-    """Augmented Random Search (Mania et al. 2018): plain ascent on the ARS gradient estimate."""
-
-    algo: ClassVar[str] = "ars"
-    RANGES: ClassVar[dict[str, str]] = {
-        **TrainConfig.RANGES,
-        "hidden": "(0, inf)",
-        "step_size": "(0, inf)",
-        "noise": "(0, inf)",
-        "directions": "(0, inf)",
-        "top_directions": "(0, inf)",
-        "scenarios_per_direction": "(0, inf)",
-        "std_floor": "[0, inf)",
-        "std_min": "[0, inf)",
-        "reward_shift": "(-inf, inf)",
-    }
-
-    policy: Literal["linear", "mlp"] = "linear"
-    """policy network: 'linear' (a = M x, no bias) or 'mlp' (zero-initialised)"""
-    hidden: tuple[int, ...] = (16, 16)
-    """hidden layer sizes of the MLP policy"""
-    activation: Literal["tanh", "relu", "elu"] = "tanh"
-    """activation of the MLP policy's hidden layers"""
-    squash: Literal["tanh", "clip"] = "clip"
-    """map the network output into the action bounds: 'clip' or 'tanh' (tanh * high)"""
-    step_size: float = 3e-3
-    """alpha: the step size (ARS) or Adam's learning rate (Adam-ARS)"""
-    noise: float = 1e-2
-    """nu: standard deviation of the parameter perturbations"""
-    directions: int = 8
-    """N: directions per iteration; the training env has 2 N S rows"""
-    top_directions: int | None = None
-    """b: best directions used in the update (1..N); None uses all N"""
-    scenarios_per_direction: int = 1
-    """S: scenarios each +/- pair is evaluated on (its reward is their mean)"""
-    shared_scenarios: bool = False
-    """all directions of an iteration see the same S scenarios (not only the +/- pair)"""
-    normalize_states: bool = True
-    """ARS-V2 running mean/std state normalisation (False: V1, no normalisation)"""
-    std_floor: float = 1e-7
-    """state features whose std is below this are zeroed by the normaliser (when std_min is below it)"""
-    std_min: float = 0.1
-    """the normaliser divides by max(std, std_min); PyCIGAR's ARS code: 0.1 (variance >= 1e-2); 0: off"""
-    reward_shift: float = 0.0
-    """subtracted from every training step's reward (the reference code's --shift)"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.top_directions is not None and not 1 <= self.top_directions <= self.directions:
-            raise DerbenchError(
-                f"top_directions must be in 1..directions={self.directions}, got {self.top_directions}"
-            )
-        if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
-            raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
-
-    @property
-    def optimizer(self) -> str:
-        return "sgd"
-
-
-@dataclass(frozen=True)
-class AdamARSConfig(ARSConfig):
-    """Adam-ARS (the paper's Algorithm 2): the ARS gradient estimate fed to torch.optim.Adam."""
-
-    algo: ClassVar[str] = "adam-ars"
-    RANGES: ClassVar[dict[str, str]] = {
-        **ARSConfig.RANGES,
-        "adam_beta1": "[0, 1)",
-        "adam_beta2": "[0, 1)",
-        "adam_eps": "(0, inf)",
-    }
-
-    adam_beta1: float = 0.9
-    """Adam's first-moment decay (beta_0 in the paper's tables)"""
-    adam_beta2: float = 0.999
-    """Adam's second-moment decay (beta_1 in the paper's tables)"""
-    adam_eps: float = 1e-8
-    """Adam's epsilon (lambda_ADAM)"""
-
-    @property
-    def optimizer(self) -> str:
-        return "adam"
-
-
-@dataclass(frozen=True)
-class PPOConfig(TrainConfig):
-    """PPO (clipped objective) with TorchRL's Collector, GAE and ClipPPOLoss."""
-
-    algo: ClassVar[str] = "ppo"
-    RANGES: ClassVar[dict[str, str]] = {
-        **TrainConfig.RANGES,
-        "hidden": "(0, inf)",
-        "lr": "(0, inf)",
-        "gamma": "[0, 1]",
-        "lmbda": "[0, 1]",
-        "clip_epsilon": "(0, inf)",
-        "episodes_per_epoch": "(0, inf)",
-        "update_epochs": "(0, inf)",
-        "minibatch_size": "(0, inf)",
-        "entropy_coeff": "[0, inf)",
-        "critic_coeff": "[0, inf)",
-        "max_grad_norm": "[0, inf)",
-        "init_log_std": "[-20, 2]",
-    }
-
-    hidden: tuple[int, ...] = (16, 16)
-    """hidden layer sizes of the actor and the critic"""
-    activation: Literal["tanh", "relu", "elu"] = "tanh"
-    """activation of the hidden layers"""
-    lr: float = 1e-3
-    """Adam learning rate of actor and critic"""
-    gamma: float = 0.5
-    """discount factor"""
-    lmbda: float = 0.95
-    """GAE lambda"""
-    clip_epsilon: float = 0.1
-    """PPO clip range"""
-    episodes_per_epoch: int = 8
-    """episodes collected per epoch (the env batch size; one episode per row)"""
-    update_epochs: int = 10
-    """passes over each epoch's data"""
-    minibatch_size: int = 48
-    """transitions per gradient step"""
-    entropy_coeff: float = 1e-3
-    """weight of the entropy bonus"""
-    critic_coeff: float = 1.0
-    """weight of the value loss"""
-    max_grad_norm: float = 1.0
-    """gradient-norm clip (0 disables)"""
-    init_log_std: float = 0.0
-    """initial log std of the (pre-tanh) Gaussian"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
-
-
 _CLASSES: dict[str, type[TrainConfig]] = {
     "adam-ars": AdamARSConfig,
     "ars": ARSConfig,
@@ -368,7 +180,7 @@ def _parse_override(cls: type[TrainConfig], text: str) -> tuple[str, Any]:
     if key.startswith("env."):
         name = key.removeprefix("env.")
         if name not in ENV_FIELDS:
-            raise DerbenchError(_unknown_env_field(name))
+            raise DerbenchError(unknown_env_field(name))
         return key, parse_string(key, raw, typing.get_type_hints(EnvConfig)[name])
     if key not in {f.name for f in dataclasses.fields(cls)} or key == "env":
         raise DerbenchError(_unknown_field(cls, key))
@@ -419,7 +231,6 @@ def run_identity(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
-# ---------------------------------------------------------------------- type checking
 def _unknown_field(cls: type, key: str) -> str:
     if key == "episode_steps":
         return ("episode_steps is derived from the env: ceil(env.episode_s / env.step_s); "
@@ -432,36 +243,3 @@ def _unknown_field(cls: type, key: str) -> str:
     close = difflib.get_close_matches(str(key), names, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
     return f"unknown config field {key!r} for {cls.algo}{hint} (fields: {', '.join(names)})"
-
-
-def _unknown_env_field(key: str) -> str:
-    close = difflib.get_close_matches(str(key), ENV_FIELDS, n=1)
-    hint = f"; did you mean 'env.{close[0]}'?" if close else ""
-    return f"unknown env field {key!r}{hint} (fields: {', '.join(ENV_FIELDS)})"
-
-
-def _checked_env(env: dict[str, Any]) -> dict[str, Any]:
-    """``env`` with EnvConfig's checked values, sorted by name: a bad env field fails when the
-    config is made, not when the run builds its env. A None that is EnvConfig's default sets
-    nothing and is dropped; another None has no TOML form."""
-    for key in env:
-        if key not in ENV_FIELDS:
-            raise DerbenchError(_unknown_env_field(key))
-    try:
-        checked = EnvConfig.from_overrides(**env)
-    except ValueError as err:
-        raise DerbenchError(f"env: {err}") from None
-    default = EnvConfig()
-    for key in env:
-        if env[key] is None and getattr(default, key) is not None:
-            raise DerbenchError(f"env.{key} = None cannot be written to a run's config.toml")
-    return {key: getattr(checked, key) for key in sorted(env) if env[key] is not None}
-
-
-def _check_types(cfg: TrainConfig) -> None:
-    hints = typing.get_type_hints(type(cfg))
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        coerced = coerce_value(f.name, value, hints[f.name])
-        if coerced is not value:
-            object.__setattr__(cfg, f.name, coerced)
