@@ -196,7 +196,8 @@ def to_toml(cfg: TrainConfig) -> str:
 def load_toml(
     path: str | Path, *, section: str | None = None, algo: str | None = None
 ) -> TrainConfig:
-    """Read a config file: a flat file written by :func:`to_toml`, or one ``[section]`` of it."""
+    """Read a config file: a flat file written by :func:`to_toml` (or by derbench before the
+    ``[env]`` table), or one ``[section]`` of it."""
     path = Path(path)
     data = read_toml(path)
     if section is not None:
@@ -205,7 +206,26 @@ def load_toml(
         data = data[section]
     if algo is not None:
         data.setdefault("algo", algo)
-    return from_dict(None, data)
+    steps = _upgrade(data)
+    cfg = from_dict(None, data)
+    if steps is not None and steps != cfg.episode_steps:
+        raise DerbenchError(
+            f"{path}: episode_steps = {steps!r} is no longer a field; the horizon is the env's "
+            f"({cfg.episode_steps} steps here): set env.episode_s instead"
+        )
+    return cfg
+
+
+def _upgrade(data: dict[str, Any]) -> Any:
+    """Move a file's fields from before the ``[env]`` table into it (``attack_share`` and
+    ``regulator`` were top-level fields; so they keep their runs' digests and resume) and
+    return its ``episode_steps`` (None when it has none), which must match the env's."""
+    if not isinstance(data.get("env", {}), dict):
+        return None  # from_dict names the bad table
+    for key in ("attack_share", "regulator"):
+        if key in data:
+            data.setdefault("env", {})[key] = data.pop(key)
+    return data.pop("episode_steps", None)
 
 
 def run_identity(cfg: TrainConfig) -> dict[str, Any]:

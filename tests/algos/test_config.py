@@ -162,6 +162,17 @@ class TestToml:
         assert "[env]\nosc_offsets = [0.0, 0.0, 0.0, 0.0, 0.0]\ns_u = 0.5\n" in to_toml(cfg)
         assert "[env]" not in to_toml(paper_config("ars", "imbalance"))  # no env fields: no table
 
+    def test_a_config_file_from_before_the_env_table_is_the_same_run(self, tmp_path):
+        path = tmp_path / "config.toml"
+        old = to_toml(paper_config("ars", "imbalance")).replace("backend", "episode_steps = 24\nbackend")
+        path.write_text(old.replace("seed = 0", 'seed = 0\nattack_share = 0.3\nregulator = "fixed"'))
+        cfg = load_toml(path)
+        assert cfg == paper_config("ars", "imbalance", env={"attack_share": 0.3, "regulator": "fixed"})
+        assert run_identity(cfg)["config_sha256"].startswith("f83d60922086f1c0")  # its old digest
+        path.write_text(old.replace("episode_steps = 24", "episode_steps = 3"))
+        with pytest.raises(ValueError, match="episode_steps = 3 is no longer a field.*env.episode_s"):
+            load_toml(path)
+
     def test_invalid_toml(self, tmp_path):
         path = tmp_path / "bad.toml"
         path.write_text("directions = = 3")
