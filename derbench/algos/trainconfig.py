@@ -22,8 +22,12 @@ __all__ = [
     "unknown_env_field",
 ]
 
-ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name != "extra")
-"""The EnvConfig fields a training config may set (``extra``, backend options, has no TOML form)."""
+_NOT_ENV_FIELDS = {
+    "extra": "backend options have no TOML form",
+    "scenarios": "the run picks them: random draws to train on, the evaluation set to evaluate on",
+}
+ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name not in _NOT_ENV_FIELDS)
+"""The EnvConfig fields a training config may set."""
 SEED_MAX = 2**32 - 1
 """Largest seed: numpy's and torch's generators take it, and ``seed * episodes`` stays far
 from int64's limit."""
@@ -222,6 +226,8 @@ class PPOConfig(TrainConfig):
 
 # ---------------------------------------------------------------------- checks
 def unknown_env_field(key: str) -> str:
+    if key in _NOT_ENV_FIELDS:
+        return f"env.{key} cannot be set in a training config: {_NOT_ENV_FIELDS[key]}"
     close = difflib.get_close_matches(str(key), ENV_FIELDS, n=1)
     hint = f"; did you mean 'env.{close[0]}'?" if close else ""
     return f"unknown env field {key!r}{hint} (fields: {', '.join(ENV_FIELDS)})"

@@ -69,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -
         "--config",
         type=Path,
         metavar="FILE",
-        help="TOML config: a flat file, or one with an [<algo>] table (as derbench/configs/<task>.toml)",
+        help="TOML config: a flat file (env fields in an [env] table), or one with an [<algo>] "
+        "table (as derbench/configs/<task>.toml)",
     )
     parser.add_argument(
         "--set",

@@ -221,7 +221,8 @@ class TestEnvFields:
         "override,match",
         [
             ("env.s_uu=1", "unknown env field 's_uu'; did you mean 'env.s_u'"),
-            ("env.extra=1", "unknown env field 'extra'"),
+            ("env.extra=1", "env.extra cannot be set in a training config"),
+            ("env.scenarios=eval", "env.scenarios cannot be set.*the run picks them"),
             ("env.s_u=big", "'env.s_u' expects float"),
             ("env.s_u=-1", "s_u must be >= 0"),
             ("env.attack_share=0.7", r"in \[0, 0.5\]"),
