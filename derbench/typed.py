@@ -2,7 +2,7 @@
 
 Used by the environment's and the trainers' configs: ``coerce_value`` checks a Python value
 (ints are accepted for floats, lists for tuples), ``parse_string`` reads a command-line
-``field=value`` string. Both raise ``DerbenchError`` (a ``ValueError``) naming the field and
+``field=value`` string, ``did_you_mean`` suggests the field a misspelt name meant. Both raise ``DerbenchError`` (a ``ValueError``) naming the field and
 the expected type.
 ``check_ranges`` checks every numeric field of a dataclass instance: finite, and inside its
 interval from a per-config table (``{"step_size": "(0, inf)", "gamma": "[0, 1]"}``); it raises
@@ -12,11 +12,13 @@ interval from a per-config table (``{"step_size": "(0, inf)", "gamma": "[0, 1]"}
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
 import math
 import numbers
 import types
 import typing
+from collections.abc import Iterable
 from typing import Any, Literal, NamedTuple
 
 from derbench.errors import DerbenchError
@@ -84,6 +86,12 @@ def coerce_value(key: str, value: Any, tp: Any) -> Any:
             raise bad
         return value
     raise TypeError(f"unsupported config field type {tp!r} for {key!r}")  # pragma: no cover
+
+
+def did_you_mean(key: Any, names: Iterable[str], *, prefix: str = "") -> str:
+    """``"; did you mean 'name'?"`` for the name closest to a misspelt ``key``, or ``""``."""
+    close = difflib.get_close_matches(str(key), list(names), n=1)
+    return f"; did you mean '{prefix}{close[0]}'?" if close else ""
 
 
 def parse_string(key: str, raw: str, tp: Any) -> Any:

@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import hashlib
 import json
 import typing
@@ -41,7 +40,7 @@ from derbench.envs.config import EnvConfig
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
 from derbench.tomlfile import dumps, read_toml
-from derbench.typed import coerce_value, parse_string
+from derbench.typed import coerce_value, did_you_mean, parse_string
 
 __all__ = [
     "ALGOS",
@@ -260,6 +259,4 @@ def _unknown_field(cls: type, key: str) -> str:
     if key in ENV_FIELDS:
         return f"{key!r} is an env field: set it as env.{key} (an [env] table in a TOML file)"
     names = [f.name for f in dataclasses.fields(cls)]
-    close = difflib.get_close_matches(str(key), names, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return f"unknown config field {key!r} for {cls.algo}{hint} (fields: {', '.join(names)})"
+    return f"unknown config field {key!r} for {cls.algo}{did_you_mean(key, names)} (fields: {', '.join(names)})"

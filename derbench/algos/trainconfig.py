@@ -7,7 +7,6 @@ them."""
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
@@ -15,7 +14,7 @@ from typing import Any, ClassVar, Literal
 from derbench.envs.config import EnvConfig
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
-from derbench.typed import check_ranges, coerce_value
+from derbench.typed import check_ranges, coerce_value, did_you_mean
 
 __all__ = [
     "ENV_FIELDS", "SEED_MAX", "AdamARSConfig", "ARSConfig", "PPOConfig", "TrainConfig",
@@ -228,9 +227,7 @@ class PPOConfig(TrainConfig):
 def unknown_env_field(key: str) -> str:
     if key in _NOT_ENV_FIELDS:
         return f"env.{key} cannot be set in a training config: {_NOT_ENV_FIELDS[key]}"
-    close = difflib.get_close_matches(str(key), ENV_FIELDS, n=1)
-    hint = f"; did you mean 'env.{close[0]}'?" if close else ""
-    return f"unknown env field {key!r}{hint} (fields: {', '.join(ENV_FIELDS)})"
+    return f"unknown env field {key!r}{did_you_mean(key, ENV_FIELDS, prefix='env.')} (fields: {', '.join(ENV_FIELDS)})"
 
 
 def _checked_env(env: dict[str, Any]) -> dict[str, Any]:

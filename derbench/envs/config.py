@@ -8,13 +8,12 @@ overrides into a checked config: an unknown field or a wrong type is a clear Val
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
-from derbench.typed import check_ranges, coerce_value
+from derbench.typed import check_ranges, coerce_value, did_you_mean
 
 # Interval of each numeric field (tuples: of each element), checked by check_ranges at the end
 # of __post_init__; a field left out is still checked to be finite.
@@ -239,8 +238,7 @@ class EnvConfig:
         hints = typing.get_type_hints(cls)
         for key, value in overrides.items():
             if key not in fields:
-                close = difflib.get_close_matches(key, list(fields), n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
+                hint = did_you_mean(key, fields)
                 raise ValueError(f"unknown environment option {key!r}{hint} (known: {', '.join(sorted(fields))})")
             overrides[key] = coerce_value(key, value, hints[key])
         return dataclasses.replace(base, **overrides)
