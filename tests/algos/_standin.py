@@ -258,7 +258,12 @@ def crash_after_epoch(monkeypatch, epoch: int) -> None:
     monkeypatch.setattr(hooks.LogHook, "post_steps_log", crash)
 
 
-def trainer_on(env, algo: str = "adam-ars", **fields):
+def steps(n: int) -> dict:
+    """The env fields of an ``n``-step episode (EnvConfig's 30 s steps): ``env=steps(n)``."""
+    return {"episode_s": 30 * n}
+
+
+def trainer_on(env, algo: str = "adam-ars", /, **fields):  # fields may hold the config's env
     """``make_trainer`` for ``algo`` with config ``fields`` (1 epoch, no evaluation), training
     on the stand-in ``env``."""
     from derbench.algos.config import config_class

@@ -15,7 +15,7 @@ from derbench.algos.population import PopulationCollector
 from derbench.algos.rollout import evaluate_policy
 from derbench.errors import DerbenchError
 
-from ._standin import BanditEnv, ContextBanditEnv, LQREnv, trainer_on
+from ._standin import BanditEnv, ContextBanditEnv, LQREnv, steps, trainer_on
 
 
 class TestDirections:
@@ -97,7 +97,7 @@ class TestUpdate:
             step_size=self.ALPHA,
             squash="clip",
             normalize_states=False,
-            episode_steps=1,
+            env=steps(1),
             seed=self.SEED,
         )
         return env, ars
@@ -141,7 +141,7 @@ class TestUpdate:
     def _seeds_of_two_iterations(s: int, **kw) -> tuple[torch.Tensor, torch.Tensor]:
         """The scenario seeds the env saw in two ARS iterations of 3 directions x ``s``."""
         env = BanditEnv(batch_size=(2 * 3 * s,))
-        ars = trainer_on(env, "ars", directions=3, noise=0.1, step_size=0.1, episode_steps=1,
+        ars = trainer_on(env, "ars", directions=3, noise=0.1, step_size=0.1, env=steps(1),
                          scenarios_per_direction=s, seed=0, **kw)
         ars.step()
         ars.step()
@@ -167,7 +167,7 @@ class TestUpdate:
 
     def test_normaliser_updates_from_training_rollouts_and_applies_next_iteration(self):
         env = LQREnv(batch_size=(8,), horizon=5, obs_offset=2.0, obs_scale=3.0)
-        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, episode_steps=50,
+        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, env=steps(50),
                          std_min=0.0, seed=0)
         seen = []
         ars.collector.population.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
@@ -181,7 +181,7 @@ class TestUpdate:
 
     def test_v1_keeps_identity_normaliser(self):
         env = LQREnv(batch_size=(8,), horizon=5, obs_offset=2.0)
-        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, episode_steps=50,
+        ars = trainer_on(env, "ars", directions=4, noise=0.05, step_size=0.01, env=steps(50),
                          normalize_states=False)
         ars.step()
         assert ars.policy.normalizer.count.item() == 0
@@ -272,7 +272,7 @@ class TestConvergence:
             step_size=step_size,
             squash="clip",
             normalize_states=False,
-            episode_steps=50,
+            env=steps(50),
             seed=0,
             epochs=60,
         )
@@ -299,7 +299,7 @@ class TestConvergence:
                 squash="clip",
                 normalize_states=v2,
                 scenarios_per_direction=4,
-                episode_steps=1,
+                env=steps(1),
                 seed=0,
                 epochs=100,
             )

@@ -10,7 +10,7 @@ from derbench.algos.policies import to_module
 from derbench.algos.ppo import PPO
 from derbench.algos.rollout import evaluate_policy
 
-from ._standin import ContextBanditEnv, LQREnv, trainer_on
+from ._standin import ContextBanditEnv, LQREnv, steps, trainer_on
 
 
 def _ppo(**kw):
@@ -61,7 +61,7 @@ class TestPPO:
             ContextBanditEnv(batch_size=(64,), **kw),
             "ppo",
             episodes_per_epoch=64,
-            episode_steps=1,
+            env=steps(1),
             update_epochs=4,
             minibatch_size=32,
             lr=3e-3,

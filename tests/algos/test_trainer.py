@@ -12,14 +12,14 @@ from derbench.algos.hooks import METRIC_COLUMNS
 from derbench.algos.run import train
 from derbench.algos.trainer import EpochTrainer
 
-from ._standin import LQREnv, crash_after_epoch, make_lqr_env, trainer_on
+from ._standin import LQREnv, crash_after_epoch, make_lqr_env, steps, trainer_on
 
 # The feeder env's layout (obs 9, 3 actions in [-0.1, 0.1]) on a tiny LQR: 4-step episodes.
 FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound=0.1)
 
 
 def _cfg(algo, **kw):
-    base = dict(epochs=6, env={"episode_s": 120}, eval_every=2, eval_episodes=4)  # 4 steps
+    base = dict(epochs=6, env=steps(4), eval_every=2, eval_episodes=4)
     if algo == "ppo":
         base.update(update_epochs=2, minibatch_size=16)
     base.update(kw)
@@ -63,7 +63,7 @@ def _same_policy(a, b):
 class TestTrainerLoop:
     def test_an_epoch_is_one_batch_of_torchrl_trainer_with_hooks_in_stage_order(self):
         trainer = trainer_on(LQREnv(batch_size=(8,), horizon=4), "ars", directions=4,
-                             episode_steps=4, epochs=3)
+                             env=steps(4), epochs=3)
         assert isinstance(trainer, TorchRLTrainer)
         calls = []
         trainer.register_op("setup", lambda: calls.append("setup"))
@@ -85,7 +85,7 @@ class TestTrainerLoop:
         from torchrl.trainers import LogScalar
 
         trainer = trainer_on(LQREnv(batch_size=(4,), horizon=4), "ppo", episodes_per_epoch=4,
-                             episode_steps=4, update_epochs=1, minibatch_size=8, epochs=2)
+                             env=steps(4), update_epochs=1, minibatch_size=8, epochs=2)
         trainer.logger = RecordingLogger()
         trainer._log_interval = 0
         LogScalar(key=("next", "reward"), logname="r_training").register(trainer)

@@ -84,7 +84,8 @@ def test_resumed_ars_training_equals_the_uninterrupted_run():
     from derbench.algos.config import paper_config
     from derbench.algos.run import make_trainer
 
-    cfg = paper_config("adam-ars", "imbalance", directions=2, top_directions=1, episode_steps=2)
+    cfg = paper_config("adam-ars", "imbalance", directions=2, top_directions=1,
+                       env={"episode_s": 60})  # 2 steps
     full = make_trainer(cfg, _short_env_factory)
     full.step()
     second = full.step()
