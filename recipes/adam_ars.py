@@ -5,7 +5,7 @@ policies theta +- nu * delta_k in ONE batched feeder env (the + and - policy of 
 see the same scenario), keeps the b best directions, and takes an Adam step (lr alpha,
 betas 0.9/0.999, eps 1e-8) along  g = 1/(b sigma_R) sum (r+ - r-) delta.  States are
 normalised by the running mean/std of every state seen so far. The paper's values
-(derbench.algos.config.paper_config, the same as recipes/configs/<task>.toml, table [adam-ars]):
+(derbench.algos.config.paper_config, which reads derbench/configs/<task>.toml, table [adam-ars]):
 
     oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8, b 4, 100 epochs
     imbalance:   MLP (16, 16) tanh, alpha 5e-2, nu 3e-2, N 16, b 8, 100 epochs

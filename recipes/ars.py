@@ -4,8 +4,8 @@ Each epoch perturbs the zero-initialised policy along N random directions, evalu
 policies theta +- nu * delta_k in ONE batched feeder env (common scenarios per +/- pair),
 keeps the b best directions by max(r+, r-) and ascends  theta += alpha/(b sigma_R) sum (r+ - r-) delta
 (torch.optim.SGD). `--set normalize_states=false` gives ARS-V1 (no state normalisation).
-The paper's values (derbench.algos.config.paper_config, the same as
-recipes/configs/<task>.toml, table [ars]):
+The paper's values (derbench.algos.config.paper_config, which reads
+derbench/configs/<task>.toml, table [ars]):
 
     oscillation: linear policy, alpha 3e-3, nu 1e-2, N 8, b 4, 100 epochs
     imbalance:   MLP (16, 16) tanh, alpha 1e-2, nu 3e-2, N 16, b 8, 100 epochs

@@ -5,8 +5,8 @@ critic: ValueOperator around an MLP (16, 16). Each epoch collects 8 episodes (on
 computes GAE (gamma 0.5, lambda 0.95) and runs `update_epochs` (10) passes of clipped-PPO
 minibatch updates (clip 0.1, minibatches of 48, Adam lr 1e-3, gradient norm clipped at 1,
 entropy 1e-3, critic 1); 300 epochs. The saved policy is the deterministic tanh(loc). The pieces
-are derbench.algos.ppo.PPO; the values derbench.algos.config.paper_config (the same as
-recipes/configs/<task>.toml, table [ppo]).
+are derbench.algos.ppo.PPO; the values derbench.algos.config.paper_config (which reads
+derbench/configs/<task>.toml, table [ppo]).
 
 Run (writes OUT/config.toml, OUT/metrics.csv and, at the end, OUT/policy.pt):
 
