@@ -40,6 +40,7 @@ from derbench.algos.run import (
     make_evaluator,
     policy_metadata,
 )
+from derbench.cli.common import set_torch_threads
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -78,7 +79,7 @@ def train(args: Args) -> int:
     cfg = apply_overrides(cfg, list(args.set))
     out = run_folder(args.out or f"runs/ars_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # ARS seeds its own generators; this is for anything else
-    torch.set_num_threads(1)  # small per-second tensors: one thread is fastest
+    set_torch_threads()  # one thread (DERBENCH_THREADS): small per-second tensors
 
     # ---- the pieces: one env of 2 N S rows, the zero policy, its population, the objective
     N, S = cfg.directions, cfg.scenarios_per_direction

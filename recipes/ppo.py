@@ -33,6 +33,7 @@ from derbench.algos.config import apply_overrides, paper_config, to_toml
 from derbench.algos.policies import to_module
 from derbench.algos.ppo import PPO
 from derbench.algos.run import feeder_env_factory, make_evaluator, policy_metadata
+from derbench.cli.common import set_torch_threads
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -71,7 +72,7 @@ def train(args: Args) -> int:
     cfg = apply_overrides(cfg, list(args.set))
     out = run_folder(args.out or f"runs/ppo_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # network initialisation, action sampling, minibatch order
-    torch.set_num_threads(1)  # small per-second tensors: one thread is fastest
+    set_torch_threads()  # one thread (DERBENCH_THREADS): small per-second tensors
 
     # ---- the pieces: an env of E rows (one episode each per epoch) and TorchRL's PPO parts
     env = feeder_env_factory(cfg)((cfg.episodes_per_epoch,), seed=cfg.seed)

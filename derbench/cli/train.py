@@ -12,8 +12,9 @@ continue it).
 The config starts from the paper's values for the algorithm and task
 (:func:`derbench.algos.config.paper_config`, read from ``derbench/configs/<task>.toml``) or
 from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set field=value`` (an
-env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resumed run reads ``DIR/config.toml``; only ``--epochs``
-may change. The recipe scripts in ``recipes/`` use these same functions.
+env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resumed run reads
+``DIR/config.toml``; only ``--epochs`` may change. The run is TorchRL's Trainer
+(:func:`derbench.algos.run.make_trainer`); ``recipes/<algo>.py`` write the same loop out.
 """
 
 from __future__ import annotations
@@ -32,25 +33,18 @@ from derbench.algos.config import (
     read_toml,
 )
 from derbench.cli.common import (
-    OneLineParser,
-    error_line,
-    exit_on_sigterm,
     positive_int,
     seed_arg,
-    set_torch_threads,
 )
 from derbench.errors import DerbenchError
 from derbench.rundir import RunFolderLock, guard_results, prepare_folder
 
-__all__ = ["add_arguments", "build_config", "recipe_main", "register", "run"]
+__all__ = ["add_arguments", "build_config", "register", "run"]
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, algo: str | None = None) -> None:
-    """Add the training options; ``algo`` fixes the algorithm (recipes) instead of ``--algo``."""
-    if algo is None:
-        parser.add_argument("--algo", choices=sorted(ALGOS), help="training algorithm")
-    else:
-        parser.set_defaults(algo=algo)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the training options."""
+    parser.add_argument("--algo", choices=sorted(ALGOS), help="training algorithm")
     parser.add_argument(
         "--task", choices=TASKS, help="attack to defend against (required unless --resume)"
     )
@@ -208,35 +202,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_arguments(parser)
     parser.set_defaults(func=run)
-
-
-def recipe_main(
-    algo: str,
-    argv: list[str] | None = None,
-    *,
-    doc: str | None = None,
-    config_dir: Path | None = None,
-) -> int:
-    """The body of ``recipes/<algo>.py``: the same options as ``derbench train`` minus ``--algo``;
-    the config defaults to ``config_dir/<task>.toml``'s ``[<algo>]`` table."""
-    import sys
-
-    parser = OneLineParser(
-        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_arguments(parser, algo=algo)
-    args = parser.parse_args(argv)
-    if (
-        config_dir is not None
-        and args.config is None
-        and args.resume is None
-        and args.task is not None
-    ):
-        args.config = Path(config_dir) / f"{args.task}.toml"
-    exit_on_sigterm()
-    try:
-        set_torch_threads()
-        return run(args)
-    except (DerbenchError, ValueError, OSError, KeyError) as err:
-        print(f"{parser.prog}: error: {error_line(err)}", file=sys.stderr)
-        return 2
