@@ -140,10 +140,6 @@ class ARSConfig(TrainConfig):
         if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
             raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
 
-    @property
-    def optimizer(self) -> str:
-        return "sgd"
-
 
 @dataclass(frozen=True)
 class AdamARSConfig(ARSConfig):
@@ -163,10 +159,6 @@ class AdamARSConfig(ARSConfig):
     """Adam's second-moment decay (beta_1 in the paper's tables)"""
     adam_eps: float = 1e-8
     """Adam's epsilon (lambda_ADAM)"""
-
-    @property
-    def optimizer(self) -> str:
-        return "adam"
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,6 @@ class TestPaperValues:
             )
         assert adam.step_size == 5e-2 and ars.step_size == 1e-2
         assert (adam.adam_beta1, adam.adam_beta2, adam.adam_eps) == (0.9, 0.999, 1e-8)
-        assert adam.optimizer == "adam" and ars.optimizer == "sgd"
 
     def test_ppo(self):
         for task in TASKS:
