@@ -27,7 +27,6 @@ from derbench.algos.config import (
     TASKS,
     TrainConfig,
     apply_overrides,
-    from_dict,
     load_toml,
     paper_config,
     read_toml,
@@ -92,17 +91,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", metavar="ADDR", help="with --logger rerun: stream to a viewer")
 
 
-def _from_file(path: Path, algo: str, task: str | None) -> TrainConfig:
+def _from_file(path: Path, algo: str | None, task: str | None) -> TrainConfig:
+    """The config of ``--config FILE``: its ``[<algo>]`` table, or the whole (flat) file, whose
+    ``algo`` field stands in for ``--algo``; ``--task`` replaces its task."""
     data = read_toml(path)
+    named = data.get("algo") if isinstance(data.get("algo"), str) else None
+    algo = algo or named
+    if algo is None:
+        raise DerbenchError(f"--algo is required ({path} names no algorithm)")
+    if named is not None and named != algo:
+        raise DerbenchError(f"--algo {algo} does not match {path}, a config for {named}")
     if isinstance(data.get(algo), dict):
-        data = dict(data[algo])
+        cfg = load_toml(path, section=algo, algo=algo)
     elif any(isinstance(v, dict) for k, v in data.items() if k != "env"):  # [env] is a field
         tables = sorted(k for k, v in data.items() if isinstance(v, dict))
         raise DerbenchError(f"{path} has no [{algo}] table (tables: {tables})")
-    data.setdefault("algo", algo)
-    if task is not None:
-        data["task"] = task
-    return from_dict(None, data)
+    else:
+        cfg = load_toml(path, algo=algo)
+    return cfg if task is None else apply_overrides(cfg, {"task": task})
 
 
 def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
@@ -129,7 +135,7 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
             cfg = apply_overrides(cfg, {"epochs": args.epochs})
         return cfg, args.resume, True
 
-    if args.algo is None:
+    if args.algo is None and args.config is None:
         raise DerbenchError("--algo is required (adam-ars, ars or ppo)")
     if args.out is None:
         raise DerbenchError("--out DIR is required")

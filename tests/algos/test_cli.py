@@ -138,6 +138,19 @@ class TestTrainCommand:
         cfg = load_toml(out / "config.toml")
         assert cfg.lr == 1e-3 and cfg.gamma == 0.5 and cfg.minibatch_size == 8
 
+    def test_a_runs_config_toml_trains_again_without_algo(self, tmp_path, capsys):
+        """A flat file names its algorithm (a run's config.toml, even one from before the
+        [env] table): --algo may be left out, and one that disagrees is refused."""
+        old = tmp_path / "old.toml"
+        old.write_text('algo = "ars"\ntask = "imbalance"\ndirections = 2\nepisode_steps = 3\n'
+                       'attack_share = 0.3\n\n[env]\nepisode_s = 90\n')
+        out = tmp_path / "run"
+        assert main(["train", "--config", str(old), "--epochs", "1", "--out", str(out), *SMALL]) == 0
+        cfg = load_toml(out / "config.toml")
+        assert cfg.algo == "ars" and cfg.directions == 2 and cfg.env["attack_share"] == 0.3
+        assert main(["train", "--algo", "ppo", "--config", str(old), "--out", str(tmp_path / "x")]) == 2
+        assert "does not match" in capsys.readouterr().err
+
     def test_env_fields_from_set_and_from_a_config_files_env_table(self, tmp_path):
         """``--set env.<field>=value`` adds to the ``[env]`` table of ``--config FILE``; the run's
         config.toml writes them back as an ``[env]`` table and derives the horizon from them."""
