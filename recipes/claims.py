@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from derbench.algos.config import from_dict
 from derbench.files import write_json_atomic
 from derbench.leaderboard import (
     EVAL_SEED,
@@ -166,8 +167,9 @@ def report(args) -> None:
     backend, regulator = first.get("backend", "opendss"), first.get("regulator")
     if any(r.config.get("regulator") != regulator for recs in groups.values() for r in recs):
         raise SystemExit(f"{args.out}: runs on different regulator models; report each folder alone")
-    base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend, regulator=regulator)
-            for task in sorted({k[2] for k in groups})}
+    # each task's baseline on its runs' env: a run's own config (feeder, backend, regulator)
+    configs = {task: from_dict(None, recs[0].config) for (_, _, task), recs in groups.items()}
+    base = {task: no_defense(configs[task], eval_seed=EVAL_SEED) for task in sorted(configs)}
     g = {f"{p}/{a}/{t}": _group(recs, base[t]) for (p, a, t), recs in sorted(groups.items())}
     lines = [f"Backend `{backend}`. Cuts are against no defence on the same episodes; the attacked "
              "quantity of each task (VO for oscillation, VI for imbalance).", ""]

@@ -42,9 +42,8 @@ from derbench.algos.checkpoint import load_policy
 from derbench.algos.config import paper_config
 from derbench.evaluation import evaluate
 from derbench.files import write_json_atomic
-from derbench.leaderboard import EVAL_SEED, RunRecord, train_and_evaluate
+from derbench.leaderboard import ALGOS, EVAL_SEED, RunRecord, train_and_evaluate
 
-ALGOS = ("adam-ars", "ars", "ppo")
 LABELS = {"adam-ars": "Adam-ARS", "ars": "ARS", "ppo": "PPO"}
 COLORS = {"adam-ars": "#1f77b4", "ars": "#ff7f0e", "ppo": "#2ca02c"}
 EPISODE_SEED = 8000  # scenario seed of the episode figures: evaluation scenario 0 (window 1)

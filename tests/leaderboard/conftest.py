@@ -2,6 +2,7 @@
 
 import pytest
 
+from derbench.algos.config import paper_config
 from derbench.leaderboard import no_defense
 
 #: ``evaluate(seed=...)`` of every evaluation in these tests: scenario seeds 7000..7007 (the 8
@@ -19,7 +20,7 @@ def baseline():
 
     def get(task: str) -> dict:
         if task not in cache:
-            cache[task] = no_defense("ieee37", task, eval_seed=TEST_EVAL_SEED)
+            cache[task] = no_defense(paper_config("ars", task), eval_seed=TEST_EVAL_SEED)
         return cache[task]
 
     return get

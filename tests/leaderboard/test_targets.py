@@ -50,7 +50,7 @@ def baseline():
 
     def get(task: str) -> dict:
         if task not in cache:
-            cache[task] = no_defense("ieee37", task, eval_seed=TEST_EVAL_SEED, **FIXED)
+            cache[task] = no_defense(paper_config("ars", task, **FIXED), eval_seed=TEST_EVAL_SEED)
         return cache[task]
 
     return get

@@ -1,0 +1,153 @@
+"""The leaderboard's driver: every (algorithm, task, seed) cell, the no-defence baselines, and
+the tables with the machine and load they were measured on."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+import torch
+
+from derbench.algos.config import TrainConfig
+from derbench.files import write_json_atomic, write_text_atomic
+from derbench.leaderboard.budgets import ALGOS, BUDGETS, TASKS, Budget, budget_config
+from derbench.leaderboard.cells import train_and_evaluate
+from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
+from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
+from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
+from derbench.rundir import RunFolderLock, prepare_folder
+
+__all__ = ["machine_description", "run_leaderboard"]
+
+
+def run_leaderboard(
+    *,
+    feeder: str = "ieee37",
+    budget: Budget | str = "small",
+    seeds: int | Sequence[int] = 3,
+    out_dir: str | os.PathLike,
+    algos: Sequence[str] = ALGOS,
+    tasks: Sequence[str] = TASKS,
+    eval_seed: int = EVAL_SEED,
+    backend: str = "opendss",
+    overrides: Sequence[str] | None = None,
+    progress: bool = False,
+    log: Callable[[str], None] | None = print,
+    force: bool = False,
+    preset: str = "paper",
+) -> tuple[list[dict], dict[str, Path]]:
+    """Train and evaluate every (algorithm, task, seed); write ``leaderboard.md`` / ``.csv``.
+
+    ``out_dir`` is locked while it runs; ``force`` takes over stale locks and retrains run
+    folders that cannot be reused. ``preset`` names the configuration (``"paper"`` or
+    ``"derbench"``, :data:`derbench.algos.config.PRESETS`); use one folder per configuration.
+
+    Returns the summary rows and the written paths (``md``, ``csv``, ``runs_csv``).
+    """
+    budget = BUDGETS[budget] if isinstance(budget, str) else budget
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    for a in algos:
+        if a not in ALGOS:
+            raise ValueError(f"unknown algorithm {a!r}; choose from {ALGOS}")
+    for t in tasks:
+        if t not in TASKS:
+            raise ValueError(f"unknown task {t!r}; choose from {TASKS}")
+    if not seed_list:
+        raise ValueError("at least one seed is needed")
+    out_dir = prepare_folder(out_dir)
+    with RunFolderLock(folder=out_dir, force=force):
+        return _run_leaderboard(
+            feeder=feeder, budget=budget, seed_list=seed_list, out_dir=out_dir, algos=algos,
+            tasks=tasks, eval_seed=eval_seed, backend=backend, overrides=overrides,
+            progress=progress, log=log, force=force, preset=preset,
+        )
+
+
+def _run_leaderboard(
+    *, feeder, budget: Budget, seed_list, out_dir: Path, algos, tasks, eval_seed, backend,
+    overrides, progress, log, force, preset,
+) -> tuple[list[dict], dict[str, Path]]:
+    say = log or (lambda _msg: None)
+    t0 = time.perf_counter()
+    load_start = os.getloadavg()
+    baselines: dict[str, dict] = {}
+    for task in tasks:
+        # the baseline runs on the env the runs' configs name (parsed as theirs are)
+        cfg = budget_config(algos[0], task, budget, feeder=feeder, backend=backend,
+                            overrides=overrides, preset=preset)
+        baselines[task] = _baseline(out_dir / f"baseline_{task}.json", cfg, eval_seed)
+        say(f"no defense {task}: reward {baselines[task]['reward']:.1f}")
+    records: list[RunRecord] = []
+    for task in tasks:
+        for algo in algos:
+            for seed in seed_list:
+                cfg = budget_config(algo, task, budget, seed=seed, feeder=feeder, backend=backend,
+                                    overrides=overrides, preset=preset)
+                run_dir = out_dir / "runs" / f"{algo}_{task}_s{seed}"
+                rec = train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed,
+                                         progress=progress, force=force)
+                records.append(rec)
+                ep, wall = rec.convergence()
+                say(
+                    f"{algo} {task} seed {seed}: final reward {rec.final_reward:.1f} "
+                    f"(initial {rec.initial['reward']:.1f}), 95 % at epoch {ep} / {wall and round(wall)} s, "
+                    f"train {rec.train_wall_s:.0f} s"
+                )
+    rows = summarize(records, baselines)
+    meta = {
+        "feeder": feeder,
+        "configuration": preset,
+        "budget": f"{budget.name} ({budget.description})" if budget.description else budget.name,
+        "seeds": ", ".join(str(s) for s in seed_list),
+        "evaluation": (
+            f"8 fixed evaluation scenarios, evaluate(seed={eval_seed}); the same at a 30 % share; "
+            f"generalisation: {GEN_EPISODES} fresh training-like scenarios at 25/35/45 %, "
+            f"evaluate(scenarios='generalisation', seed={GEN_SEED}); no-defence baseline on the same episodes"
+        ),
+        "machine": machine_description(),
+        "torch": f"{torch.__version__}, {torch.get_num_threads()} thread(s), backend {backend}",
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "load average (1/5/15 min) at start / end": f"{_fmt_load(load_start)} / {_fmt_load(os.getloadavg())}",
+        "leaderboard wall time": f"{time.perf_counter() - t0:.0f} s (reused runs count 0)",
+    }
+    paths = {
+        "md": write_text_atomic(out_dir / "leaderboard.md", format_markdown(rows, meta=meta)),
+        "csv": write_csv(rows, out_dir / "leaderboard.csv"),
+        "runs_csv": write_runs_csv(records, out_dir / "runs.csv"),
+    }
+    write_json_atomic(out_dir / "leaderboard.json", {"meta": meta, "rows": rows})
+    return rows, paths
+
+
+def _baseline(path: Path, cfg: TrainConfig, eval_seed: int) -> dict:
+    """:func:`no_defense` of ``cfg``, cached in ``path`` for its evaluation seed, env and model."""
+    key = {"feeder": cfg.feeder, "eval_seed": eval_seed, "backend": cfg.backend,
+           "regulator": cfg.regulator, "attack_share": cfg.attack_share, "version": RECORD_VERSION}
+    cached = read_json(path)  # torn or foreign: recomputed
+    if isinstance(cached, dict) and "summary" in cached and all(cached.get(k) == v for k, v in key.items()):
+        return cached["summary"]
+    summary = no_defense(cfg, eval_seed=eval_seed)
+    write_json_atomic(path, {**key, "summary": summary})
+    return summary
+
+
+def _fmt_load(load: Sequence[float]) -> str:
+    return "/".join(f"{x:.2f}" for x in load)
+
+
+def machine_description() -> str:
+    """The CPU model, core count and OS of this machine."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
