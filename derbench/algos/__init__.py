@@ -3,8 +3,8 @@
 Modules (one idea each): ``normalizer`` (running state statistics), ``policies`` (linear/MLP
 policies and the batched population), ``ars`` (ARS and Adam-ARS), ``ppo`` (TorchRL PPO),
 ``rollout`` (batched episodes and evaluation), ``trainer`` (epoch loop with hooks), ``hooks``,
-``checkpoint`` (atomic files, ``load_policy``), ``config`` (typed configs) and ``run``
-(config -> finished run).
+``checkpoint`` (atomic files, ``load_policy``), ``config`` (typed configs), ``resume`` (new
+run or resume?) and ``run`` (config -> finished run).
 """
 
 from derbench.algos.ars import ARS, ars_gradient, sample_directions, top_directions

@@ -24,13 +24,11 @@ from torchrl.envs import EnvBase
 from torchrl.record.loggers import CSVLogger, Logger
 
 from derbench.algos.ars import ARS
-from derbench.algos.checkpoint import load_checkpoint
 from derbench.algos.config import (
     AdamARSConfig,
     ARSConfig,
     PPOConfig,
     TrainConfig,
-    load_toml,
     run_identity,
     to_dict,
     to_toml,
@@ -38,6 +36,7 @@ from derbench.algos.config import (
 from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
 from derbench.algos.policies import make_policy, policy_arch
 from derbench.algos.ppo import PPO
+from derbench.algos.resume import run_status
 from derbench.algos.rollout import evaluate_policy
 from derbench.algos.trainer import Trainer
 from derbench.errors import DerbenchError
@@ -53,7 +52,6 @@ __all__ = [
     "make_trainer",
     "policy_metadata",
     "restore",
-    "resume_state",
     "train",
 ]
 
@@ -218,24 +216,15 @@ def train(
                 if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
                     clear_results(out_dir)
                 raise
-        saved, state = resume_state(cfg, out_dir)
-        if state["epoch"] >= cfg.epochs:
+        status = run_status(out_dir, cfg)
+        if status.kind == "new":
+            raise FileNotFoundError(f"cannot resume: {out_dir / 'checkpoint.pt'} does not exist")
+        if status.kind == "done":
             return {}
         trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
-                               progress=progress, write_config=cfg.epochs > saved.epochs)
-        restore(trainer, state, out_dir / "checkpoint.pt")
+                               progress=progress, write_config=cfg.epochs > status.saved.epochs)
+        restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
         return trainer.train()
-
-
-def resume_state(cfg: TrainConfig, out_dir: str | Path) -> tuple[TrainConfig, dict[str, Any]]:
-    """``(saved config, verified checkpoint)`` of the run in ``out_dir`` that ``cfg`` resumes."""
-    out_dir = Path(out_dir)
-    checkpoint = out_dir / "checkpoint.pt"
-    if not checkpoint.is_file():
-        raise FileNotFoundError(f"cannot resume: {checkpoint} does not exist")
-    saved = load_toml(out_dir / "config.toml")
-    _check_same_run(saved, cfg)
-    return saved, load_checkpoint(checkpoint, expect_identity=run_identity(cfg))
 
 
 def restore(trainer: Trainer, state: dict[str, Any], path: str | Path) -> None:
@@ -278,13 +267,3 @@ def build_run(
         cfg, algorithm, out_dir=out_dir, evaluate_fn=evaluate_fn, logger=logger, progress=progress
     )
     return trainer, evaluate_fn
-
-
-def _check_same_run(saved: TrainConfig, cfg: TrainConfig) -> None:
-    a, b = to_dict(saved), to_dict(cfg)
-    diff = [k for k in sorted(set(a) | set(b)) if k != "epochs" and a.get(k) != b.get(k)]
-    if diff:
-        changes = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
-        raise DerbenchError(
-            f"a resumed run must keep its config (only epochs may change); changed: {changes}"
-        )
