@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 from derbench.cli.common import positive_int, seed_arg
-from derbench.errors import DerbenchError
 from derbench.files import check_writable, write_json_atomic
 
 DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
@@ -43,6 +42,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from derbench.algos import load_policy, paper_config, train
     from derbench.algos.config import apply_overrides
+    from derbench.algos.resume import run_status
     from derbench.evaluation import evaluate, format_table
     from derbench.viz import plot_episode, view_episodes
 
@@ -59,7 +59,8 @@ def run(args) -> int:
     print(f"[1/3] training Adam-ARS on {args.feeder} / {args.task} for {epochs} epochs "
           f"({cfg.directions} directions, {2 * cfg.directions} episodes per epoch)")
     run_dir = out / "run"
-    resume = (run_dir / "checkpoint.pt").exists() and _same(run_dir, cfg, force=args.force)
+    # this run's checkpoint continues; another run is refused, or retrained over with --force
+    resume = run_status(run_dir, cfg, force=args.force).kind != "new"
     train(cfg, out_dir=run_dir, resume=resume, force=args.force, progress=not args.no_progress)
     policy, _ = load_policy(run_dir / "policy.pt", expect_obs_dim=9, expect_task=args.task,
                             expect_feeder=args.feeder)
@@ -90,23 +91,3 @@ def run(args) -> int:
     print(f"total {time.perf_counter() - t0:.0f} s (training {t_train:.0f} s)")
     return 0
 
-
-def _same(run_dir: Path, cfg, *, force: bool = False) -> bool:
-    """Whether the run in ``run_dir`` was started with ``cfg`` (then it is resumed); another
-    run is an error, or (``force``) False: it is trained afresh over it."""
-    from derbench.algos.config import load_toml, to_dict
-
-    try:
-        saved = to_dict(load_toml(run_dir / "config.toml"))
-    except ValueError:
-        saved = None
-    wanted = to_dict(cfg)
-    if saved is not None:
-        saved.pop("epochs", None), wanted.pop("epochs", None)
-    if saved == wanted:
-        return True
-    if force:
-        return False
-    raise DerbenchError(
-        f"{run_dir} holds a run with another config; choose another --out or pass --force"
-    )
