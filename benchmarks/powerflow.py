@@ -176,14 +176,13 @@ def profile(tb, steps, name, b) -> None:
 
 
 def part_ars(args) -> None:
-    from derbench.algos.config import paper_config
-    from derbench.algos.run import make_algorithm
-    from derbench.leaderboard import env_factory
+    from derbench.algos.config import apply_overrides, paper_config
+    from derbench.algos.run import feeder_env_factory, make_algorithm
 
     cfg = paper_config("adam-ars", "oscillation", seed=0)
     runs = {}
     for backend_name in ("torch", "opendss"):
-        algo = make_algorithm(cfg, env_factory(cfg, backend=backend_name))
+        algo = make_algorithm(cfg, feeder_env_factory(apply_overrides(cfg, {"backend": backend_name})))
         backend = algo.env.sim.backend
         solve, spent = backend.solve, [0.0, 0]
 
