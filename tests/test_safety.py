@@ -496,11 +496,12 @@ class TestSmallItems:
             ARSConfig(seed=2**40)
 
     def test_one_atomic_writer(self):
-        """The former writers (checkpoints, hooks, leaderboard, CLI) go through files.atomic_write."""
-        paths = [*(REPO / "derbench" / "algos").glob("*.py"), *(REPO / "derbench" / "cli").glob("*.py"),
-                 REPO / "derbench" / "leaderboard.py"]
+        """Every module but derbench/files.py writes through files.atomic_write, never a temp
+        file and rename of its own."""
+        paths = [p for p in (REPO / "derbench").rglob("*.py") if p != REPO / "derbench" / "files.py"]
         for path in paths:
             text = path.read_text()
-            for needle in ("os.replace(", "mkstemp(", ".tmp\")", "tmp.replace("):
+            for needle in ("os.replace(", "os.rename(", ".rename(", "mkstemp(", "NamedTemporaryFile",
+                           ".tmp\")", "tmp.replace("):
                 assert needle not in text, f"{path.relative_to(REPO)} writes files itself ({needle})"
 
