@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from derbench.algos.config import from_dict
-from derbench.files import write_json_atomic
+from derbench.files import write_json_atomic, write_text_atomic
 from derbench.leaderboard import (
     EVAL_SEED,
     Budget,
@@ -187,7 +187,7 @@ def report(args) -> None:
             f"- train wall per run: {_ms(grp['train_wall_s'])} s", "",
         ]
     write_json_atomic(args.out / "claims.json", {"backend": backend, "no_defense": base, "groups": g})
-    (args.out / "claims.md").write_text("\n".join(lines))
+    write_text_atomic(args.out / "claims.md", "\n".join(lines))
     print("\n".join(lines))
     if args.figures is not None:  # Fig. 5: the paper configuration's imbalance curves
         from reproduce_paper import (
@@ -210,7 +210,7 @@ def report(args) -> None:
         rows = summarize(recs, base)
         meta = {"configuration": preset, "backend": backend,
                 "seeds": ", ".join(sorted({str(r.seed) for r in recs}, key=int))}
-        (args.out / f"leaderboard_{preset}.md").write_text(format_markdown(rows, meta=meta))
+        write_text_atomic(args.out / f"leaderboard_{preset}.md", format_markdown(rows, meta=meta))
         write_csv(rows, args.out / f"leaderboard_{preset}.csv")
 
 
