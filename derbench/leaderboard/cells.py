@@ -15,7 +15,7 @@ import torch
 
 from derbench.algos.config import TrainConfig, to_dict
 from derbench.algos.resume import run_status
-from derbench.algos.run import build_run, feeder_env_factory, restore
+from derbench.algos.run import build_run, restore
 from derbench.errors import DerbenchError
 from derbench.files import write_json_atomic
 from derbench.leaderboard.records import RunRecord, read_json, reusable_record
@@ -75,8 +75,8 @@ def _train_and_evaluate(
                 "use another folder or pass --force to retrain it"
             )
         clear_results(out_dir, RUN_FILES)  # or ours without a checkpoint: nothing to continue
-    trainer, curve_eval = build_run(cfg, out_dir=out_dir, env_factory=feeder_env_factory(cfg),
-                                    logger=logger, progress=progress, write_config=not resume)
+    trainer, curve_eval = build_run(cfg, out_dir=out_dir, logger=logger, progress=progress,
+                                    write_config=not resume)  # on cfg's feeder and backend
     algorithm = trainer.algorithm
     if resume:
         restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
