@@ -220,7 +220,7 @@ def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios_at_the_defaul
     cfg = paper_config("adam-ars", "oscillation", epochs=OSC_EPOCHS, eval_every=0, checkpoint_every=0, seed=0)
     assert cfg.regulator is None
     rec = train_and_evaluate(cfg, out_dir=tmp_path_factory.mktemp("default_model"), eval_seed=TEST_EVAL_SEED)
-    base = no_defense("ieee37", "oscillation", eval_seed=TEST_EVAL_SEED)["suites"]["generalisation"]
+    base = no_defense(cfg, eval_seed=TEST_EVAL_SEED)["suites"]["generalisation"]
     gen = rec.suites["generalisation"]
     assert math.isclose(rec.initial_suites["generalisation"]["reward"], base["reward"], rel_tol=1e-6)
     cut = _cut(gen["vo_attack_mean"], base["vo_attack_mean"])
