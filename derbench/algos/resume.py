@@ -46,32 +46,39 @@ def run_status(
     DerbenchError, or with ``force`` counts as ``"new"``: the caller starts afresh over it.
     """
     folder = Path(folder)
-    config, checkpoint = folder / "config.toml", folder / "checkpoint.pt"
-    if not config.exists() and not checkpoint.exists():
+    if not (folder / "config.toml").exists() and not (folder / "checkpoint.pt").exists():
         return RunStatus("new")
     try:
-        try:
-            saved = load_toml(config)
-        except DerbenchError as err:
-            raise DerbenchError(
-                f"{folder} holds a run whose config cannot be read ({err}); "
-                "use another folder or start afresh with --force"
-            ) from None
-        changes = config_changes(to_dict(saved), to_dict(cfg), ignore=() if keep_epochs else ("epochs",))
-        if changes:
-            only = "" if keep_epochs else " (only epochs may change)"
-            raise DerbenchError(
-                f"{folder} holds another run: a resumed run must keep its config{only}; changed: "
-                f"{', '.join(changes)}; use another folder or start afresh with --force"
-            )
-        if not checkpoint.exists():
-            return RunStatus("new", saved)
-        state = load_checkpoint(checkpoint, expect_identity=run_identity(cfg))
+        saved, state = _this_run(folder, cfg, keep_epochs)
     except DerbenchError:
         if force:
             return RunStatus("new")
         raise
+    if state is None:
+        return RunStatus("new", saved)
     return RunStatus("done" if state["epoch"] >= cfg.epochs else "resume", saved, state)
+
+
+def _this_run(folder: Path, cfg: TrainConfig, keep_epochs: bool) -> tuple[TrainConfig, dict | None]:
+    """The folder's config and verified checkpoint (None: none yet) when they are ``cfg``'s run."""
+    try:
+        saved = load_toml(folder / "config.toml")
+    except DerbenchError as err:
+        raise DerbenchError(
+            f"{folder} holds a run whose config cannot be read ({err}); "
+            "use another folder or start afresh with --force"
+        ) from None
+    changes = config_changes(to_dict(saved), to_dict(cfg), ignore=() if keep_epochs else ("epochs",))
+    if changes:
+        only = "" if keep_epochs else " (only epochs may change)"
+        raise DerbenchError(
+            f"{folder} holds another run: a resumed run must keep its config{only}; changed: "
+            f"{', '.join(changes)}; use another folder or start afresh with --force"
+        )
+    checkpoint = folder / "checkpoint.pt"
+    if not checkpoint.exists():
+        return saved, None
+    return saved, load_checkpoint(checkpoint, expect_identity=run_identity(cfg))
 
 
 def config_changes(saved: dict[str, Any], wanted: dict[str, Any], *, ignore: tuple[str, ...] = ()) -> list[str]:
