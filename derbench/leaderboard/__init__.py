@@ -34,13 +34,14 @@ Definitions used in the table (see ``docs/leaderboard.md``):
   value), i.e. 95 % of the improvement the run finally made; ``wall to 95 %`` is the
   cumulative training wall time up to that epoch.
 
-Modules (one idea each): ``budgets`` (algorithms, tasks, budgets, a cell's config), ``scores``
+Modules (one idea each): ``budgets`` (how long a cell trains, its config), ``scores``
 (what is measured of a policy, the no-defence baseline), ``records`` (``record.json`` and when
 it is reused), ``cells`` (train and evaluate one cell), ``table`` (the summary rows, CSV and
 markdown) and ``run`` (the driver).
 """
 
-from derbench.leaderboard.budgets import ALGOS, BUDGETS, TASKS, Budget, budget_config
+from derbench.algos.config import ALGOS, TASKS  # re-exported: the CLI's choices
+from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
 from derbench.leaderboard.cells import train_and_evaluate
 from derbench.leaderboard.records import RECORD_VERSION, RunRecord, convergence
 from derbench.leaderboard.run import machine_description, run_leaderboard

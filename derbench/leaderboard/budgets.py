@@ -1,4 +1,4 @@
-"""What a leaderboard cell trains: the algorithms, tasks, budgets and a cell's config."""
+"""How long a leaderboard cell trains (its budget), and a cell's config."""
 
 from __future__ import annotations
 
@@ -6,12 +6,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from derbench.algos.config import ALGOS as CONFIGS
-from derbench.algos.config import TASKS, TrainConfig, apply_overrides, preset_config
+from derbench.algos.config import TrainConfig, apply_overrides, preset_config
 
-__all__ = ["ALGOS", "BUDGETS", "TASKS", "Budget", "budget_config"]
-
-ALGOS = tuple(CONFIGS)  # the configs' algorithms, in their order: the table's rows
+__all__ = ["BUDGETS", "Budget", "budget_config"]
 
 
 @dataclass(frozen=True)

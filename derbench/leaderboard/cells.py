@@ -77,11 +77,10 @@ def _train_and_evaluate(
         clear_results(out_dir, RUN_FILES)  # or ours without a checkpoint: nothing to continue
     trainer, curve_eval = build_run(cfg, out_dir=out_dir, logger=logger, progress=progress,
                                     write_config=not resume)  # on cfg's feeder and backend
-    algorithm = trainer.algorithm
     if resume:
         restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
     else:
-        policy = algorithm.policy_module()
+        policy = trainer.policy_module()
         curve_reward = curve_eval(policy)["eval/reward"] if curve_eval else None
         final = scores(policy, cfg, eval_seed=eval_seed)
         suites = final.pop("suites")
@@ -100,7 +99,7 @@ def _train_and_evaluate(
             epochs.append(int(row["epoch"]))
             rewards.append(float(row["eval/reward"]))
             walls.append(wall)
-    final = scores(algorithm.policy_module(), cfg, eval_seed=eval_seed)
+    final = scores(trainer.policy_module(), cfg, eval_seed=eval_seed)
     suites = final.pop("suites")
     rec = RunRecord(
         algo=cfg.algo,

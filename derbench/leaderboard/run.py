@@ -12,9 +12,9 @@ from pathlib import Path
 
 import torch
 
-from derbench.algos.config import TrainConfig
+from derbench.algos.config import ALGOS, TASKS, TrainConfig
 from derbench.files import write_json_atomic, write_text_atomic
-from derbench.leaderboard.budgets import ALGOS, BUDGETS, TASKS, Budget, budget_config
+from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
 from derbench.leaderboard.cells import train_and_evaluate
 from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
@@ -126,7 +126,7 @@ def _run_leaderboard(
 def _baseline(path: Path, cfg: TrainConfig, eval_seed: int) -> dict:
     """:func:`no_defense` of ``cfg``, cached in ``path`` for its evaluation seed, env and model."""
     key = {"feeder": cfg.feeder, "eval_seed": eval_seed, "backend": cfg.backend,
-           "regulator": cfg.regulator, "attack_share": cfg.attack_share, "version": RECORD_VERSION}
+           "env": cfg.env_overrides(), "version": RECORD_VERSION}
     cached = read_json(path)  # torn or foreign: recomputed
     if isinstance(cached, dict) and "summary" in cached and all(cached.get(k) == v for k, v in key.items()):
         return cached["summary"]

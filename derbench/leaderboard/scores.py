@@ -57,8 +57,8 @@ def suite_summaries(policy, cfg: TrainConfig, *, eval_seed: int) -> dict:
     """``policy`` (None: no defence) on every suite of :data:`SUITES`; each suite sets its own
     attack shares, so of the config's env fields only the regulator applies."""
     common = dict(feeder=cfg.feeder, task=cfg.task, backend=cfg.backend)
-    if cfg.regulator is not None:
-        common["regulator"] = cfg.regulator
+    if "regulator" in cfg.env:
+        common["regulator"] = cfg.env["regulator"]
     return {
         "share30": _summary(evaluate(policy, episodes=8, seed=eval_seed, attack_share=0.3, **common)),
         "generalisation": _summary(evaluate(

@@ -11,8 +11,8 @@ import statistics
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from derbench.algos.config import ALGOS, TASKS
 from derbench.files import write_text_atomic
-from derbench.leaderboard.budgets import ALGOS, TASKS
 from derbench.leaderboard.records import RunRecord
 from derbench.leaderboard.scores import METRIC_KEYS, SUITES
 
@@ -37,6 +37,11 @@ def _mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
     return statistics.fmean(vals), std, len(vals)
 
 
+def _number(value: float | None) -> float:
+    """A summary value, NaN where no episode had one (say, none reached the attack window)."""
+    return float("nan") if value is None else float(value)
+
+
 def cut_pct(policy: float, base: float) -> float:
     """The reduction of ``policy`` against no defence's ``base``, in percent (NaN if base <= 0)."""
     return 100.0 * (1.0 - policy / base) if base > 0 else float("nan")
@@ -55,10 +60,10 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
             row = {"task": task, "algorithm": "no defense", "seeds": 0,
                    "reward_mean": base["reward"], "reward_std": 0.0}
             for key in METRIC_KEYS:
-                row[f"{key}_mean"], row[f"{key}_std"], row[f"{key}_cut_pct"] = base[key], 0.0, 0.0
+                row[f"{key}_mean"], row[f"{key}_std"], row[f"{key}_cut_pct"] = _number(base[key]), 0.0, 0.0
             for suite, summary in base.get("suites", {}).items():
                 for key in SUITE_KEYS:
-                    row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = summary[key], 0.0
+                    row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = _number(summary[key]), 0.0
                     row[f"{suite}_{key}_cut_pct"] = 0.0
             rows.append(row)
         for algo in ALGOS:

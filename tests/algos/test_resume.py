@@ -16,7 +16,7 @@ FACTORY = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=4, action_bound
 
 
 def _cfg(**kw):
-    return paper_config("ars", "imbalance", **{"epochs": 2, "episode_steps": 4, "eval_every": 0, **kw})
+    return paper_config("ars", "imbalance", **{"epochs": 2, "env": {"episode_s": 120}, "eval_every": 0, **kw})
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from algos._standin import crash_after_epoch
 from derbench.errors import DerbenchError
 from derbench.leaderboard import budget_config, train_and_evaluate
 
-TINY = {"directions": 2, "top_directions": 1, "episode_steps": 4, "eval_episodes": 2, "epochs": 3,
+TINY = {"directions": 2, "top_directions": 1, "env.episode_s": 120, "eval_episodes": 2, "epochs": 3,
         "eval_every": 1, "checkpoint_every": 1}
 
 
