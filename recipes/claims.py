@@ -28,8 +28,8 @@ from pathlib import Path
 
 import torch
 
-from derbench.algos.config import ALGOS, PRESETS, TASKS
-from derbench.files import write_json_atomic
+from derbench.algos.config import ALGOS, PRESETS, TASKS, from_dict
+from derbench.files import write_json_atomic, write_text_atomic
 from derbench.leaderboard import (
     EVAL_SEED,
     Budget,
@@ -167,8 +167,9 @@ def report(args) -> None:
     backend, regulator = first.get("backend", "opendss"), first.get("env", {}).get("regulator")
     if any(r.config.get("env", {}).get("regulator") != regulator for recs in groups.values() for r in recs):
         raise SystemExit(f"{args.out}: runs on different regulator models; report each folder alone")
-    base = {task: no_defense("ieee37", task, eval_seed=EVAL_SEED, backend=backend, regulator=regulator)
-            for task in sorted({k[2] for k in groups})}
+    # each task's baseline on its runs' env: a run's own config (feeder, backend, regulator)
+    configs = {task: from_dict(None, recs[0].config) for (_, _, task), recs in groups.items()}
+    base = {task: no_defense(configs[task], eval_seed=EVAL_SEED) for task in sorted(configs)}
     g = {f"{p}/{a}/{t}": _group(recs, base[t]) for (p, a, t), recs in sorted(groups.items())}
     lines = [f"Backend `{backend}`. Cuts are against no defence on the same episodes; the attacked "
              "quantity of each task (VO for oscillation, VI for imbalance).", ""]
@@ -186,7 +187,7 @@ def report(args) -> None:
             f"- train wall per run: {_ms(grp['train_wall_s'])} s", "",
         ]
     write_json_atomic(args.out / "claims.json", {"backend": backend, "no_defense": base, "groups": g})
-    (args.out / "claims.md").write_text("\n".join(lines))
+    write_text_atomic(args.out / "claims.md", "\n".join(lines))
     print("\n".join(lines))
     if args.figures is not None:  # Fig. 5: the paper configuration's imbalance curves
         from reproduce_paper import (
@@ -209,7 +210,7 @@ def report(args) -> None:
         rows = summarize(recs, base)
         meta = {"configuration": preset, "backend": backend,
                 "seeds": ", ".join(sorted({str(r.seed) for r in recs}, key=int))}
-        (args.out / f"leaderboard_{preset}.md").write_text(format_markdown(rows, meta=meta))
+        write_text_atomic(args.out / f"leaderboard_{preset}.md", format_markdown(rows, meta=meta))
         write_csv(rows, args.out / f"leaderboard_{preset}.csv")
 
 

@@ -4,7 +4,8 @@ Modules (one idea each): ``normalizer`` (running state statistics), ``policies``
 policies and the batched population), ``population`` (ARS's data source: directions and the
 population rollout), ``ars`` (ARS's update as a TorchRL objective), ``ppo`` (TorchRL PPO's
 pieces), ``trainer`` (TorchRL's Trainer counted in epochs), ``hooks``, ``checkpoint`` (atomic
-files, ``load_policy``), ``config`` (typed configs) and ``run`` (config -> finished run).
+files, ``load_policy``), ``config`` (typed configs), ``resume``
+(new run or resume?) and ``run`` (config -> finished run).
 Batched episodes and their evaluation are :mod:`derbench.rollout`, shared with the rest of
 derbench.
 """
