@@ -1,8 +1,10 @@
-"""From a config to a finished run: envs, algorithm, hooks, resume. Used by recipes and the CLI.
+"""From a config to a finished run: envs, TorchRL trainer, hooks, resume. Used by the CLI, the
+leaderboard and the recipes (which take the pieces).
 
-:func:`train` is the one entry point; the builders it calls (:func:`make_algorithm`,
-:func:`make_evaluator`, :func:`make_trainer`) are public for scripts that want to change a
-piece. An *env factory* ``env_factory(batch_size, *, seed, scenarios=None) -> EnvBase`` decides
+:func:`train` is the one entry point; the builders it calls (:func:`make_trainer`: the
+algorithm's data source, objective, optimiser and hooks in an
+:class:`~derbench.algos.trainer.EpochTrainer`; :func:`make_evaluator`; :func:`add_run_hooks`)
+are public for scripts that want to change a piece. An *env factory* ``env_factory(batch_size, *, seed, scenarios=None) -> EnvBase`` decides
 which env is trained on; by default it is :func:`derbench.make_env` on the config's feeder and
 task (:func:`feeder_env_factory`), and tests pass small stand-in envs.
 
@@ -274,12 +276,12 @@ def build_run(
     progress: bool = True,
     write_config: bool = True,
 ) -> tuple[EpochTrainer, Callable[[TensorDictModule], dict[str, float]] | None]:
-    """Seed, build the algorithm, its hooked trainer and the trainer's evaluation function
+    """Seed, build the algorithm's trainer with the run's hooks and its evaluation function
     (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
     are built (so a feeder that fails to load leaves no config behind).
 
     The trainer is not run: :func:`train` and the leaderboard (which first evaluates the
-    initial policy, ``trainer.algorithm``) call ``trainer.train()`` themselves. The caller
+    initial policy, ``trainer.policy_module()``) call ``trainer.train()`` themselves. The caller
     owns the folder (:class:`~derbench.rundir.RunFolderLock`).
     """
     out_dir = prepare_folder(out_dir)
