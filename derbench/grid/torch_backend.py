@@ -33,15 +33,13 @@ from __future__ import annotations
 import torch
 
 from derbench.grid.backend import PowerFlowBackend
+from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
 from derbench.grid.loadmodels import LoadModels
 from derbench.grid.ybus import NetworkExtractor, reduce_network, tap_update
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
-_DAMP_AFTER = 2  # growing steps in a row that halve a row's damping factor (down to 1/8)
-_HOP_AFTER = 6  # region changes in one solve from which each further one halves it too
-_UNDAMP_AFTER = 16  # steps in a row without growth that undo one halving
 
 
 class _Network:
@@ -258,7 +256,7 @@ class TorchBackend(PowerFlowBackend):
         twice in a row (the map is not contracting there, e.g. heavily loaded feeders whose
         loads have turned into impedances below ``vminpu``) or whose loads keep changing
         region is damped, ``U <- U + beta (G(U) - U)``: ``beta`` is halved, down to 1/8, and
-        doubled back after ``_UNDAMP_AFTER`` shrinking steps in a row.
+        doubled back after ``UNDAMP_AFTER`` shrinking steps in a row (:mod:`derbench.grid.damping`).
 
         Returns ``(converged, U, J, changed)`` per row: the accepted iterate and the branch
         currents it was computed from (both valid where converged); ``tables``, ``lo``, ``hi``
@@ -278,7 +276,7 @@ class TorchBackend(PowerFlowBackend):
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
-        damp = _Damping(b, self.dtype, self.device)
+        damp = Damping(b, self.dtype, self.device)
         vm2 = (u * u.conj()).real
         stale = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])
         changed = bool(stale.any())
@@ -375,53 +373,3 @@ class TorchBackend(PowerFlowBackend):
         st["lo"][r, br], st["hi"][r, br] = lo_new, hi_new
         st["lo2"][r, br], st["hi2"][r, br] = lo_new * lo_new.abs(), hi_new * hi_new
         st["abc"][r, :, :, br] = self.models.coefficients(t_new, st["w"][r, :, :, br])
-
-
-class _Damping:
-    """Per-row damping factors of the fixed-point iteration (allocated when first needed)."""
-
-    def __init__(self, b: int, dtype, device):
-        self.b, self.dtype, self.device = b, dtype, device
-        self.beta = self.calm = self.n_grow = self.n_refresh = None
-
-    def mix(self, u, step, new):
-        """``u + beta step``; exactly ``new`` where ``beta`` is 1, as if no row were damped."""
-        damped = torch.addcmul(u, step, self.beta.to(u.dtype))
-        return torch.where(self.beta < 1.0, damped, new)
-
-    def _halve(self, rows) -> None:
-        if self.beta is None:
-            self.beta = torch.ones(self.b, 1, dtype=self.dtype, device=self.device)
-            self.calm = torch.zeros(self.b, dtype=torch.long, device=self.device)
-        self.beta = torch.where(rows.unsqueeze(1), (self.beta * 0.5).clamp_min(0.125), self.beta)
-
-    def update(self, grow, refreshed) -> None:
-        """``grow``: rows whose step grew (None: none); ``refreshed``: rows whose loads changed
-        region at this iterate (None: none)."""
-        if grow is not None:
-            self.n_grow = grow.long() if self.n_grow is None else torch.where(grow, self.n_grow + 1, 0)
-            hit = self.n_grow >= _DAMP_AFTER
-            if bool(hit.any()):
-                self._halve(hit)
-                self.n_grow = torch.where(hit, 0, self.n_grow)
-        else:
-            self.n_grow = None
-        if refreshed is not None:  # loads that keep changing region hop across an edge
-            r = refreshed.long()
-            self.n_refresh = r if self.n_refresh is None else self.n_refresh + r
-            hop = refreshed & (self.n_refresh >= _HOP_AFTER)
-            if bool(hop.any()):
-                self._halve(hop)
-        if self.beta is not None:
-            quiet = ~grow if grow is not None else torch.ones(self.b, dtype=torch.bool, device=self.device)
-            self.calm = torch.where(quiet, self.calm + 1, 0)
-            back = self.calm >= _UNDAMP_AFTER
-            self.beta = torch.where(back.unsqueeze(1), (self.beta * 2.0).clamp_max(1.0), self.beta)
-            self.calm = torch.where(back, 0, self.calm)
-
-    def keep(self, keep) -> None:
-        self.b = int(keep.sum())
-        for name in ("beta", "calm", "n_grow", "n_refresh"):
-            x = getattr(self, name)
-            if x is not None:
-                setattr(self, name, x[keep])
