@@ -26,6 +26,7 @@ from __future__ import annotations
 import torch
 
 from derbench.der.filters import HighPass, LowPass
+from derbench.rowwise import small_matmul
 
 
 class _EnergyChain:
@@ -127,7 +128,7 @@ class DeviceOscillationObserver(_EnergyChain):
         lo, hi = window.amin(-1, keepdim=True), window.amax(-1, keepdim=True)
         span = hi - lo
         norm = -1.0 + 2.0 * (window - lo) / span.clamp_min(1e-300)
-        corr = (norm @ kernel).abs().amax(-1)
+        corr = small_matmul(norm, kernel).abs().amax(-1)
         return big & (corr > STEP_CORR) & (span.squeeze(-1) > 0)  # flat window: NaN in PyCIGAR, no step
 
     def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:

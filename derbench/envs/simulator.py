@@ -35,6 +35,7 @@ from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.feeder import Feeder
 from derbench.grid.profiles import derive_profiles
 from derbench.grid.regulator import TapControl
+from derbench.rowwise import SparseRows
 
 INIT_ITERATIONS = 8  # damped power flows to find the static operating point before the warm-up
 Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
@@ -111,17 +112,18 @@ class FeederSimulator:
         self.phase = torch.as_tensor(feeder.inverter_phase, device=device)
         onehot = torch.zeros(n_inv, 4, **f64)
         onehot[torch.arange(n_inv), self.phase] = 1.0
-        self.phase_matrix = onehot[:, :3] + onehot[:, 3:] / 3.0  # [N, 3], three-phase split evenly
+        # [N, 3], three-phase split evenly; products row by row (batch-size free, derbench.rowwise)
+        self.phase_totals = SparseRows(onehot[:, :3] + onehot[:, 3:] / 3.0)
         self.single_phase = (self.phase < 3).to(torch.float64)
         # Which voltages are watched (VO / VI) and which each inverter senses.
         self.layout = layout = feeder.layout(
             config.monitor or feeder.manifest.voltage, config.sensing or feeder.manifest.sensing
         )
-        # The channel matrix is real (+-1/base), so |M V| needs two real matmuls, not a complex one.
+        # The channel matrix is real (+-1/base), so |M V| needs two real products, not a complex one.
         if abs(layout.channel_matrix.imag).max() > 0:
             raise ValueError("channel matrix must be real")
-        self.channel_matrix_t = torch.as_tensor(layout.channel_matrix.real.T.copy(), **f64)
-        self.inverter_average_t = torch.as_tensor(layout.inverter_average.T, **f64)
+        self.channels = SparseRows(torch.as_tensor(layout.channel_matrix.real.T.copy(), **f64))
+        self.inverter_average = SparseRows(torch.as_tensor(layout.inverter_average.T, **f64))
         self.n_monitored = layout.n_monitored
         self.imb_index = torch.as_tensor(layout.imbalance_index, device=device)
         # PyCIGAR's reward averages over devices: the share of inverters on each phase.
@@ -176,7 +178,7 @@ class FeederSimulator:
         v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
         v_nodes = v_nodes.to(self.device)
         parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
-        re_im = (parts @ self.channel_matrix_t).view(self.n, 2, -1)  # real and imaginary parts
+        re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
         vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
         self._v_sensed = None if self.tap_control is None else v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1)
         return vmag, ok.to(self.device), p_avail
@@ -252,11 +254,11 @@ class FeederSimulator:
         bank_reset(every, ones)
         self.bank.set_unity_power_factor(rows, p_avail[rows])
         vmag, ok, _ = self._solve(self.t, rows.cpu())
-        v_start = v_inv = (vmag @ self.inverter_average_t)[rows]
+        v_start = v_inv = self.inverter_average(vmag)[rows]
         for _ in range(INIT_ITERATIONS):
             bank_reset(every, v_inv)
             vmag, ok, _ = self._solve(self.t, rows.cpu())
-            v_new = 0.5 * v_inv + 0.5 * (vmag @ self.inverter_average_t)[rows]
+            v_new = 0.5 * v_inv + 0.5 * self.inverter_average(vmag)[rows]
             step, v_inv = (v_new - v_inv).abs().amax(dim=-1), v_new
         bank_reset(every, v_inv)
         unsettled = ~ok[rows] | (step > 1e-3)
@@ -267,7 +269,7 @@ class FeederSimulator:
             v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
         self.failed[rows] = ~ok[rows]
         v_mon = vmag[:, : self.n_monitored]
-        v_all = vmag @ self.inverter_average_t
+        v_all = self.inverter_average(vmag)
         self.vo_obs.reset(rows, (v_all if self.per_device_vo else v_mon)[rows])
         kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
         end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
@@ -333,7 +335,7 @@ class FeederSimulator:
                 all_on = False
             every = None if all_on else active  # None: no masking needed
             v_mon = vmag[:, : self.n_monitored]
-            v_inv = vmag @ self.inverter_average_t
+            v_inv = self.inverter_average(vmag)
             vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
@@ -391,7 +393,7 @@ class FeederSimulator:
 
     def _phase_totals(self, x: torch.Tensor) -> torch.Tensor:
         """Per-phase totals of a per-inverter quantity, injection positive."""
-        return -(x @ self.phase_matrix)
+        return -self.phase_totals(x)
 
     def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None) -> StepStats:
         snap, bank = self.snap, self.bank

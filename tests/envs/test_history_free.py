@@ -2,7 +2,8 @@
 
 Every reset starts the power flow from the feeder's base case (``PowerFlowBackend.reset``),
 so the same scenario gives bitwise-identical observations and rewards fresh or after other
-episodes, in any row, in a fresh env (another worker) and after a resumed training.
+episodes, in any row, in a fresh env (another worker), in a batch of any size and after a
+resumed training.
 Real OpenDSS and the real torch backend throughout.
 """
 
@@ -59,6 +60,25 @@ def test_same_scenario_same_bits_after_other_episodes_and_in_any_row(backend):
     # Another env with the same batch size (another worker), first episode, yet another row.
     worker = make_env(feeder="ieee37", task="imbalance", batch_size=(4,), seed=9, backend=backend, **SHORT)
     _same(_row(fresh, 0), _row(_episode(worker, [61, 11, 62, 63]), 1))
+
+
+@pytest.mark.parametrize("backend", ["opendss", "torch"])
+@pytest.mark.parametrize("task", ["imbalance", "oscillation"])
+def test_a_rows_bits_do_not_depend_on_its_batch_size(backend, task):
+    """(c) The same four scenarios as one batch of 4 and as batches of 1 and 3 (rows split across
+    workers): bitwise the same episodes, the oscillation's limit cycle included. The simulator's
+    products are row-wise (derbench.rowwise); at the default model (tap control) the torch
+    backend's are too."""
+
+    def run(seeds):
+        env = make_env(feeder="ieee37", task=task, batch_size=(len(seeds),), seed=0, backend=backend, **SHORT)
+        return _episode(env, seeds)
+
+    together = run([11, 12, 13, 14])
+    one, three = run([11]), run([12, 13, 14])
+    _same(_row(together, 0), _row(one, 0))
+    for r in range(3):
+        _same(_row(together, r + 1), _row(three, r))
 
 
 def test_partial_reset_starts_from_the_base_case():
