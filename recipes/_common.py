@@ -1,11 +1,9 @@
-"""The recipes' plumbing: a command line from an ``Args`` dataclass, the run folder, ``metrics.csv``.
+"""The recipes' plumbing: a command line from an ``Args`` dataclass, and the run folder.
 
 :func:`parse_args` makes one ``--field-name`` option per field of a recipe's frozen ``Args``
 dataclass, typed by its annotation (:func:`derbench.typed.parse_string`) and with the
 docstring under the field as its help; a ``set`` field becomes the repeatable
-``--set FIELD=VALUE``. :class:`MetricsCSV` appends one row per epoch in ``derbench train``'s
-format (:class:`derbench.algos.hooks.LogHook`): :data:`~derbench.algos.hooks.METRIC_COLUMNS`
-then the first row's other keys sorted, floats written with ``repr``. :func:`run_folder` refuses
+``--set FIELD=VALUE``. :func:`run_folder` refuses
 a folder that holds results unless ``--force`` (:func:`derbench.rundir.guard_results`), and
 :func:`main` turns a bad value into one error line.
 """
@@ -14,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import csv
 import dataclasses
 import inspect
 import sys
@@ -22,7 +19,6 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 
-from derbench.algos.hooks import METRIC_COLUMNS
 from derbench.errors import DerbenchError
 from derbench.rundir import guard_results, prepare_folder
 from derbench.typed import parse_string
@@ -75,22 +71,3 @@ def _parser(name: str, tp: typing.Any):
 
     parse.__name__ = name
     return parse
-
-
-class MetricsCSV:
-    """``metrics.csv`` of a run, one :meth:`write` per epoch (a fresh file on creation)."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.unlink(missing_ok=True)
-        self.columns: list[str] | None = None
-
-    def write(self, row: dict[str, typing.Any]) -> None:
-        if self.columns is None:
-            self.columns = [*METRIC_COLUMNS, *sorted(k for k in row if k not in METRIC_COLUMNS)]
-        new = not self.path.exists()
-        with self.path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})

@@ -32,10 +32,12 @@ import torch
 from derbench.algos.ars import ARSLoss
 from derbench.algos.checkpoint import save_policy
 from derbench.algos.config import apply_overrides, paper_config, to_toml
-from derbench.algos.policies import make_policy, policy_arch, to_module
+from derbench.algos.hooks import MetricsCSV
+from derbench.algos.policies import to_module
 from derbench.algos.population import PopulationCollector
 from derbench.algos.run import (
     ars_batch_metrics,
+    ars_policy,
     feeder_env_factory,
     make_evaluator,
     policy_metadata,
@@ -44,7 +46,7 @@ from derbench.cli.common import set_torch_threads
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import MetricsCSV, main, run_folder  # noqa: E402  (recipes/_common.py)
+from _common import main, run_folder  # noqa: E402  (recipes/_common.py)
 
 
 @dataclass(frozen=True)
@@ -84,12 +86,7 @@ def train(args: Args) -> int:
     # ---- the pieces: one env of 2 N S rows, the zero policy, its population, the objective
     N, S = cfg.directions, cfg.scenarios_per_direction
     env = feeder_env_factory(cfg)((2 * N * S,), seed=cfg.seed)
-    bounds = env.action_spec_unbatched.space
-    policy = make_policy(policy_arch(
-        kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
-        action_low=bounds.low, action_high=bounds.high, hidden=cfg.hidden, activation=cfg.activation,
-        squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
-    ), zero_init=True)  # theta = 0: the paper's initial policy
+    policy = ars_policy(cfg, env)  # zero-initialised: theta = 0, the paper's initial policy
     # iteration j: directions delta_k (k = jN .. jN+N-1), the 2N policies theta +- nu delta_k
     # rolled out for one episode each; the batch holds deltas, r_plus, r_minus, returns, states
     collector = PopulationCollector(

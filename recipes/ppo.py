@@ -30,14 +30,14 @@ import torch
 
 from derbench.algos.checkpoint import save_policy
 from derbench.algos.config import apply_overrides, paper_config, to_toml
+from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
-from derbench.algos.ppo import PPO
-from derbench.algos.run import feeder_env_factory, make_evaluator, policy_metadata
+from derbench.algos.run import feeder_env_factory, make_evaluator, policy_metadata, ppo_parts
 from derbench.cli.common import set_torch_threads
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import MetricsCSV, main, run_folder  # noqa: E402  (recipes/_common.py)
+from _common import main, run_folder  # noqa: E402  (recipes/_common.py)
 
 
 @dataclass(frozen=True)
@@ -76,13 +76,7 @@ def train(args: Args) -> int:
 
     # ---- the pieces: an env of E rows (one episode each per epoch) and TorchRL's PPO parts
     env = feeder_env_factory(cfg)((cfg.episodes_per_epoch,), seed=cfg.seed)
-    ppo = PPO(
-        env=env, hidden=cfg.hidden, activation=cfg.activation, lr=cfg.lr, gamma=cfg.gamma,
-        lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon, update_epochs=cfg.update_epochs,
-        minibatch_size=cfg.minibatch_size, entropy_coeff=cfg.entropy_coeff,
-        critic_coeff=cfg.critic_coeff, max_grad_norm=cfg.max_grad_norm,
-        init_log_std=cfg.init_log_std, episode_steps=cfg.episode_steps,
-    )
+    ppo = ppo_parts(cfg, env)  # actor, critic, GAE, ClipPPOLoss, Adam, replay buffer, collector
     ppo.collector.iterations = cfg.epochs  # a fresh torchrl Collector per epoch: E whole episodes
     optimizer = ppo.optimizer  # Adam over the actor's and the critic's parameters
     params = [p for group in optimizer.param_groups for p in group["params"]]

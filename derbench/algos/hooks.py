@@ -36,6 +36,7 @@ __all__ = [
     "LogHook",
     "LossMetricsHook",
     "METRIC_COLUMNS",
+    "MetricsCSV",
     "NormalizerHook",
     "ProgressHook",
     "TrainMetricsHook",
@@ -164,8 +165,7 @@ class LogHook(_Hook):
 
     def __init__(self, logger: Logger | None = None, csv_path: str | Path | None = None) -> None:
         self.logger = logger
-        self.csv_path = Path(csv_path) if csv_path is not None else None
-        self.columns: list[str] | None = None
+        self.csv = MetricsCSV(csv_path) if csv_path is not None else None
 
     def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
         super().register(trainer, name)
@@ -176,23 +176,23 @@ class LogHook(_Hook):
         epoch = self.trainer.epoch
         if isinstance(self.logger, CSVLogger):  # before it opens its files (it appends)
             _trim_scalar_files(Path(self.logger.experiment.log_dir) / "scalars", epoch)
-        if self.csv_path is None or not self.csv_path.exists():
+        if self.csv is None or not self.csv.path.exists():
             return
         if epoch == 0:
-            self.csv_path.unlink()
+            self.csv.path.unlink()
             return
-        with self.csv_path.open(newline="") as f:
+        with self.csv.path.open(newline="") as f:
             reader = csv.DictReader(f)
-            self.columns = list(reader.fieldnames or [])
+            self.csv.columns = list(reader.fieldnames or [])
             rows = {}  # by epoch: a row repeated by an older resume counts once
             for row in reader:
                 if _int(row.get("epoch")) is not None and _int(row["epoch"]) <= epoch:
                     rows[_int(row["epoch"])] = row
         buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=self.columns)
+        writer = csv.DictWriter(buf, fieldnames=self.csv.columns)
         writer.writeheader()
         writer.writerows(rows[k] for k in sorted(rows))
-        write_text_atomic(self.csv_path, buf.getvalue())
+        write_text_atomic(self.csv.path, buf.getvalue())
 
     def post_steps_log(self, batch: TensorDictBase) -> None:
         metrics = self.trainer.metrics
@@ -201,18 +201,30 @@ class LogHook(_Hook):
             for key, value in metrics.items():
                 if key != "epoch" and _finite_number(value):
                     self.logger.log_scalar(key, float(value), step=epoch)
-        if self.csv_path is None:
-            return
+        if self.csv is not None:
+            self.csv.write(metrics)
+
+
+class MetricsCSV:
+    """The wide per-epoch ``metrics.csv``, one :meth:`write` per epoch: columns
+    :data:`METRIC_COLUMNS` then the first row's other keys sorted (or an existing file's
+    columns, set by the caller), floats written with ``repr``. Used by :class:`LogHook` and the
+    recipes, so both write the same file."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.columns: list[str] | None = None
+
+    def write(self, row: dict[str, Any]) -> None:
         if self.columns is None:
-            extras = sorted(k for k in metrics if k not in METRIC_COLUMNS)
-            self.columns = [*METRIC_COLUMNS, *extras]
-        new = not self.csv_path.exists()
-        self.csv_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.csv_path.open("a", newline="") as f:
+            self.columns = [*METRIC_COLUMNS, *sorted(k for k in row if k not in METRIC_COLUMNS)]
+        new = not self.path.exists()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
             if new:
                 writer.writeheader()
-            writer.writerow({k: _format(v) for k, v in metrics.items()})
+            writer.writerow({k: _format(v) for k, v in row.items()})
 
 
 class CheckpointHook(_Hook):

@@ -45,7 +45,7 @@ from derbench.algos.hooks import (
     ProgressHook,
     TrainMetricsHook,
 )
-from derbench.algos.policies import make_policy, policy_arch
+from derbench.algos.policies import DeterministicPolicy, make_policy, policy_arch
 from derbench.algos.population import PopulationCollector
 from derbench.algos.ppo import PPO
 from derbench.algos.resume import run_status
@@ -59,10 +59,12 @@ __all__ = [
     "EnvFactory",
     "add_run_hooks",
     "ars_batch_metrics",
+    "ars_policy",
     "build_run",
     "feeder_env_factory",
     "make_evaluator",
     "make_trainer",
+    "ppo_parts",
     "policy_metadata",
     "restore",
     "train",
@@ -103,13 +105,7 @@ def make_trainer(cfg: TrainConfig, env_factory: EnvFactory) -> EpochTrainer:
 
 def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory) -> EpochTrainer:
     env = env_factory((2 * cfg.directions * cfg.scenarios_per_direction,), seed=cfg.seed)
-    spec = env.action_spec_unbatched
-    arch = policy_arch(
-        kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
-        action_low=spec.space.low, action_high=spec.space.high, hidden=cfg.hidden,
-        activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
-    )
-    policy = make_policy(arch, zero_init=True)
+    policy = ars_policy(cfg, env)
     collector = PopulationCollector(
         env=env, policy=policy, directions=cfg.directions, noise=cfg.noise,
         scenarios_per_direction=cfg.scenarios_per_direction,
@@ -135,6 +131,29 @@ def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory) -> EpochTrainer:
     return trainer
 
 
+def ars_policy(cfg: ARSConfig, env: EnvBase) -> DeterministicPolicy:
+    """The zero-initialised policy of ``cfg`` (the paper's ``theta = 0``) for ``env``'s
+    observation size and action bounds."""
+    spec = env.action_spec_unbatched
+    arch = policy_arch(
+        kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
+        action_low=spec.space.low, action_high=spec.space.high, hidden=cfg.hidden,
+        activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
+    )
+    return make_policy(arch, zero_init=True)
+
+
+def ppo_parts(cfg: PPOConfig, env: EnvBase) -> PPO:
+    """PPO's TorchRL pieces for ``cfg`` on ``env`` (batch ``[episodes_per_epoch]``)."""
+    return PPO(
+        env=env, hidden=cfg.hidden, activation=cfg.activation, lr=cfg.lr, gamma=cfg.gamma,
+        lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon, update_epochs=cfg.update_epochs,
+        minibatch_size=cfg.minibatch_size, entropy_coeff=cfg.entropy_coeff,
+        critic_coeff=cfg.critic_coeff, max_grad_norm=cfg.max_grad_norm,
+        init_log_std=cfg.init_log_std, episode_steps=cfg.episode_steps,
+    )
+
+
 def ars_batch_metrics(batch) -> dict[str, float]:
     """``train/reward`` (mean return of the population) and ``train/reward_max`` (best member)."""
     returns = batch["returns"]
@@ -143,13 +162,7 @@ def ars_batch_metrics(batch) -> dict[str, float]:
 
 def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory) -> EpochTrainer:
     env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
-    ppo = PPO(
-        env=env, hidden=cfg.hidden, activation=cfg.activation, lr=cfg.lr, gamma=cfg.gamma,
-        lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon, update_epochs=cfg.update_epochs,
-        minibatch_size=cfg.minibatch_size, entropy_coeff=cfg.entropy_coeff,
-        critic_coeff=cfg.critic_coeff, max_grad_norm=cfg.max_grad_norm,
-        init_log_std=cfg.init_log_std, episode_steps=cfg.episode_steps,
-    )
+    ppo = ppo_parts(cfg, env)
     trainer = EpochTrainer(
         name="ppo", collector=ppo.collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
         policy=ppo.policy, env=env, epochs=cfg.epochs, optim_steps_per_batch=ppo.optim_steps,

@@ -113,7 +113,7 @@ class FeederSimulator:
         onehot = torch.zeros(n_inv, 4, **f64)
         onehot[torch.arange(n_inv), self.phase] = 1.0
         # [N, 3], three-phase split evenly; products row by row (batch-size free, derbench.rowwise)
-        self.phase_totals = SparseRows(onehot[:, :3] + onehot[:, 3:] / 3.0)
+        self.phase_split = SparseRows(onehot[:, :3] + onehot[:, 3:] / 3.0)
         self.single_phase = (self.phase < 3).to(torch.float64)
         # Which voltages are watched (VO / VI) and which each inverter senses.
         self.layout = layout = feeder.layout(
@@ -393,7 +393,7 @@ class FeederSimulator:
 
     def _phase_totals(self, x: torch.Tensor) -> torch.Tensor:
         """Per-phase totals of a per-inverter quantity, injection positive."""
-        return -self.phase_totals(x)
+        return -self.phase_split(x)
 
     def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None) -> StepStats:
         snap, bank = self.snap, self.bank
