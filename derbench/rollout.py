@@ -131,16 +131,19 @@ def run_episodes(
     *,
     max_steps: int,
     scenario_seeds: Tensor | None = None,
+    break_when_all_done: bool = True,
 ) -> EpisodeBatch:
     """Reset every row of ``env`` (to ``scenario_seeds`` when given) and roll one episode.
 
     ``env`` must have a one-dimensional batch size ``[B]``; ``scenario_seeds`` is int64 ``[B]``.
-    The rollout stops at ``max_steps`` or when every row is done; a row that is done earlier
-    (e.g. a failed power flow) keeps being stepped, never reset, and its later steps are
-    masked out.
+    The rollout stops at ``max_steps`` or, with ``break_when_all_done``, when every row is
+    done; a row that is done earlier (e.g. a failed power flow) keeps being stepped, never
+    reset, and its later steps are masked out. Without the early stop every batch has
+    ``max_steps`` steps, so rows split over several batches line up again.
     """
     td = _reset(env, scenario_seeds)
-    return EpisodeBatch(step_episodes(env, policy, td, max_steps=max_steps))
+    return EpisodeBatch(step_episodes(env, policy, td, max_steps=max_steps,
+                                      break_when_all_done=break_when_all_done))
 
 
 @torch.no_grad()

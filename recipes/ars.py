@@ -106,7 +106,8 @@ def train(args: Args) -> int:
     for batch in collector:
         epoch = collector.iteration  # 1-based: the rollout just done
         if cfg.normalize_states:  # ARS-V2: every visited state updates the running mean/std,
-            policy.normalizer.update(batch["observations"])  # used from the next rollout on
+            states = batch["states"]  # per-row count, mean, m2, merged in row order
+            policy.normalizer.merge_rows(states["count"], states["mean"], states["m2"])
             # (the step below does not read it: the trainer's NormalizerHook order, batch_process)
             policy.normalizer.sync()
         env_steps += int(batch["collector", "mask"].sum())

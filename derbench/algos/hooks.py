@@ -75,7 +75,8 @@ class _Hook(TrainerHookBase):
 
 
 class NormalizerHook(TrainerHookBase):
-    """ARS-V2: fold the batch's ``observations`` into the running normaliser (``batch_process``).
+    """ARS-V2: merge the batch's per-row state statistics (``"states"``: count, mean, m2, in row
+    order) into the running normaliser (``batch_process``).
 
     The statistics apply from the next batch on; the update of this batch does not read them.
     """
@@ -84,7 +85,8 @@ class NormalizerHook(TrainerHookBase):
         self.normalizer = normalizer
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        self.normalizer.update(batch["observations"])
+        states = batch["states"]
+        self.normalizer.merge_rows(states["count"], states["mean"], states["m2"])
         self.normalizer.sync()
         return batch
 

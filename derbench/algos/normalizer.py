@@ -24,7 +24,29 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RunningNorm"]
+__all__ = ["RunningNorm", "row_statistics"]
+
+
+@torch.no_grad()
+def row_statistics(x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-row ``(count [R], mean [R, d], m2 [R, d])`` (float64) of the states ``x[r][mask[r]]``
+    (``x`` ``[R, T, d]``, ``mask`` ``[R, T]``).
+
+    Each row is reduced on its own, so its statistics do not depend on the rows beside it:
+    merged in row order (:meth:`RunningNorm.merge_rows`) they are the same bits whichever
+    workers the rows were rolled out on.
+    """
+    rows, dim = x.shape[0], x.shape[-1]
+    count = torch.zeros(rows, dtype=torch.float64)
+    mean = torch.zeros(rows, dim, dtype=torch.float64)
+    m2 = torch.zeros(rows, dim, dtype=torch.float64)
+    for r in range(rows):
+        states = x[r][mask[r]].to(torch.float64)
+        if states.shape[0]:
+            count[r] = states.shape[0]
+            mean[r] = states.mean(0)
+            m2[r] = ((states - mean[r]) ** 2).sum(0)
+    return count, mean, m2
 
 
 class RunningNorm(nn.Module):
@@ -96,6 +118,12 @@ class RunningNorm(nn.Module):
         self.mean.add_(delta * (count / total))
         self.m2.add_(m2 + delta**2 * (self.count * count / total))
         self.count.copy_(total)
+
+    @torch.no_grad()
+    def merge_rows(self, count: Tensor, mean: Tensor, m2: Tensor) -> None:
+        """Merge per-row statistics (:func:`row_statistics`) one row after another, in order."""
+        for r in range(count.shape[0]):
+            self.merge(count[r], mean[r], m2[r])
 
     def merge_from(self, other: RunningNorm) -> None:
         """Merge another normaliser's accumulated statistics into this one."""

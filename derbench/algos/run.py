@@ -16,6 +16,8 @@ A run folder holds ``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -50,6 +52,7 @@ from derbench.algos.population import PopulationCollector
 from derbench.algos.ppo import PPO
 from derbench.algos.resume import run_status
 from derbench.algos.trainer import EpochTrainer
+from derbench.cluster.connect import RaySettings, connect
 from derbench.errors import DerbenchError
 from derbench.files import write_text_atomic
 from derbench.rollout import evaluate_policy
@@ -61,6 +64,8 @@ __all__ = [
     "ars_batch_metrics",
     "ars_policy",
     "build_run",
+    "check_workers",
+    "resolve_workers",
     "feeder_env_factory",
     "make_evaluator",
     "make_trainer",
@@ -92,26 +97,69 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
     return make
 
 
-def make_trainer(cfg: TrainConfig, env_factory: EnvFactory) -> EpochTrainer:
+def make_trainer(
+    cfg: TrainConfig, env_factory: EnvFactory, ray: RaySettings | None = None
+) -> EpochTrainer:
     """The training env (batch ``[2 N S]`` for ARS, ``[episodes_per_epoch]`` for PPO) and the
     TorchRL trainer of ``cfg``'s algorithm, with the algorithm's own hooks registered (the
-    run's evaluation, logging and checkpoint hooks are :func:`add_run_hooks`)."""
+    run's evaluation, logging and checkpoint hooks are :func:`add_run_hooks`).
+
+    With ``ray`` (Ray connected, :func:`derbench.cluster.connect`) the rollouts run on
+    ``ray.workers`` actors: ARS's population (bitwise the same run) or PPO's episodes
+    (TorchRL's ``RayCollector``)."""
+    if ray is not None:
+        ray = resolve_workers(cfg, ray)
     if isinstance(cfg, ARSConfig):
-        return _ars_trainer(cfg, env_factory)
+        return _ars_trainer(cfg, env_factory, ray)
     if isinstance(cfg, PPOConfig):
-        return _ppo_trainer(cfg, env_factory)
+        return _ppo_trainer(cfg, env_factory, ray)
     raise ValueError(f"no algorithm for config {type(cfg).__name__}")
 
 
-def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory) -> EpochTrainer:
-    env = env_factory((2 * cfg.directions * cfg.scenarios_per_direction,), seed=cfg.seed)
-    policy = ars_policy(cfg, env)
-    collector = PopulationCollector(
-        env=env, policy=policy, directions=cfg.directions, noise=cfg.noise,
+def resolve_workers(cfg: TrainConfig, ray: RaySettings) -> RaySettings:
+    """``ray`` with its worker count checked (:func:`check_workers`), or chosen when it is
+    ``None``: this machine's CPU count, at most the rollout's units."""
+    if ray.workers is None:
+        units = 2 * cfg.directions if isinstance(cfg, ARSConfig) else cfg.episodes_per_epoch
+        ray = dataclasses.replace(ray, workers=max(1, min(os.cpu_count() or 1, units)))
+    check_workers(cfg, ray.workers)
+    return ray
+
+
+def check_workers(cfg: TrainConfig, workers: int) -> None:
+    """``1 <= workers <=`` the rollout's units: ARS's ``2N`` members, PPO's episodes."""
+    if isinstance(cfg, ARSConfig):
+        units = 2 * cfg.directions
+        what = (f"ARS splits its population by member (2N = {units} members of "
+                f"S = {cfg.scenarios_per_direction} rows each)")
+    else:
+        units = cfg.episodes_per_epoch
+        what = f"PPO splits its {units} episodes per epoch"
+    if not 1 <= workers <= units:
+        raise DerbenchError(f"--workers {workers}: {what}, so use 1 <= --workers <= {units}")
+
+
+def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
+    rows = 2 * cfg.directions * cfg.scenarios_per_direction
+    common = dict(
+        directions=cfg.directions, noise=cfg.noise,
         scenarios_per_direction=cfg.scenarios_per_direction,
         shared_scenarios=cfg.shared_scenarios, max_steps=cfg.episode_steps,
         reward_shift=cfg.reward_shift, seed=cfg.seed, iterations=cfg.epochs,
     )
+    if ray is None:
+        env = env_factory((rows,), seed=cfg.seed)
+        policy = ars_policy(cfg, env)
+        collector: PopulationCollector = PopulationCollector(env=env, policy=policy, **common)
+    else:
+        from derbench.cluster.population import RayPopulationCollector
+
+        env = env_factory((1,), seed=cfg.seed)  # the specs only: the rows run on the workers
+        policy = ars_policy(cfg, env)
+        collector = RayPopulationCollector(
+            env_factory=env_factory, workers=ray.workers, worker_cpus=ray.worker_cpus,
+            policy=policy, **common,
+        )
     params = policy.net.parameters()
     if isinstance(cfg, AdamARSConfig):
         optimizer: torch.optim.Optimizer = torch.optim.Adam(
@@ -160,9 +208,11 @@ def ars_batch_metrics(batch) -> dict[str, float]:
     return {"train/reward": float(returns.mean()), "train/reward_max": float(returns.mean(1).max())}
 
 
-def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory) -> EpochTrainer:
+def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
     env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
     ppo = ppo_parts(cfg, env)
+    if ray is not None:
+        raise DerbenchError("PPO on Ray is not wired yet")
     trainer = EpochTrainer(
         name="ppo", collector=ppo.collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
         policy=ppo.policy, env=env, epochs=cfg.epochs, optim_steps_per_batch=ppo.optim_steps,
@@ -235,8 +285,11 @@ def train(
     env_factory: EnvFactory | None = None,
     logger: Logger | None = None,
     progress: bool = True,
+    ray: RaySettings | None = None,
 ) -> dict[str, float]:
-    """Train ``cfg`` into ``out_dir`` (or continue the run there with ``resume=True``).
+    """Train ``cfg`` into ``out_dir`` (or continue the run there with ``resume=True``), with
+    the rollouts on a Ray cluster when ``ray`` is given (:class:`~derbench.cluster.RaySettings`;
+    connected and checked before anything is written, disconnected at the end).
 
     The folder is locked for the duration (a second process is refused with the owner's
     pid). A fresh run refuses a folder holding results; ``force`` clears them first and also
@@ -247,6 +300,16 @@ def train(
     this run, and ends with the same policy as an uninterrupted run with the same seed.
     Returns the last epoch's metrics (empty when there was nothing left to do).
     """
+    if ray is None:
+        return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
+                      logger=logger, progress=progress)
+    ray = resolve_workers(cfg, ray)
+    with connect(ray):
+        return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
+                      logger=logger, progress=progress, ray=ray)
+
+
+def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=None):
     out_dir = prepare_folder(out_dir)
     with RunFolderLock(folder=out_dir, force=force):
         if not resume:
@@ -254,7 +317,7 @@ def train(
             trainer = None
             try:
                 trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory,
-                                       logger=logger, progress=progress)
+                                       logger=logger, progress=progress, ray=ray)
                 return trainer.train()
             except BaseException:
                 if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
@@ -266,7 +329,8 @@ def train(
         if status.kind == "done":
             return {}
         trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
-                               progress=progress, write_config=cfg.epochs > status.saved.epochs)
+                               progress=progress, write_config=cfg.epochs > status.saved.epochs,
+                               ray=ray)
         restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
         return trainer.train()
 
@@ -288,6 +352,7 @@ def build_run(
     logger: Logger | None = None,
     progress: bool = True,
     write_config: bool = True,
+    ray: RaySettings | None = None,
 ) -> tuple[EpochTrainer, Callable[[TensorDictModule], dict[str, float]] | None]:
     """Seed, build the algorithm's trainer with the run's hooks and its evaluation function
     (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
@@ -301,7 +366,7 @@ def build_run(
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
     env_factory = env_factory or feeder_env_factory(cfg)
-    trainer = make_trainer(cfg, env_factory)
+    trainer = make_trainer(cfg, env_factory, ray)
     evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
     if write_config:
         write_text_atomic(out_dir / "config.toml", to_toml(cfg))

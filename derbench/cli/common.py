@@ -118,3 +118,29 @@ def load_policy_arg(spec: str, *, feeder: str, task: str):
 
     policy, _meta = load_policy(path, expect_obs_dim=9, expect_task=task, expect_feeder=feeder)
     return policy
+
+
+def add_ray_arguments(p: argparse.ArgumentParser, *, what: str) -> None:
+    """``--ray [ADDRESS] --workers K --worker-cpus C`` (the optional extra derbench[ray])."""
+    p.add_argument(
+        "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+        help=f"run {what} on a Ray cluster: HOST:PORT of its head, or no address for a private "
+             "cluster on this machine (needs pip install 'derbench[ray]'; docs/scale-out.md)",
+    )
+    p.add_argument("--workers", type=positive_int, default=None, metavar="K",
+                   help="with --ray: number of Ray workers (default: this machine's CPUs, "
+                        "at most the rollout's units)")
+    p.add_argument("--worker-cpus", type=float, default=1.0, metavar="C",
+                   help="with --ray: CPUs Ray reserves per worker (default 1)")
+
+
+def ray_settings(args: argparse.Namespace):
+    """The :class:`~derbench.cluster.RaySettings` of ``--ray``, or None without it."""
+    if getattr(args, "ray", None) is None:
+        if getattr(args, "workers", None) is not None:
+            raise DerbenchError("--workers needs --ray")
+        return None
+    from derbench.cluster import RaySettings, require_ray
+
+    require_ray()  # the extra is missing: say so before anything else
+    return RaySettings(address=args.ray, workers=args.workers, worker_cpus=args.worker_cpus)

@@ -3,6 +3,7 @@
     derbench train --algo adam-ars --task oscillation --feeder ieee37 --epochs 100 --seed 0 \\
         --out runs/adam_ars_osc [--set noise=0.02 --set directions=16] [--config FILE]
     derbench train --resume runs/adam_ars_osc [--epochs 150]
+    derbench train --algo adam-ars --task oscillation --out runs/osc --ray [HOST:PORT] --workers 4
 
 The run folder is locked while the run lasts (DIR/derbench.lock; a second process is refused
 with the owner's pid). A fresh run refuses a folder that already holds results; --force
@@ -15,6 +16,10 @@ from ``--config FILE``; ``--feeder/--epochs/--seed`` and then every ``--set fiel
 env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resumed run reads
 ``DIR/config.toml``; only ``--epochs`` may change. The run is TorchRL's Trainer
 (:func:`derbench.algos.run.make_trainer`); ``recipes/<algo>.py`` write the same loop out.
+
+``--ray`` runs the rollouts on a Ray cluster (a private one on this machine without an
+address): ARS's population split over ``--workers`` actors, the same run bit for bit; PPO's
+episodes by TorchRL's RayCollector. A resumed run may use other workers (docs/scale-out.md).
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ from derbench.algos.config import (
     read_toml,
 )
 from derbench.cli.common import (
+    add_ray_arguments,
     positive_int,
+    ray_settings,
     seed_arg,
 )
 from derbench.errors import DerbenchError
@@ -79,6 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="overwrite a run folder that holds results; take over a stale lock",
     )
+    add_ray_arguments(parser, what="the rollouts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--logger",
@@ -172,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
     from derbench.algos.run import train
 
     cfg, out_dir, resume = build_config(args)
+    ray = ray_settings(args)
     force = getattr(args, "force", False)
     out_dir = prepare_folder(out_dir, option="--resume" if resume else "--out")
     # Own the folder before the logger writes into it; train() takes the same lock again.
@@ -181,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         logger = make_logger(args, out_dir)
         try:
             metrics = train(cfg, out_dir=out_dir, resume=resume, force=force,
-                            progress=not args.no_progress, logger=logger)
+                            progress=not args.no_progress, logger=logger, ray=ray)
         finally:
             if logger is not None:
                 logger.shutdown()  # writes the recording's footer

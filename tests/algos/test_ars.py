@@ -172,7 +172,7 @@ class TestUpdate:
         seen = []
         ars.collector.population.register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
         ars.step()
-        obs = torch.cat(seen)
+        obs = torch.cat(seen[:5])  # the 5 steps of the episode (done rows are stepped on, masked)
         assert ars.policy.normalizer.count.item() == 8 * 5 == obs.shape[0]
         torch.testing.assert_close(ars.policy.normalizer.loc, obs.mean(0), rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(
