@@ -12,6 +12,9 @@ an exception.
 * a lock written on another host cannot be checked from here: it is treated as held, and
   ``--force`` takes it over.
 
+:func:`left_by_dead_process` tells a stale lock of this host apart (the leaderboard's Ray
+tasks take such locks over: a re-run task finds the lock of the worker that died).
+
 :func:`guard_results` refuses to start a fresh run in a folder that holds derbench results
 (``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt``, ``logs/``) unless
 ``force``, which removes them first.
@@ -37,6 +40,7 @@ __all__ = [
     "RunFolderLock",
     "clear_results",
     "guard_results",
+    "left_by_dead_process",
     "prepare_folder",
     "results_in",
 ]
@@ -130,6 +134,16 @@ class RunFolderLock:
             return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError as err:
             raise DerbenchError(f"cannot lock {self.folder}: {err.strerror or err}") from None
+
+
+def left_by_dead_process(folder: str | os.PathLike) -> bool:
+    """Whether ``folder``'s lock file names a process of this host that no longer runs (its
+    pid is gone, or reused by another process). A lock of another host is never such."""
+    owner = _read_owner(Path(folder) / LOCK_NAME)
+    pid = owner.get("pid") if owner else None
+    if not isinstance(pid, int) or owner.get("host") != socket.gethostname():
+        return False
+    return not pid_alive(pid) or owner.get("proc_start") not in (None, _proc_start(pid))
 
 
 def results_in(folder: str | os.PathLike) -> list[str]:

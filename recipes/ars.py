@@ -23,6 +23,7 @@ scratch into OUT (a folder holding results is refused unless --force).
 
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -34,15 +35,16 @@ from derbench.algos.checkpoint import save_policy
 from derbench.algos.config import apply_overrides, paper_config, to_toml
 from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
-from derbench.algos.population import PopulationCollector
 from derbench.algos.run import (
     ars_batch_metrics,
-    ars_policy,
     feeder_env_factory,
     make_evaluator,
     policy_metadata,
+    population_collector,
+    resolve_workers,
 )
-from derbench.cli.common import set_torch_threads
+from derbench.cli.common import ray_settings, set_torch_threads
+from derbench.cluster import connect
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -71,6 +73,13 @@ class Args:
     """clear the results OUT already holds (without it such a folder is refused)"""
     set: tuple[str, ...] = ()
     """config overrides FIELD=VALUE (repeatable), e.g. --set directions=16 --set noise=0.02"""
+    ray: str | None = None
+    """roll the population out on Ray: HOST:PORT of a cluster's head, or 'local' for a private
+    cluster on this machine (pip install 'derbench[ray]'; docs/scale-out.md)"""
+    workers: int | None = None
+    """with --ray: Ray actors sharing the 2N members (default: this machine's CPUs, at most 2N)"""
+    worker_cpus: float = 1.0
+    """with --ray: CPUs Ray reserves per worker"""
 
 
 def train(args: Args) -> int:
@@ -79,57 +88,56 @@ def train(args: Args) -> int:
     cfg = paper_config("ars", args.task, feeder=args.feeder, seed=args.seed, backend=args.backend,
                        eval_every=args.eval_every, eval_episodes=args.eval_episodes, **epochs)
     cfg = apply_overrides(cfg, list(args.set))
+    ray = ray_settings(args)  # None without --ray; bad --ray / --workers fail here
+    ray = ray and resolve_workers(cfg, ray)  # K checked against the 2N members
     out = run_folder(args.out or f"runs/ars_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # ARS seeds its own generators; this is for anything else
     set_torch_threads()  # one thread (DERBENCH_THREADS): small per-second tensors
 
-    # ---- the pieces: one env of 2 N S rows, the zero policy, its population, the objective
-    N, S = cfg.directions, cfg.scenarios_per_direction
-    env = feeder_env_factory(cfg)((2 * N * S,), seed=cfg.seed)
-    policy = ars_policy(cfg, env)  # zero-initialised: theta = 0, the paper's initial policy
-    # iteration j: directions delta_k (k = jN .. jN+N-1), the 2N policies theta +- nu delta_k
-    # rolled out for one episode each; the batch holds deltas, r_plus, r_minus, returns, states
-    collector = PopulationCollector(
-        env=env, policy=policy, directions=N, noise=cfg.noise, scenarios_per_direction=S,
-        shared_scenarios=cfg.shared_scenarios, max_steps=cfg.episode_steps,
-        reward_shift=cfg.reward_shift, seed=cfg.seed, iterations=cfg.epochs,
-    )
-    # loss_ars = -(g . theta) with g = 1/(b sigma_R) sum_top-b (r+ - r-) delta held constant:
-    # its gradient is -g, so a minimising SGD step of lr alpha is ARS's theta += alpha g
-    loss_fn = ARSLoss(policy, top_directions=cfg.top_directions or N)
-    optimizer = torch.optim.SGD(policy.net.parameters(), lr=cfg.step_size)
-    evaluate = make_evaluator(cfg, feeder_env_factory(cfg)) if cfg.eval_every > 0 else None
-    write_text_atomic(out / "config.toml", to_toml(cfg))
-    metrics_csv, env_steps = MetricsCSV(out / "metrics.csv"), 0
+    # ---- the pieces: one env of 2 N S rows, the zero policy, its population; with --ray the
+    # rows run on K Ray actors that rebuild their directions from (seed, index), bitwise the same
+    with connect(ray) if ray is not None else nullcontext():
+        # zero-initialised: theta = 0, the paper's initial policy. Iteration j: directions
+        # delta_k (k = jN .. jN+N-1), the 2N policies theta +- nu delta_k rolled out for one
+        # episode each; the batch holds deltas, r_plus, r_minus, returns, states
+        env, policy, collector = population_collector(
+            cfg, feeder_env_factory(cfg), ray)
+        # loss_ars = -(g . theta) with g = 1/(b sigma_R) sum_top-b (r+ - r-) delta held constant:
+        # its gradient is -g, so a minimising SGD step of lr alpha is ARS's theta += alpha g
+        loss_fn = ARSLoss(policy, top_directions=cfg.top_directions or cfg.directions)
+        optimizer = torch.optim.SGD(policy.net.parameters(), lr=cfg.step_size)
+        evaluate = make_evaluator(cfg, feeder_env_factory(cfg)) if cfg.eval_every > 0 else None
+        write_text_atomic(out / "config.toml", to_toml(cfg))
+        metrics_csv, env_steps = MetricsCSV(out / "metrics.csv"), 0
 
-    # ---- the loop: one population rollout and one ascent step per epoch
-    for batch in collector:
-        epoch = collector.iteration  # 1-based: the rollout just done
-        if cfg.normalize_states:  # ARS-V2: every visited state updates the running mean/std,
-            states = batch["states"]  # per-row count, mean, m2, merged in row order
-            policy.normalizer.merge_rows(states["count"], states["mean"], states["m2"])
-            # (the step below does not read it: the trainer's NormalizerHook order, batch_process)
-            policy.normalizer.sync()
-        env_steps += int(batch["collector", "mask"].sum())
-        row = {"epoch": epoch, **ars_batch_metrics(batch)}  # mean and best population return
+        # ---- the loop: one population rollout and one ascent step per epoch
+        for batch in collector:
+            epoch = collector.iteration  # 1-based: the rollout just done
+            if cfg.normalize_states:  # ARS-V2: every visited state updates the running mean/std,
+                states = batch["states"]  # per-row count, mean, m2, merged in row order
+                policy.normalizer.merge_rows(states["count"], states["mean"], states["m2"])
+                # (the step below does not read it: the trainer's NormalizerHook order, batch_process)
+                policy.normalizer.sync()
+            env_steps += int(batch["collector", "mask"].sum())
+            row = {"epoch": epoch, **ars_batch_metrics(batch)}  # mean and best population return
 
-        losses = loss_fn(batch)
-        losses["loss_ars"].backward()  # .grad = -g on every parameter
-        optimizer.step()
-        optimizer.zero_grad()
-        row["train/sigma_r"] = float(losses["sigma_r"])
-        row["train/grad_norm"] = float(losses["g_norm"])
-        row["time/epoch_s"] = time.perf_counter() - collector.started_at
-        row["time/env_steps"] = float(env_steps)
+            losses = loss_fn(batch)
+            losses["loss_ars"].backward()  # .grad = -g on every parameter
+            optimizer.step()
+            optimizer.zero_grad()
+            row["train/sigma_r"] = float(losses["sigma_r"])
+            row["train/grad_norm"] = float(losses["g_norm"])
+            row["time/epoch_s"] = time.perf_counter() - collector.started_at
+            row["time/env_steps"] = float(env_steps)
 
-        if evaluate is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
-            row.update(evaluate(to_module(policy)))  # deterministic, fixed eval scenarios
-        metrics_csv.write(row)
-        print(f"epoch {epoch}/{cfg.epochs}  train {row['train/reward']:.2f}"
-              + (f"  eval {row['eval/reward']:.2f}" if "eval/reward" in row else ""), flush=True)
+            if evaluate is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+                row.update(evaluate(to_module(policy)))  # deterministic, fixed eval scenarios
+            metrics_csv.write(row)
+            print(f"epoch {epoch}/{cfg.epochs}  train {row['train/reward']:.2f}"
+                  + (f"  eval {row['eval/reward']:.2f}" if "eval/reward" in row else ""), flush=True)
 
-    save_policy(out / "policy.pt", policy, {**policy_metadata(cfg), "epoch": collector.iteration})
-    return 0
+        save_policy(out / "policy.pt", policy, {**policy_metadata(cfg), "epoch": collector.iteration})
+        return 0
 
 
 if __name__ == "__main__":

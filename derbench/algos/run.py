@@ -69,6 +69,7 @@ __all__ = [
     "feeder_env_factory",
     "make_evaluator",
     "make_trainer",
+    "population_collector",
     "ppo_parts",
     "policy_metadata",
     "restore",
@@ -139,8 +140,12 @@ def check_workers(cfg: TrainConfig, workers: int) -> None:
         raise DerbenchError(f"--workers {workers}: {what}, so use 1 <= --workers <= {units}")
 
 
-def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
-    rows = 2 * cfg.directions * cfg.scenarios_per_direction
+def population_collector(
+    cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None = None
+) -> tuple[EnvBase, DeterministicPolicy, PopulationCollector]:
+    """ARS's ``(env, policy, collector)``: the ``2 N S`` rows in one env here, or with ``ray``
+    (workers resolved, cluster connected) split over ``K`` actors, the env here holding one
+    row for the specs only. The recipes and the trainer both build it here."""
     common = dict(
         directions=cfg.directions, noise=cfg.noise,
         scenarios_per_direction=cfg.scenarios_per_direction,
@@ -148,18 +153,22 @@ def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | Non
         reward_shift=cfg.reward_shift, seed=cfg.seed, iterations=cfg.epochs,
     )
     if ray is None:
-        env = env_factory((rows,), seed=cfg.seed)
+        env = env_factory((2 * cfg.directions * cfg.scenarios_per_direction,), seed=cfg.seed)
         policy = ars_policy(cfg, env)
-        collector: PopulationCollector = PopulationCollector(env=env, policy=policy, **common)
-    else:
-        from derbench.cluster.population import RayPopulationCollector
+        return env, policy, PopulationCollector(env=env, policy=policy, **common)
+    from derbench.cluster.population import RayPopulationCollector
 
-        env = env_factory((1,), seed=cfg.seed)  # the specs only: the rows run on the workers
-        policy = ars_policy(cfg, env)
-        collector = RayPopulationCollector(
-            env_factory=env_factory, workers=ray.workers, worker_cpus=ray.worker_cpus,
-            policy=policy, **common,
-        )
+    env = env_factory((1,), seed=cfg.seed)
+    policy = ars_policy(cfg, env)
+    collector = RayPopulationCollector(
+        env_factory=env_factory, workers=ray.workers, worker_cpus=ray.worker_cpus,
+        policy=policy, **common,
+    )
+    return env, policy, collector
+
+
+def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
+    env, policy, collector = population_collector(cfg, env_factory, ray)
     params = policy.net.parameters()
     if isinstance(cfg, AdamARSConfig):
         optimizer: torch.optim.Optimizer = torch.optim.Adam(
@@ -211,10 +220,16 @@ def ars_batch_metrics(batch) -> dict[str, float]:
 def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
     env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
     ppo = ppo_parts(cfg, env)
-    if ray is not None:
-        raise DerbenchError("PPO on Ray is not wired yet")
+    collector = ppo.collector
+    if ray is not None:  # TorchRL's RayCollector steps the E rows on K actors
+        from derbench.cluster.ppo import ray_ppo_collector
+
+        collector = ray_ppo_collector(
+            ppo, env_factory, workers=ray.workers, seed=cfg.seed, episode_steps=cfg.episode_steps,
+            iterations=cfg.epochs, worker_cpus=ray.worker_cpus,
+        )
     trainer = EpochTrainer(
-        name="ppo", collector=ppo.collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
+        name="ppo", collector=collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
         policy=ppo.policy, env=env, epochs=cfg.epochs, optim_steps_per_batch=ppo.optim_steps,
         clip_norm=ppo.clip_norm,
     )

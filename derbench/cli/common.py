@@ -120,16 +120,17 @@ def load_policy_arg(spec: str, *, feeder: str, task: str):
     return policy
 
 
-def add_ray_arguments(p: argparse.ArgumentParser, *, what: str) -> None:
-    """``--ray [ADDRESS] --workers K --worker-cpus C`` (the optional extra derbench[ray])."""
+def add_ray_arguments(p: argparse.ArgumentParser, *, what: str, units: str = "the rollout's units") -> None:
+    """``--ray [ADDRESS] --workers K --worker-cpus C`` (the optional extra derbench[ray]);
+    ``units``: what bounds the default K."""
     p.add_argument(
         "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
         help=f"run {what} on a Ray cluster: HOST:PORT of its head, or no address for a private "
              "cluster on this machine (needs pip install 'derbench[ray]'; docs/scale-out.md)",
     )
     p.add_argument("--workers", type=positive_int, default=None, metavar="K",
-                   help="with --ray: number of Ray workers (default: this machine's CPUs, "
-                        "at most the rollout's units)")
+                   help=f"with --ray: number of Ray workers (default: this machine's CPUs, "
+                        f"at most {units})")
     p.add_argument("--worker-cpus", type=float, default=1.0, metavar="C",
                    help="with --ray: CPUs Ray reserves per worker (default 1)")
 

@@ -3,6 +3,7 @@
     derbench leaderboard --feeder ieee37 --budget small --seeds 3 --out runs/leaderboard
     derbench leaderboard --budget paper --seeds 5 --out runs/lb_paper --algos adam-ars ars
     derbench leaderboard --budget small --seeds 1 --tasks oscillation --epochs 5 --out /tmp/lb
+    derbench leaderboard --budget paper --seeds 5 --out /shared/lb --ray HEAD:6379 --workers 16
 
 Trains Adam-ARS, ARS and PPO (the paper's hyperparameters; the budget fixes the epochs) on
 the oscillation and imbalance tasks, one run per seed ``0..K-1`` under ``DIR/runs/``,
@@ -13,6 +14,12 @@ resumes interrupted ones. The columns are defined in ``docs/leaderboard.md``.
 
 DIR and every run folder are locked while in use (``derbench.lock``); ``--force`` takes over
 a stale lock left by a killed leaderboard and retrains a run folder it cannot reuse.
+
+``--ray`` trains and evaluates the runs as Ray tasks, K at a time (``--workers``), on a private
+cluster on this machine or on the cluster at ADDRESS; the baselines and tables are made here.
+The records and tables are the same as without it, and a re-run, with or without ``--ray``,
+reuses and resumes the runs. On a cluster of several machines DIR must be on a filesystem
+every node mounts at the same path (checked before any run is sent).
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from derbench.cli.common import seed_arg
+from derbench.cli.common import add_ray_arguments, ray_settings, seed_arg
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,6 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--progress", action="store_true", help="a progress bar per run")
     p.add_argument("--force", action="store_true",
                    help="take over stale locks; retrain run folders that cannot be reused")
+    add_ray_arguments(p, what="the leaderboard's runs", units="the runs")
     p.set_defaults(func=run)
 
 
@@ -62,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
     from derbench.leaderboard import run_leaderboard
 
+    ray = ray_settings(args)  # --workers without --ray, or no extra: before anything else
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if args.threads is not None:
@@ -77,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         feeder=args.feeder, budget=args.budget, seeds=args.seeds, out_dir=args.out,
         algos=args.algos, tasks=args.tasks, eval_seed=args.eval_seed, backend=args.backend,
         overrides=overrides, progress=args.progress, force=args.force, preset=args.preset,
+        ray=ray,
     )
     print(paths["md"].read_text())
     print(f"wrote {paths['md']}, {paths['csv']} and {paths['runs_csv']}")

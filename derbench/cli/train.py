@@ -177,10 +177,23 @@ def make_logger(args: argparse.Namespace, out_dir: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from derbench.algos.run import train
+    from derbench.algos.run import resolve_workers
+    from derbench.cluster import connect
 
     cfg, out_dir, resume = build_config(args)
     ray = ray_settings(args)
+    if ray is None:
+        return _run(args, cfg, out_dir, resume, None)
+    ray = resolve_workers(cfg, ray)
+    # joined and checked (address, CPUs, derbench on every node) before the folder exists;
+    # train() then uses this connection
+    with connect(ray):
+        return _run(args, cfg, out_dir, resume, ray)
+
+
+def _run(args: argparse.Namespace, cfg, out_dir, resume: bool, ray) -> int:
+    from derbench.algos.run import train
+
     force = getattr(args, "force", False)
     out_dir = prepare_folder(out_dir, option="--resume" if resume else "--out")
     # Own the folder before the logger writes into it; train() takes the same lock again.

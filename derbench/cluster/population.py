@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import time
 from typing import Any
 
 import torch
@@ -89,14 +90,17 @@ class PopulationWorker:
         scenario_seeds: Tensor,
         max_steps: int,
     ) -> TensorDict:
-        """This worker's rows of ``iteration`` (:func:`~derbench.algos.population.rollout_rows`)."""
+        """This worker's rows of ``iteration`` (:func:`~derbench.algos.population.rollout_rows`)
+        and the seconds it spent on them."""
+        start = time.perf_counter()
         self.policy.load_state_dict(state)
         deltas, signs = member_directions(seed, iteration, directions, range(*members),
                                           self.population.num_params)
         theta = parameters_to_vector(self.policy.net.parameters()).detach()
         self.population.set_population(member_parameters(theta, deltas, signs, noise))
-        return rollout_rows(self.env, self.module, max_steps=max_steps,
+        rows = rollout_rows(self.env, self.module, max_steps=max_steps,
                             scenario_seeds=scenario_seeds)
+        return rows, time.perf_counter() - start
 
 
 class RayPopulationCollector(PopulationCollector):
@@ -111,7 +115,8 @@ class RayPopulationCollector(PopulationCollector):
         **kwargs: :class:`~derbench.algos.population.PopulationCollector`'s arguments but ``env``.
 
     ``bytes_sent`` / ``bytes_received`` count the pickled arguments and results of the last
-    iteration's calls (what crosses the network).
+    iteration's calls (what crosses the network); ``worker_s`` is each worker's own time on
+    them (the rest of the epoch's wall time is Ray and communication).
     """
 
     def __init__(self, *, env_factory, workers: int, worker_cpus: float = 1.0, **kwargs: Any) -> None:
@@ -130,6 +135,7 @@ class RayPopulationCollector(PopulationCollector):
             for share in self.shares
         ]
         self.bytes_sent = self.bytes_received = 0
+        self.worker_s: list[float] = []
         self.pids = ray.get([w.ready.remote() for w in self.workers])  # env errors surface here
 
     def _check_env(self, env) -> None:
@@ -147,9 +153,11 @@ class RayPopulationCollector(PopulationCollector):
                  max_steps=self.max_steps)
             for share in self.shares
         ]
-        parts = ray.get([w.rollout.remote(**call) for w, call in zip(self.workers, calls)])
+        results = ray.get([w.rollout.remote(**call) for w, call in zip(self.workers, calls)])
+        parts = [rows for rows, _ in results]
+        self.worker_s = [seconds for _, seconds in results]
         self.bytes_sent = sum(len(pickle.dumps(call)) for call in calls)
-        self.bytes_received = sum(len(pickle.dumps(part)) for part in parts)
+        self.bytes_received = sum(len(pickle.dumps(result)) for result in results)
         return torch.cat(parts, 0)
 
     def shutdown(self) -> None:

@@ -1,14 +1,18 @@
 """The leaderboard's driver: every (algorithm, task, seed) cell, the no-defence baselines, and
-the tables with the machine and load they were measured on."""
+the tables with the machine and load they were measured on. The cells run here one after the
+other, or as Ray tasks (:mod:`derbench.leaderboard.remote`); the baselines always run here."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import time
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -17,9 +21,13 @@ from derbench.files import write_json_atomic, write_text_atomic
 from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
 from derbench.leaderboard.cells import train_and_evaluate
 from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
+from derbench.leaderboard.remote import check_out_folder, default_workers, run_cells
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
 from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
 from derbench.rundir import RunFolderLock, prepare_folder
+
+if TYPE_CHECKING:
+    from derbench.cluster import Cluster, RaySettings
 
 __all__ = ["machine_description", "run_leaderboard"]
 
@@ -39,12 +47,19 @@ def run_leaderboard(
     log: Callable[[str], None] | None = print,
     force: bool = False,
     preset: str = "paper",
+    ray: RaySettings | None = None,
 ) -> tuple[list[dict], dict[str, Path]]:
     """Train and evaluate every (algorithm, task, seed); write ``leaderboard.md`` / ``.csv``.
 
     ``out_dir`` is locked while it runs; ``force`` takes over stale locks and retrains run
     folders that cannot be reused. ``preset`` names the configuration (``"paper"`` or
     ``"derbench"``, :data:`derbench.algos.config.PRESETS`); use one folder per configuration.
+
+    With ``ray`` (:class:`~derbench.cluster.RaySettings`) the cells run as Ray tasks, at most
+    ``ray.workers`` at a time (default: this machine's CPUs; never more than the cells), into
+    the same folders and with the same records; the cluster is joined (or a private one
+    started) and checked before anything is written, and ``out_dir`` must be on a filesystem
+    every node mounts at the same path (:mod:`derbench.leaderboard.remote`).
 
     Returns the summary rows and the written paths (``md``, ``csv``, ``runs_csv``).
     """
@@ -58,21 +73,32 @@ def run_leaderboard(
             raise ValueError(f"unknown task {t!r}; choose from {TASKS}")
     if not seed_list:
         raise ValueError("at least one seed is needed")
-    out_dir = prepare_folder(out_dir)
-    with RunFolderLock(folder=out_dir, force=force):
-        return _run_leaderboard(
-            feeder=feeder, budget=budget, seed_list=seed_list, out_dir=out_dir, algos=algos,
-            tasks=tasks, eval_seed=eval_seed, backend=backend, overrides=overrides,
-            progress=progress, log=log, force=force, preset=preset,
-        )
+    if ray is not None:
+        from derbench.cluster import connect
+
+        cells = len(algos) * len(tasks) * len(seed_list)
+        workers = min(ray.workers or default_workers(cells), cells)  # more could never run
+        ray = dataclasses.replace(ray, workers=workers)
+    with connect(ray) if ray is not None else nullcontext() as cluster:
+        out_dir = prepare_folder(out_dir)
+        if cluster is not None:  # the workers' working folder is not ours
+            out_dir = out_dir.absolute()
+        with RunFolderLock(folder=out_dir, force=force):
+            return _run_leaderboard(
+                feeder=feeder, budget=budget, seed_list=seed_list, out_dir=out_dir, algos=algos,
+                tasks=tasks, eval_seed=eval_seed, backend=backend, overrides=overrides,
+                progress=progress, log=log, force=force, preset=preset, cluster=cluster,
+            )
 
 
 def _run_leaderboard(
     *, feeder, budget: Budget, seed_list, out_dir: Path, algos, tasks, eval_seed, backend,
-    overrides, progress, log, force, preset,
+    overrides, progress, log, force, preset, cluster: Cluster | None = None,
 ) -> tuple[list[dict], dict[str, Path]]:
     say = log or (lambda _msg: None)
     t0 = time.perf_counter()
+    if cluster is not None:  # before any work: a folder the nodes do not share fails here
+        check_out_folder(out_dir, cluster.settings.worker_cpus)
     load_start = os.getloadavg()
     baselines: dict[str, dict] = {}
     for task in tasks:
@@ -81,22 +107,31 @@ def _run_leaderboard(
                             overrides=overrides, preset=preset)
         baselines[task] = _baseline(out_dir / f"baseline_{task}.json", cfg, eval_seed)
         say(f"no defense {task}: reward {baselines[task]['reward']:.1f}")
-    records: list[RunRecord] = []
-    for task in tasks:
-        for algo in algos:
-            for seed in seed_list:
-                cfg = budget_config(algo, task, budget, seed=seed, feeder=feeder, backend=backend,
-                                    overrides=overrides, preset=preset)
-                run_dir = out_dir / "runs" / f"{algo}_{task}_s{seed}"
-                rec = train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed,
-                                         progress=progress, force=force)
-                records.append(rec)
-                ep, wall = rec.convergence()
-                say(
-                    f"{algo} {task} seed {seed}: final reward {rec.final_reward:.1f} "
-                    f"(initial {rec.initial['reward']:.1f}), 95 % at epoch {ep} / {wall and round(wall)} s, "
-                    f"train {rec.train_wall_s:.0f} s"
-                )
+    cells = [
+        (budget_config(algo, task, budget, seed=seed, feeder=feeder, backend=backend,
+                       overrides=overrides, preset=preset),
+         out_dir / "runs" / f"{algo}_{task}_s{seed}")
+        for task in tasks for algo in algos for seed in seed_list
+    ]
+
+    def done(rec: RunRecord) -> None:
+        ep, wall = rec.convergence()
+        say(
+            f"{rec.algo} {rec.task} seed {rec.seed}: final reward {rec.final_reward:.1f} "
+            f"(initial {rec.initial['reward']:.1f}), 95 % at epoch {ep} / {wall and round(wall)} s, "
+            f"train {rec.train_wall_s:.0f} s"
+        )
+
+    if cluster is None:
+        records = []
+        for cfg, run_dir in cells:
+            records.append(train_and_evaluate(cfg, out_dir=run_dir, eval_seed=eval_seed,
+                                              progress=progress, force=force))
+            done(records[-1])
+    else:
+        settings = cluster.settings
+        records = run_cells(cells, workers=settings.workers, worker_cpus=settings.worker_cpus,
+                            eval_seed=eval_seed, progress=progress, force=force, on_done=done)
     rows = summarize(records, baselines)
     meta = {
         "feeder": feeder,
@@ -109,6 +144,9 @@ def _run_leaderboard(
             f"evaluate(scenarios='generalisation', seed={GEN_SEED}); no-defence baseline on the same episodes"
         ),
         "machine": machine_description(),
+        **({} if cluster is None else {"cells on Ray": (
+            f"{cluster.settings.workers} task(s) at a time of {cluster.settings.worker_cpus:g} CPU, "
+            f"{len(cluster.nodes)} node(s); the machine above ran the driver and baselines")}),
         "torch": f"{torch.__version__}, {torch.get_num_threads()} thread(s), backend {backend}",
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "load average (1/5/15 min) at start / end": f"{_fmt_load(load_start)} / {_fmt_load(os.getloadavg())}",
