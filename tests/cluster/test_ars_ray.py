@@ -4,9 +4,12 @@ and a worker killed mid-epoch replaced without changing the epoch (real IEEE 37 
 from __future__ import annotations
 
 import os
+import runpy
 import signal
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,6 +17,8 @@ import torch
 pytest.importorskip("ray")
 
 from cluster._runs import results, same, tiny  # noqa: E402  (tests/ is on sys.path)
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 from derbench.algos.population import PopulationCollector  # noqa: E402
 from derbench.algos.run import ars_policy, feeder_env_factory, train  # noqa: E402
 from derbench.cluster import RaySettings  # noqa: E402
@@ -40,6 +45,19 @@ def test_every_worker_count_gives_the_single_process_run(ray_local, tmp_path, ta
         train(cfg, out_dir=tmp_path / f"k{k}", progress=False,
               ray=RaySettings(workers=k, worker_cpus=0.5))
         assert same(results(tmp_path / f"k{k}"), local), f"K={k} differs from the local run"
+    # the written-out recipe, with its --ray / --workers, too
+    argv = ["adam_ars.py", "--task", task, "--epochs", "2", "--eval-every", "2",
+            "--eval-episodes", "2", "--out", str(tmp_path / "recipe"), "--ray", "local",
+            "--workers", "2", "--worker-cpus", "0.5"]
+    for field in ("directions=2", "top_directions=1", "env.episode_s=300", "env.attack_start_s=100"):
+        argv += ["--set", field]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", argv)
+        mp.setattr(sys, "path", list(sys.path))  # the recipe puts recipes/ on it
+        with pytest.raises(SystemExit) as exit_:
+            runpy.run_path(str(RECIPES / "adam_ars.py"), run_name="__main__")
+    assert exit_.value.code == 0
+    assert same(results(tmp_path / "recipe"), local), "the recipe on Ray differs from the local run"
 
 
 def test_a_worker_killed_mid_epoch_is_replaced_and_the_epoch_is_unchanged(ray_local):
