@@ -19,7 +19,9 @@ env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resum
 
 ``--ray`` runs the rollouts on a Ray cluster (a private one on this machine without an
 address): ARS's population split over ``--workers`` actors, the same run bit for bit; PPO's
-episodes by TorchRL's RayCollector. A resumed run may use other workers (docs/scale-out.md).
+episodes by TorchRL's RayCollector. A resumed ARS run may use other workers and stays the
+same run; PPO's draws depend on the worker count, so resume it with the same --workers
+(docs/scale-out.md).
 """
 
 from __future__ import annotations
