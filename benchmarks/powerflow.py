@@ -3,6 +3,7 @@
     python benchmarks/powerflow.py                          # the docs/performance.md table
     python benchmarks/powerflow.py --feeders ieee37 --batch 256 --profile
     python benchmarks/powerflow.py --parts ars              # only the Adam-ARS epoch
+    python benchmarks/powerflow.py --parts env --solver dense sparse --reps 2   # IEEE 8500 env
 
 Workload (the same injections for both backends): by default *recorded* from the
 environment -- an oscillation-attack training batch of ``B`` scenarios (random profile
@@ -24,7 +25,8 @@ directions, so 16 episodes of 700 s + 50 s warm-up as one batch) on the torch an
 OpenDSS backend (round-robin, best of ``--reps``) and splits each into the power flow and the
 rest of the simulator.
 
-``--device cuda`` runs the torch backend on a GPU (when one is present); ``--dtype float32``
+``--solver dense sparse`` measures both torch solvers side by side (default ``auto``: sparse on
+IEEE 8500, dense on the others, see docs/powerflow.md). ``--device cuda`` runs the torch backend on a GPU (when one is present); ``--dtype float32``
 runs its iteration in complex64.
 """
 
@@ -126,7 +128,7 @@ def sync(device):
 
 def part_table(args) -> None:
     print(f"load average at start {os.getloadavg()[0]:.2f}; torch threads {torch.get_num_threads()}")
-    header = (f"{'feeder':<9}{'B':>6}{'OpenDSS sim s/s':>17}{'torch sim s/s':>15}{'ratio':>8}"
+    header = (f"{'feeder, solver':<18}{'B':>6}{'OpenDSS sim s/s':>17}{'torch sim s/s':>15}{'ratio':>8}"
               f"{'torch it/solve':>16}{'torch ms/solve':>16}")
     print(header)
     chunk = max(1, args.seconds // args.rounds)
@@ -136,32 +138,40 @@ def part_table(args) -> None:
             n_dss = min(b, args.opendss_cap)
             make = recorded_workload if args.workload == "recorded" else synthetic_workload
             steps, taps = make(f, b, args.warmup + chunk * args.rounds)
-            tb = TorchBackend(f, b, device=args.device, tolerance=args.tolerance, dtype=args.dtype)
+            torch_runs = {}
+            for solver in args.solver:
+                tb = TorchBackend(f, b, device=args.device, tolerance=args.tolerance, dtype=args.dtype,
+                                  solver=solver)
+                if taps is not None:
+                    tb.set_taps(torch.arange(b), taps)
+                torch_runs[tb.solver] = Runner(tb, [tuple(x.to(args.device) for x in s) for s in steps], args.warmup)
             ob = OpenDSSBackend(f, n_dss, tolerance=args.tolerance)
             if taps is not None:
-                tb.set_taps(torch.arange(b), taps)
                 ob.set_taps(torch.arange(n_dss), taps[:n_dss])
-            torch_run = Runner(tb, [tuple(x.to(args.device) for x in s) for s in steps], args.warmup)
             dss_run = Runner(ob, [tuple(x[:n_dss] for x in s) for s in steps], args.warmup)
-            # Round-robin chunks, so that both backends see the same machine load; the
+            # Round-robin chunks, so that every backend sees the same machine load; the
             # median chunk of each counts.
-            times_t, times_d = [], []
+            times = {k: [] for k in [*torch_runs, "opendss"]}
             for _ in range(args.rounds):
-                times_t.append(torch_run.chunk(chunk, args.device))
-                times_d.append(dss_run.chunk(chunk, "cpu"))
-            for run in (torch_run, dss_run):
+                for k, run in torch_runs.items():
+                    times[k].append(run.chunk(chunk, args.device))
+                times["opendss"].append(dss_run.chunk(chunk, "cpu"))
+            for run in (*torch_runs.values(), dss_run):
                 if not run.ok:
                     print(f"    warning: {run.backend.name} reported non-converged scenarios")
-            wall_t, wall_d = float(np.median(times_t)), float(np.median(times_d))
-            sim_t, sim_d = b * chunk / wall_t, n_dss * chunk / wall_d
-            iters = float(np.mean(torch_run.iters[args.warmup :]))
+            wall_d = float(np.median(times["opendss"]))
+            sim_d = n_dss * chunk / wall_d
             note = f"  (OpenDSS measured at B={n_dss})" if n_dss < b else ""
-            print(f"{name:<9}{b:>6}{sim_d:>17.0f}{sim_t:>15.0f}{sim_t / sim_d:>8.1f}"
-                  f"{iters:>16.1f}{1e3 * wall_t / chunk:>16.3f}{note}", flush=True)
-            if args.profile:
-                profile(torch_run.backend, torch_run.steps[-5:], name, b)
+            for solver, run in torch_runs.items():
+                wall_t = float(np.median(times[solver]))
+                sim_t = b * chunk / wall_t
+                iters = float(np.mean(run.iters[args.warmup :]))
+                print(f"{name + ' ' + solver:<18}{b:>6}{sim_d:>17.0f}{sim_t:>15.0f}{sim_t / sim_d:>8.1f}"
+                      f"{iters:>16.1f}{1e3 * wall_t / chunk:>16.3f}{note}", flush=True)
+                if args.profile:
+                    profile(run.backend, run.steps[-5:], name, b)
             dss_run.backend.close()
-            del torch_run, dss_run
+            del torch_runs, dss_run
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 
 
@@ -215,9 +225,37 @@ def part_ars(args) -> None:
           f"(load average {os.getloadavg()[0]:.2f})")
 
 
+def part_env(args) -> None:
+    """IEEE 8500 through the whole environment: wall seconds per simulated second of a
+    ``B``-row oscillation batch (10 s warm-up, then the attack from 20 s, 60 s), the OpenDSS
+    backend and each torch solver, round-robin over ``--reps`` rounds (median)."""
+    from derbench import make_env
+
+    b = args.ieee8500_batch or 32
+    settings = {"opendss": dict(backend="opendss")}
+    for solver in args.solver:
+        settings[f"torch {solver}"] = dict(backend="torch", extra={"solver": solver})
+    envs = {k: make_env(feeder="ieee8500", task="oscillation", batch_size=(b,), seed=0, warmup_s=10,
+                        episode_s=60, attack_start_s=20, attack_share=0.3, **kw) for k, kw in settings.items()}
+    times = {k: [] for k in envs}
+    action = torch.zeros(b, 3)
+    for _ in range(args.reps):
+        for k, env in envs.items():
+            t = time.perf_counter()
+            td = env.reset()
+            while not bool(td["done"].all()):
+                td = env.step(td.set("action", action))["next"]
+            times[k].append(time.perf_counter() - t)
+    ref = float(np.median(times["opendss"]))
+    print(f"IEEE 8500 env, B={b}, 70 simulated s per row (load average {os.getloadavg()[0]:.2f})")
+    for k, ts in times.items():
+        med = float(np.median(ts))
+        print(f"  {k:<16} {med / 70:.3f} s per simulated second   OpenDSS / this {ref / med:.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--parts", nargs="+", default=["table", "ars"], choices=["table", "ars"])
+    ap.add_argument("--parts", nargs="+", default=["table", "ars"], choices=["table", "ars", "env"])
     ap.add_argument("--feeders", nargs="+", default=["ieee37", "ieee123"])
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 32, 256, 1024])
     ap.add_argument("--ieee8500-batch", type=int, default=32, help="B of the IEEE 8500 row (0: none)")
@@ -229,6 +267,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--workload", default="recorded", choices=["recorded", "synthetic"])
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="torch backend precision")
+    ap.add_argument("--solver", nargs="+", default=["auto"], choices=["auto", "dense", "sparse"],
+                    help="torch backend solvers, each measured in the same round-robin")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
@@ -243,6 +283,8 @@ def main() -> None:
             part_table(big)
     if "ars" in args.parts:
         part_ars(args)
+    if "env" in args.parts:
+        part_env(args)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,12 @@ A row whose step grows twice in a row (the map is not contracting there) or whos
 changing region (hopping across a load-model edge) is damped, ``U <- U + beta (G(U) - U)``:
 ``beta`` is halved, down to 1/8, and doubled back after ``UNDAMP_AFTER`` calm steps in a row.
 Rows that were never damped take the undamped iterate bit for bit.
+
+Hops are counted per row (the dense solver: from the ``HOP_AFTER``-th iterate at which any of
+the row's loads changed region) or, with ``per_branch``, per load branch (the sparse solver:
+from the ``HOP_AFTER``-th change of one branch). On IEEE 8500 thousands of loads each
+cross an edge once or a few times in a solve, which the per-row count took for hopping: it
+damped 60-90 % of the iterations and raised them from ~15 to 16-58 per solve.
 """
 
 from __future__ import annotations
@@ -20,8 +26,8 @@ UNDAMP_AFTER = 16  # steps in a row without growth that undo one halving
 class Damping:
     """Per-row damping factors of the fixed-point iteration (allocated when first needed)."""
 
-    def __init__(self, b: int, dtype, device):
-        self.b, self.dtype, self.device = b, dtype, device
+    def __init__(self, b: int, dtype, device, *, per_branch: bool = False):
+        self.b, self.dtype, self.device, self.per_branch = b, dtype, device, per_branch
         self.beta = self.calm = self.n_grow = self.n_refresh = None
 
     def mix(self, u, step, new):
@@ -35,9 +41,10 @@ class Damping:
             self.calm = torch.zeros(self.b, dtype=torch.long, device=self.device)
         self.beta = torch.where(rows.unsqueeze(1), (self.beta * 0.5).clamp_min(0.125), self.beta)
 
-    def update(self, grow, refreshed) -> None:
+    def update(self, grow, refreshed, branches=None) -> None:
         """``grow``: rows whose step grew (None: none); ``refreshed``: rows whose loads changed
-        region at this iterate (None: none)."""
+        region at this iterate (None: none); ``branches``: which branches of each row did
+        (``[b, Nb]``, used with ``per_branch``)."""
         if grow is not None:
             self.n_grow = grow.long() if self.n_grow is None else torch.where(grow, self.n_grow + 1, 0)
             hit = self.n_grow >= DAMP_AFTER
@@ -46,7 +53,13 @@ class Damping:
                 self.n_grow = torch.where(hit, 0, self.n_grow)
         else:
             self.n_grow = None
-        if refreshed is not None:  # loads that keep changing region hop across an edge
+        if refreshed is not None and self.per_branch:  # one load that keeps changing region
+            r = branches.to(torch.uint8)
+            self.n_refresh = r if self.n_refresh is None else self.n_refresh + r
+            hop = ((self.n_refresh >= HOP_AFTER) & branches).any(-1)
+            if bool(hop.any()):
+                self._halve(hop)
+        elif refreshed is not None:  # loads that keep changing region hop across an edge
             r = refreshed.long()
             self.n_refresh = r if self.n_refresh is None else self.n_refresh + r
             hop = refreshed & (self.n_refresh >= HOP_AFTER)

@@ -26,36 +26,70 @@ instead: IEEE 37's near-ideal regulator (XHL 0.01 %) makes the Woodbury system t
 ill-conditioned (condition ~1e12, errors up to 2e-6 pu). Each row then carries its setting's
 ``Zb`` and ``X`` (``[n, Nb, Nb]``, ``[n, Nb, N]``; IEEE 37: Nb = 32) and iterates with a
 batched matrix product, so a row's bits never depend on the settings of the other rows.
+
+Large feeders (``solver="sparse"``, chosen by ``"auto"`` on the CPU from ``SPARSE_MIN_BRANCHES``
+load branches: IEEE 8500) skip the dense ``Zb`` and ``X``: every iteration solves the sparse
+factors of ``Y + D^T diag(y_ref) D`` for all rows, ``y_ref`` being the loads' base-case
+admittances, so the iteration carries only each load's deviation from them (as OpenDSS does
+with its loads' nominal admittances), and the node voltages come from the last solve.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
 from derbench.grid.loadmodels import LoadModels
-from derbench.grid.ybus import NetworkExtractor, reduce_network, tap_update
+from derbench.grid.ybus import NetworkExtractor, reduce_network, reference_admittances, tap_update
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
+SOLVERS = ("auto", "dense", "sparse")
+SPARSE_MIN_BRANCHES = 500  # "auto" factorises feeders with at least this many load branches
 
 
 class _Network:
-    """The default tap setting's branch-space model on the backend's device."""
+    """The default tap setting's branch-space model on the backend's device.
 
-    def __init__(self, reduced, *, device, cdtype):
+    Dense: ``-Zb^T`` and ``X^T`` as matrices. Sparse: the factors of ``Y`` (with the reference
+    branch admittances folded in) and the sparse ``D``; every product ``Zb J`` and ``X J`` is
+    then one pair of triangular solves for all rows (SciPy's SuperLU, on the CPU)."""
+
+    def __init__(self, reduced, loads, *, device, cdtype):
         c = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).to(cdtype).contiguous()  # noqa: E731
         self.reduced = reduced
         self.v0_64 = torch.as_tensor(reduced.v0, dtype=torch.complex128, device=device)
         self.u0 = c(reduced.u0)
-        self.neg_zbt = c(-reduced.zb.T)  # U = U0 + J @ neg_zbt (row vectors)
-        self.xt = c(reduced.xt)  # V = V0 - J @ xt
+        self.sparse = reduced.lu is not None
         # The tap corrections stay in complex128: K holds the regulators' large admittances and
         # P K Q J is a small difference of large terms that complex64 would blur.
         c128 = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).contiguous()  # noqa: E731
-        self.q_t, self.p_t, self.zs_t = c128(reduced.q.T), c128(reduced.p.T), c128(reduced.zs.T)
+        self.p_t, self.zs_t = c128(reduced.p.T), c128(reduced.zs.T)
+        if not self.sparse:
+            self.neg_zbt = c(-reduced.zb.T)  # U = U0 + J @ neg_zbt (row vectors)
+            self.xt = c(reduced.xt)  # V = V0 - J @ xt
+            self.q_t = c128(reduced.q.T)
+            self.y_ref = None
+            return
+        self.d = loads.incidence(len(reduced.v0))  # csr [Nb, n]
+        self.nodes = reduced.nodes
+        self.y_ref = None if reduced.y_ref is None else c(reduced.y_ref)
+
+    def solve(self, j: torch.Tensor) -> np.ndarray:
+        """``X J`` (sparse): ``[b, Nb]`` branch currents -> node voltage drops ``[n, b]``
+        (complex128, column per row: SuperLU's layout; ``.T`` is row-major)."""
+        return self.reduced.lu.solve(self.d.T @ j.detach().to(torch.complex128).numpy().T)
+
+    def branch_drops(self, x: np.ndarray, dtype) -> torch.Tensor:
+        """``D x``: node values ``[n, b]`` -> branch values ``[b, Nb]``."""
+        return torch.from_numpy(self.d @ x).T.to(dtype)
+
+    def at_nodes(self, x: np.ndarray) -> torch.Tensor:
+        """``x`` at the regulators' terminal nodes, ``[b, m]`` (``Q J`` when ``x = X J``)."""
+        return torch.from_numpy(x[self.nodes]).T
 
 
 class TorchBackend(PowerFlowBackend):
@@ -71,6 +105,11 @@ class TorchBackend(PowerFlowBackend):
             precision of the iteration (complex64 arithmetic); the node voltages are rebuilt
             on the float64 no-load voltages and returned as complex128. Use a tolerance of at
             least ``1e-6`` in float32.
+        solver: ``"dense"`` (the ``[b, Nb] x [Nb, Nb]`` products), ``"sparse"`` (one sparse
+            factorisation of the network with the loads' base-case admittances folded in,
+            solved for all rows at every iteration; CPU, fixed taps) or ``"auto"``: sparse on
+            the CPU for feeders with at least ``SPARSE_MIN_BRANCHES`` load branches and no
+            regulator under tap control, dense otherwise.
     """
 
     name = "torch"
@@ -84,6 +123,7 @@ class TorchBackend(PowerFlowBackend):
         tolerance: float = 1e-6,
         max_iterations: int = 100,
         dtype: torch.dtype | str = torch.float64,
+        solver: str = "auto",
     ):
         super().__init__(feeder, n)
         dtype = _DTYPES.get(dtype, dtype) if isinstance(dtype, str) else dtype
@@ -97,6 +137,16 @@ class TorchBackend(PowerFlowBackend):
                 "(its rounding noise is ~1e-7): use tolerance >= 1e-6 or float64"
             )
         self.device = dev = torch.device(device)
+        control = feeder.regulator_control is not None
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if solver == "sparse" and dev.type != "cpu":
+            raise ValueError(f"solver='sparse' runs on the CPU (SciPy's SuperLU), not on {dev}: use solver='dense'")
+        if solver == "sparse" and control:
+            raise ValueError(
+                f"feeder {feeder.name}: solver='sparse' does not support a regulator under tap control "
+                "(one factorisation per tap setting and row); use solver='dense'"
+            )
         self.dtype, self.cdtype = dtype, _COMPLEX[dtype]
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
         self.iterations = 0  # iterations of the last solve
@@ -105,9 +155,17 @@ class TorchBackend(PowerFlowBackend):
         self.loads = loads = ex.loads
         self.models = LoadModels(loads, device=dev, dtype=dtype)
         self.n_branches = loads.n_branches
+        if solver == "auto":
+            solver = "sparse" if dev.type == "cpu" and not control and self.n_branches >= SPARSE_MIN_BRANCHES else "dense"
+        self.solver = solver
         y, v0 = ex.network()
-        reduced = reduce_network(y, v0, loads, ex.regulator_nodes)
-        self._net = _Network(reduced, device=dev, cdtype=self.cdtype)
+        y_ref = None
+        if solver == "sparse":  # the base-case loads inside Y; the inverters' PV dummies at zero
+            kw = np.concatenate([feeder.load_kw, np.zeros(feeder.n_inverters)])
+            kvar = np.concatenate([feeder.load_kvar, np.zeros(feeder.n_inverters)])
+            y_ref = reference_admittances(loads, kw, kvar)
+        reduced = reduce_network(y, v0, loads, ex.regulator_nodes, dense=solver == "dense", y_ref=y_ref)
+        self._net = _Network(reduced, loads, device=dev, cdtype=self.cdtype)
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
         # Tap control: one exact network per setting, and each row's copy of its matrices.
@@ -150,7 +208,7 @@ class TorchBackend(PowerFlowBackend):
         if taps not in self._nets:
             y, v0 = self._extractor.network(taps)
             reduced = reduce_network(y, v0, self.loads, self._extractor.regulator_nodes)
-            self._nets[taps] = _Network(reduced, device=self.device, cdtype=self.cdtype)
+            self._nets[taps] = _Network(reduced, self.loads, device=self.device, cdtype=self.cdtype)
         return self._nets[taps]
 
     def set_taps(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
@@ -224,12 +282,15 @@ class TorchBackend(PowerFlowBackend):
         else:
             u0, v0 = net.u0, net.v0_64
         ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt)
-        if xt is None:
-            drop = j @ net.xt
+        if net.sparse:
+            x = net.solve(j)
+            drop = torch.from_numpy(x).T
+            if k_t is not None:
+                drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
         else:
-            drop = torch.bmm(j.unsqueeze(1), xt).squeeze(1)
-        if k_t is not None:
-            drop = drop - self._tap_term(j, k_t, net.zs_t)
+            drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
+            if k_t is not None:
+                drop = drop - self._tap_term(self._qj(j), k_t, net.zs_t).to(drop.dtype)
         v = v0 - drop.to(torch.complex128)
         converged = torch.ones(self.n, dtype=torch.bool, device=dev)
         if whole and bool(ok.all()):
@@ -275,8 +336,9 @@ class TorchBackend(PowerFlowBackend):
             st["zbt"] = zbt
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
+        qj = None
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
-        damp = Damping(b, self.dtype, self.device)
+        damp = Damping(b, self.dtype, self.device, per_branch=net.sparse)
         vm2 = (u * u.conj()).real
         stale = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])
         changed = bool(stale.any())
@@ -289,12 +351,18 @@ class TorchBackend(PowerFlowBackend):
             inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
             y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
             j = torch.complex(y[:, 0], y[:, 1]) * u
-            if zbt is None:
+            if net.sparse:  # U0 - D Z D^T J by one solve; Q J = (Z D^T J)[N]
+                if net.y_ref is not None:
+                    j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
+                x = net.solve(j)
+                new = st.get("u0", net.u0) - net.branch_drops(x, u.dtype)
+                qj = net.at_nodes(x) if k_t is not None else None
+            elif zbt is None:
                 new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
             else:
                 new = st["u0"] + torch.bmm(j.unsqueeze(1), st["zbt"]).squeeze(1)
             if k_t is not None:  # + P K Q J, row-wise
-                new = new + self._tap_term(j, st["k_t"], net.p_t)
+                new = new + self._tap_term(self._qj(j) if qj is None else qj, st["k_t"], net.p_t).to(new.dtype)
             step = new - u
             err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
             done, grow = err2 <= tol2, err2 > prev
@@ -312,7 +380,7 @@ class TorchBackend(PowerFlowBackend):
                 changed = True
                 if any_grow:
                     grow = grow & ~stale
-            damp.update(grow if any_grow else None, stale)
+            damp.update(grow if any_grow else None, stale, stale_at if any_stale else None)
             if not any_done:
                 if it % 8 == 0 and not bool(torch.isfinite(err2).any()):
                     break  # every row diverged
@@ -359,10 +427,14 @@ class TorchBackend(PowerFlowBackend):
         out[0][hit] = acc[0][rows]
         out[1][hit], out[2][hit] = acc[1][rows], acc[2][rows]
 
-    def _tap_term(self, j, k_t, right):
-        """``((J Q^T) K^T) right`` per row, in complex128 (see ``_Network``)."""
-        kq = torch.bmm((j.to(torch.complex128) @ self._net.q_t).unsqueeze(1), k_t).squeeze(1)
-        return (kq @ right).to(j.dtype)
+    def _qj(self, j):
+        """``Q J`` per row (dense), in complex128 (see ``_Network``)."""
+        return j.to(torch.complex128) @ self._net.q_t
+
+    @staticmethod
+    def _tap_term(qj, k_t, right):
+        """``((Q J)^T K^T) right`` per row, in complex128 (see ``_Network``)."""
+        return torch.bmm(qj.unsqueeze(1), k_t).squeeze(1) @ right
 
     def _refresh(self, st, stale, vm2) -> None:
         """Re-read the tables (and coefficients) of the ``stale`` (scenario, branch) entries at

@@ -18,6 +18,11 @@ the compiled OpenDSS circuit:
   ``X = Y^-1 D^T`` (one sparse LU, one solve per branch), the branch impedance matrix
   ``Zb = D X``, the no-load branch voltages ``U0 = D V0``, and ``X^T`` to rebuild every node
   voltage from the branch currents: ``V = V0 - X J``;
+* the same reduction without the dense ``X`` and ``Zb`` for large feeders (``dense=False``):
+  the factors of ``Y`` are kept and the torch backend solves ``Y x = D^T J`` with them at every
+  iteration instead; optionally with fixed reference admittances of the load branches folded
+  into ``Y`` (``Y + D^T diag(y_ref) D``, as OpenDSS folds its loads' nominal admittances into its
+  system matrix), so that the iteration only carries each load's deviation from them;
 * :func:`tap_update` — a regulator tap setting other than the default as an exact low-rank
   (Woodbury) correction of the default network: a tap move changes ``Y`` only on the
   regulators' terminal nodes ``N`` (``Y' = Y + S dY S^T``, ``S`` selecting ``N``), so
@@ -224,14 +229,16 @@ class ReducedNetwork:
     y: sp.csc_matrix  # [n, n] network admittance (the reference of the tap updates' dY)
     i_src: np.ndarray  # [n] the source's Norton injection, Y V0
     u0: np.ndarray  # [Nb] no-load branch voltages D V0
-    zb: np.ndarray  # [Nb, Nb] branch impedance matrix D Z D^T
-    xt: np.ndarray  # [Nb, n] X^T: node voltage drop per unit branch current
+    zb: np.ndarray | None  # [Nb, Nb] branch impedance matrix D Z D^T (None: not dense)
+    xt: np.ndarray | None  # [Nb, n] X^T: node voltage drop per unit branch current
     v0: np.ndarray  # [n] no-load node voltages Z I_src
     nodes: np.ndarray  # [m] N
     p: np.ndarray  # [Nb, m] D Z S
-    q: np.ndarray  # [m, Nb] S^T Z D^T = X[N]
+    q: np.ndarray | None  # [m, Nb] S^T Z D^T = X[N]
     zs: np.ndarray  # [n, m] Z S
     szs: np.ndarray  # [m, m] S^T Z S
+    lu: spla.SuperLU | None = None  # the factors of Y (kept when not dense)
+    y_ref: np.ndarray | None = None  # [Nb] reference branch admittances folded into y (or None)
 
 
 @dataclass(frozen=True)
@@ -251,35 +258,67 @@ def _d_rows(loads: LoadTable, a: np.ndarray) -> np.ndarray:
     return out
 
 
-def reduce_network(y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, nodes=()) -> ReducedNetwork:
+def with_branches(y: sp.csc_matrix, loads: LoadTable, y_ref: np.ndarray | None) -> sp.csc_matrix:
+    """``Y + D^T diag(y_ref) D``: the branch admittances ``y_ref`` (``[Nb]``) inside the network."""
+    if y_ref is None:
+        return y
+    d = loads.incidence(y.shape[0])
+    return (y + d.T @ sp.diags(y_ref) @ d).tocsc()
+
+
+def reference_admittances(loads: LoadTable, kw: np.ndarray, kvar: np.ndarray) -> np.ndarray:
+    """``[Nb]`` siemens: what every load branch draws at its base voltage for the element
+    powers ``kw``, ``kvar`` (``[loads..., inverters...]``), ``conj(S) / V_base^2`` summed over the
+    elements on the branch (every OpenDSS load model draws its nominal power there)."""
+    s = loads.w_per_kw * (kw[loads.owner] - 1j * kvar[loads.owner])
+    y_ref = np.zeros(loads.n_branches, dtype=np.complex128)
+    np.add.at(y_ref, loads.branch, s / loads.v_base**2)
+    return y_ref
+
+
+def reduce_network(
+    y: sp.csc_matrix, v0: np.ndarray, loads: LoadTable, nodes=(), *, dense: bool = True,
+    y_ref: np.ndarray | None = None,
+) -> ReducedNetwork:
     """Factorise ``Y`` once and reduce it to the load branches and the regulator nodes.
 
     ``v0`` (OpenDSS's no-load solution) only fixes the source injection ``I_src = Y v0``;
-    the no-load voltages are then re-solved with the same factors as everything else."""
+    the no-load voltages are then re-solved with the same factors as everything else.
+    ``dense=False`` keeps the factors instead of ``X`` and ``Zb`` (no ``[Nb, n]`` solve);
+    ``y_ref`` (``[Nb]``, siemens) are branch admittances folded into ``Y`` before factorising
+    (:func:`with_branches`): ``V0``, ``U0`` and every product then belong to that network."""
     n, nb = y.shape[0], loads.n_branches
     nodes = np.asarray(nodes, dtype=np.int64)
     d = loads.incidence(n)
     y = y.tocsc()
     i_src = y @ v0
     i_src[np.abs(i_src) < 1e-9 * np.abs(i_src).max()] = 0.0  # (rounding at non-source nodes)
+    y = with_branches(y, loads, y_ref)
     s = sp.csr_matrix((np.ones(len(nodes)), (nodes, np.arange(len(nodes)))), shape=(n, len(nodes)))
-    rhs = sp.hstack([d.T, s, sp.csc_matrix(i_src[:, None])]).tocsc()
-    lu = spla.splu(y, permc_spec="MMD_AT_PLUS_A")  # Y's pattern is symmetric
+    rhs = sp.hstack(([d.T] if dense else []) + [s, sp.csc_matrix(i_src[:, None])]).tocsc()
+    # Y's pattern is symmetric. Kept factors prefer the diagonal (SuperLU's symmetric mode):
+    # less fill (IEEE 8500: 58 800 entries in L + U instead of 63 100) and ~20 % faster solves.
+    opts = {} if dense else {"diag_pivot_thresh": 0.1, "options": {"SymmetricMode": True}}
+    lu = spla.splu(y, permc_spec="MMD_AT_PLUS_A", **opts)
     sol_t = np.empty((rhs.shape[1], n), dtype=np.complex128)  # (Z [D^T S I_src])^T
     for k in range(0, rhs.shape[1], 16):  # SuperLU is fastest on small Fortran blocks
         block = np.asfortranarray(rhs[:, k : k + 16].toarray(), dtype=np.complex128)
         sol_t[k : k + 16] = lu.solve(block).T
-    xt, zs_t, v0 = sol_t[:nb], sol_t[nb:-1], sol_t[-1].copy()
+    k = nb if dense else 0
+    xt, zs_t, v0 = (sol_t[:nb] if dense else None), sol_t[k:-1], sol_t[-1].copy()
     return ReducedNetwork(
-        y=y, i_src=i_src, u0=_d_rows(loads, v0), zb=_d_rows(loads, xt.T), xt=xt, v0=v0, nodes=nodes, p=_d_rows(loads, zs_t.T), q=np.ascontiguousarray(xt[:, nodes].T),
-        zs=zs_t.T, szs=zs_t[:, nodes].T.copy(),
+        y=y, i_src=i_src, u0=_d_rows(loads, v0), zb=_d_rows(loads, xt.T) if dense else None, xt=xt, v0=v0,
+        nodes=nodes, p=_d_rows(loads, zs_t.T), q=np.ascontiguousarray(xt[:, nodes].T) if dense else None,
+        zs=zs_t.T, szs=zs_t[:, nodes].T.copy(), lu=None if dense else lu, y_ref=y_ref,
     )
 
 
 def tap_update(base: ReducedNetwork, y: sp.csc_matrix, loads: LoadTable) -> TapUpdate:
     """The tap setting whose network admittance OpenDSS gave as ``y``, as a correction of
     ``base``: ``dY = y - base.y`` must live on the regulator nodes; ``K`` and the new
-    ``V0' = V0 - (Z S) K V0[N]`` follow from the Woodbury identity."""
+    ``V0' = V0 - (Z S) K V0[N]`` follow from the Woodbury identity. (``base``'s reference
+    branch admittances, if any, are added to ``y`` first.)"""
+    y = with_branches(y.tocsc(), loads, base.y_ref)
     dy = (y - base.y).tocoo()
     inside = np.isin(dy.row, base.nodes) & np.isin(dy.col, base.nodes)
     if np.any(np.abs(dy.data[~inside]) > 1e-12 * np.abs(base.y.data).max()):

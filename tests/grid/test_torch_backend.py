@@ -28,6 +28,7 @@ from derbench.grid.opendss import OpenDSSBackend
 from derbench.grid.torch_backend import TorchBackend
 
 FEEDERS = ("ieee13", "ieee37", "ieee123")
+SOLVERS = ("dense", "sparse")
 TIGHT = dict(tolerance=1e-10, max_iterations=500)
 V_TOL, ANGLE_TOL = 1e-6, 1e-5  # pu, rad
 
@@ -73,6 +74,12 @@ def opendss_solve(feeder, inputs, taps=None):
         v.append(vr[0])
         ok.append(bool(cr[0]))
     return torch.stack(v), torch.tensor(ok), ob
+
+
+def feeder_for(name: str, solver: str):
+    """The feeder as the tests use it; IEEE 37's tap-controlled regulator at fixed taps for the
+    sparse solver (which does not support tap control)."""
+    return load_feeder(name, regulator="fixed" if solver == "sparse" else None)
 
 
 def voltage_errors(feeder, v, v_ref):
@@ -172,18 +179,19 @@ def test_load_currents_match_opendss_element_currents(name):
 
 
 # -- node voltages -------------------------------------------------------------------------
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("name", FEEDERS)
-def test_node_voltages_match_opendss_on_200_operating_points(name):
-    f = load_feeder(name)
+def test_node_voltages_match_opendss_on_200_operating_points(name, solver):
+    f = feeder_for(name, solver)
     inputs = operating_points(f, 200, seed=1)
-    tb = TorchBackend(f, 200, **TIGHT)
+    tb = TorchBackend(f, 200, solver=solver, **TIGHT)
     vt, ct = tb.solve(*inputs)
     vo, co, _ = opendss_solve(f, inputs)
     summary = check_against_opendss(f, tb, inputs, vt, ct, vo, co, name)
     regions = regions_of(tb, vo)
     near = int((np.abs(regions[:, None] - 2) > 0).any(axis=(1, 2)).sum())
     vm = vo.abs() / node_base(f)
-    print(f"\n{name}: 200 points, |V| {float(vm.min()):.3f}..{float(vm.max()):.3f} pu, "
+    print(f"\n{name} ({solver}): 200 points, |V| {float(vm.min()):.3f}..{float(vm.max()):.3f} pu, "
           f"{near} with loads outside [vminpu, vmaxpu]; max |dV| {summary['max_dv_pu']:.2e} pu, "
           f"max d(angle) {summary['max_angle_rad']:.2e} rad; two-solution points "
           f"{summary['two_root_points']}")
@@ -191,10 +199,11 @@ def test_node_voltages_match_opendss_on_200_operating_points(name):
     assert near >= 20  # the limits are exercised
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("name", FEEDERS)
-def test_regulator_tap_moves_match_opendss(name):
+def test_regulator_tap_moves_match_opendss(name, solver):
     """Scenarios with their own tap positions (the low-rank update) in one batch."""
-    f = load_feeder(name)
+    f = feeder_for(name, solver)
     n = 24
     inputs = operating_points(f, n, seed=5)
     default = torch.tensor([r.tap for r in f.regulators])
@@ -203,7 +212,7 @@ def test_regulator_tap_moves_match_opendss(name):
         torch.rand(n, len(default), generator=gen) < 0.6
     )
     taps[0] = default
-    tb = TorchBackend(f, n, **TIGHT)
+    tb = TorchBackend(f, n, solver=solver, **TIGHT)
     tb.set_taps(torch.arange(n), taps)
     vt, ct = tb.solve(*inputs)
     vo, co, _ = opendss_solve(f, inputs, taps=taps)
@@ -213,19 +222,20 @@ def test_regulator_tap_moves_match_opendss(name):
     # Back to the default taps: the rows solve as a fresh default backend does.
     tb.set_taps(torch.arange(n), default.expand(n, -1))
     v_back, _ = tb.solve(*inputs)
-    v_ref, _ = TorchBackend(f, n, **TIGHT).solve(*inputs)
+    v_ref, _ = TorchBackend(f, n, solver=solver, **TIGHT).solve(*inputs)
     assert float(voltage_errors(f, v_back, v_ref)[0].max()) <= V_TOL
 
 
 # -- convergence semantics -----------------------------------------------------------------
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("name", FEEDERS)
-def test_bad_states_are_flagged_per_row(name):
+def test_bad_states_are_flagged_per_row(name, solver):
     """Rows that cannot be solved (loads x100, x1000; PV injecting 30 x its rating) report
     non-converged and keep their last voltages; the other rows are unaffected. OpenDSS gives
     the same verdicts. (Loads x10 is not used: under OpenDSS's load models every load is an
     impedance below 0.5 pu, so a solution exists, and the damped torch iteration finds it on
     some feeders and points where OpenDSS's own iteration gives up.)"""
-    f = load_feeder(name)
+    f = feeder_for(name, solver)
     kw, kvar, pkw, pkvar = operating_points(f, 5, seed=7)
     kw[1], kvar[1] = kw[1] * 100, kvar[1] * 100
     kw[3], kvar[3] = kw[3] * 1000, kvar[3] * 1000
@@ -233,14 +243,14 @@ def test_bad_states_are_flagged_per_row(name):
     pkw[4], pkvar[4] = -30 * peak, 0.0
     kw[4], kvar[4] = 0.2 * kw[4], 0.2 * kvar[4]
     inputs = (kw, kvar, pkw, pkvar)
-    tb = TorchBackend(f, 5, tolerance=1e-9, max_iterations=100)
+    tb = TorchBackend(f, 5, tolerance=1e-9, max_iterations=100, solver=solver)
     v_before = tb.solve(*(x.clone() for x in operating_points(f, 5, seed=8)))[0]
     v, ok = tb.solve(*inputs)
     expect = torch.tensor([True, False, True, False, False])
     assert ok.tolist() == expect.tolist()
     assert torch.equal(v[~expect], v_before[~expect])  # failed rows keep their last voltages
     good = expect.nonzero().flatten()
-    alone = TorchBackend(f, len(good), tolerance=1e-9, max_iterations=100)
+    alone = TorchBackend(f, len(good), tolerance=1e-9, max_iterations=100, solver=solver)
     alone.warm_start(v_before[good])
     v_alone, ok_alone = alone.solve(*(x[good] for x in inputs))
     assert bool(ok_alone.all())
@@ -271,14 +281,15 @@ def test_rows_not_asked_for_keep_their_voltages():
     assert float(voltage_errors(f, v1[rows], ref[rows])[0].max()) <= 1e-8
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("name", ["ieee37", "ieee123"])
-def test_float32_accuracy(name):
+def test_float32_accuracy(name, solver):
     """complex64 iteration on the float64 no-load voltages: ~1e-7 pu at tolerance 1e-6."""
-    f = load_feeder(name)
+    f = feeder_for(name, solver)
     inputs = operating_points(f, 100, seed=4)
-    ref, _ = TorchBackend(f, 100, **TIGHT).solve(*inputs)
-    v32, ok = TorchBackend(f, 100, tolerance=1e-6, dtype="float32").solve(*inputs)
-    v64, _ = TorchBackend(f, 100, tolerance=1e-6).solve(*inputs)
+    ref, _ = TorchBackend(f, 100, solver=solver, **TIGHT).solve(*inputs)
+    v32, ok = TorchBackend(f, 100, tolerance=1e-6, dtype="float32", solver=solver).solve(*inputs)
+    v64, _ = TorchBackend(f, 100, tolerance=1e-6, solver=solver).solve(*inputs)
     e32, a32 = voltage_errors(f, v32, ref)
     e64, _ = voltage_errors(f, v64, ref)
     # Ignore two-solution points (see the module docstring): compare where float64 agrees.
@@ -290,8 +301,8 @@ def test_float32_accuracy(name):
     # With moved taps too (the low-rank tap terms are kept in complex128).
     taps = torch.tensor([r.tap for r in f.regulators]).expand(100, -1).clone()
     taps[::2, 0] += 2
-    t32 = TorchBackend(f, 100, tolerance=1e-6, dtype="float32")
-    t64 = TorchBackend(f, 100, **TIGHT)
+    t32 = TorchBackend(f, 100, tolerance=1e-6, dtype="float32", solver=solver)
+    t64 = TorchBackend(f, 100, solver=solver, **TIGHT)
     for tb in (t32, t64):
         tb.warm_start(ref)
         tb.set_taps(torch.arange(100), taps)
@@ -365,17 +376,35 @@ def test_cuda_matches_cpu():
 
 
 @pytest.mark.slow
-def test_ieee8500_node_voltages_match_opendss():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_ieee8500_node_voltages_match_opendss(solver):
     f = load_feeder("ieee8500")
     n = 16
     kw, kvar, pkw, pkvar = operating_points(f, n, seed=1)
     # Every 8500 load has an inverter of its own size: full PV everywhere drives the
     # secondaries to 1.8 pu (where OpenDSS stops converging); keep PV to a third of that.
     inputs = (kw, kvar, pkw / 3, pkvar / 3)
-    tb = TorchBackend(f, n, **TIGHT)
+    tb = TorchBackend(f, n, solver=solver, **TIGHT)
+    assert TorchBackend(f, 1).solver == "sparse"  # "auto" on a feeder this size
     vt, ct = tb.solve(*inputs)
     vo, co, _ = opendss_solve(f, inputs)
     summary = check_against_opendss(f, tb, inputs, vt, ct, vo, co, "ieee8500")
-    print(f"\nieee8500: {n} points, max |dV| {summary['max_dv_pu']:.2e} pu, "
+    print(f"\nieee8500 ({solver}): {n} points, max |dV| {summary['max_dv_pu']:.2e} pu, "
           f"max d(angle) {summary['max_angle_rad']:.2e} rad")
     assert summary["max_dv_pu"] <= V_TOL and summary["max_angle_rad"] <= ANGLE_TOL
+
+
+def test_solver_choice_and_bad_input():
+    """"auto" keeps the dense products on small feeders and under tap control; the sparse
+    solver refuses what it cannot do, before any work."""
+    f123 = load_feeder("ieee123")
+    assert TorchBackend(f123, 1).solver == "dense"  # 95 load branches
+    assert TorchBackend(f123, 1, solver="sparse").solver == "sparse"
+    with pytest.raises(ValueError, match="solver must be one of"):
+        TorchBackend(f123, 1, solver="klu")
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        TorchBackend(f123, 1, solver="sparse", device="cuda")
+    controlled = load_feeder("ieee37", regulator="control")
+    assert TorchBackend(controlled, 1).solver == "dense"
+    with pytest.raises(ValueError, match="tap control"):
+        TorchBackend(controlled, 1, solver="sparse")
