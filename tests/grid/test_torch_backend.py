@@ -314,8 +314,8 @@ def test_float32_accuracy(name, solver):
 
 
 # -- whole episodes through the environment ------------------------------------------------
-def run_episode(backend: str, task: str, seeds: torch.Tensor, **kw):
-    env = make_env(feeder="ieee37", task=task, batch_size=(len(seeds),), seed=0, backend=backend,
+def run_episode(backend: str, task: str, seeds: torch.Tensor, feeder: str = "ieee37", **kw):
+    env = make_env(feeder=feeder, task=task, batch_size=(len(seeds),), seed=0, backend=backend,
                    attack_share=0.3, scenarios="eval", record_seconds=True, **kw)
     vo, vi = [], []
     td = env.reset(TensorDict({"scenario_seed": seeds}, batch_size=[len(seeds)]))
@@ -408,3 +408,18 @@ def test_solver_choice_and_bad_input():
     assert TorchBackend(controlled, 1).solver == "dense"
     with pytest.raises(ValueError, match="tap control"):
         TorchBackend(controlled, 1, solver="sparse")
+
+
+@pytest.mark.slow
+def test_ieee8500_attacked_episode_matches_opendss():
+    """The sparse solver through the whole env: a short undefended IEEE 8500 imbalance episode
+    (smooth, so point by point) on both backends, two evaluation scenarios."""
+    seeds = torch.tensor([0, 3])
+    kw = dict(feeder="ieee8500", tolerance=1e-9, warmup_s=10, episode_s=40, attack_start_s=15)
+    vo_t, vi_t, _, env_t = run_episode("torch", "imbalance", seeds, **kw)
+    vo_d, vi_d, _, _ = run_episode("opendss", "imbalance", seeds, **kw)
+    assert env_t.sim.backend.solver == "sparse"
+    e_vo, e_vi = relative_trajectory_error(vo_t, vo_d), relative_trajectory_error(vi_t, vi_d)
+    print(f"\nieee8500 imbalance: {vo_t.shape[0]} s, peak VI {float(vi_d.max()):.4f}; max relative "
+          f"error VO {e_vo:.2e}, VI {e_vi:.2e}")
+    assert e_vo <= 1e-4 and e_vi <= 1e-4 and float(vi_d.max()) > 0
