@@ -31,7 +31,8 @@ Large feeders (``solver="sparse"``, chosen by ``"auto"`` on the CPU from ``SPARS
 load branches: IEEE 8500) skip the dense ``Zb`` and ``X``: every iteration solves the sparse
 factors of ``Y + D^T diag(y_ref) D`` for all rows, ``y_ref`` being the loads' base-case
 admittances, so the iteration carries only each load's deviation from them (as OpenDSS does
-with its loads' nominal admittances), and the node voltages come from the last solve.
+with its loads' nominal admittances); the node voltages are one more solve, of the accepted
+currents, instead of the ``[b, Nb] x [Nb, n]`` product.
 """
 
 from __future__ import annotations
@@ -336,7 +337,6 @@ class TorchBackend(PowerFlowBackend):
             st["zbt"] = zbt
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
-        qj = None
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
         damp = Damping(b, self.dtype, self.device, per_branch=net.sparse)
         vm2 = (u * u.conj()).real
@@ -356,13 +356,13 @@ class TorchBackend(PowerFlowBackend):
                     j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
                 x = net.solve(j)
                 new = st.get("u0", net.u0) - net.branch_drops(x, u.dtype)
-                qj = net.at_nodes(x) if k_t is not None else None
             elif zbt is None:
                 new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
             else:
                 new = st["u0"] + torch.bmm(j.unsqueeze(1), st["zbt"]).squeeze(1)
             if k_t is not None:  # + P K Q J, row-wise
-                new = new + self._tap_term(self._qj(j) if qj is None else qj, st["k_t"], net.p_t).to(new.dtype)
+                qj = net.at_nodes(x) if net.sparse else self._qj(j)
+                new = new + self._tap_term(qj, st["k_t"], net.p_t).to(new.dtype)
             step = new - u
             err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
             done, grow = err2 <= tol2, err2 > prev
