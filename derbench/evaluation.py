@@ -139,6 +139,7 @@ def evaluate(
         seed=seed, scenarios=env.cfg.scenarios, backend=env.backend_name,
         attack_start_s=env.cfg.attack_start_s, attack_end_s=env.cfg.attack_end_s,
         episode_s=env.cfg.episode_s, step_s=env.cfg.step_s, regulator=env.feeder.manifest.regulator,
+        deploy=env.cfg.deploy,
     )
     summary = summarise(eps)
     summary["wall_s"] = ro.wall_s

@@ -1,8 +1,9 @@
 """Write the feeder manifests ``feeders/<name>.toml`` from the upstream DSS files.
 
 Run once after changing the upstream data (``python feeders/make_manifests.py``); the
-manifests are committed. For every load of the circuit it lists one PV inverter and its
-phase. Regulators with an active RegControl are solved once with controls on, at a
+manifests are committed. For every load of the circuit it lists one PV inverter, its
+phase and its nearest three-phase bus (``node``, from the feeder graph,
+``derbench.grid.topology``; ``--nodes`` rewrites only these in the existing manifests). Regulators with an active RegControl are solved once with controls on, at a
 representative operating point — every PV producing ``PV_SHARE`` of its load's nominal kW,
 the derived profiles' mean sun — then their taps are frozen (``set ControlMode=OFF``) at the
 solved positions, which the manifest records. (Solved without PV, the IEEE 8500 regulators
@@ -12,6 +13,8 @@ boost by up to 10 % and the feeder goes beyond 1.2 pu once the PV is on.)
 from __future__ import annotations
 
 import re
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import opendssdirect
@@ -180,11 +183,42 @@ def manifest_text(name: str, spec: dict) -> str:
     return "\n".join(lines)
 
 
+def with_nodes(text: str, nodes: list[str]) -> str:
+    """``text`` with ``node = "..."`` after the phase of each ``[[inverters]]`` entry, in order."""
+    out, k, in_inverter = [], 0, False
+    for line in text.splitlines():
+        if line.startswith("["):
+            in_inverter = line.strip() == "[[inverters]]"
+        if in_inverter and line.startswith("node = "):
+            continue
+        out.append(line)
+        if in_inverter and line.startswith("phase = "):
+            out.append(f'node = "{nodes[k]}"')
+            k += 1
+    if k != len(nodes):
+        raise ValueError(f"{k} inverter entries for {len(nodes)} nodes")
+    return "\n".join(out) + ("\n" if text.endswith("\n") else "")
+
+
+def write_nodes(name: str) -> None:
+    """Rewrite the nearest three-phase nodes of ``feeders/<name>.toml`` from its feeder graph."""
+    from derbench.grid.feeder import Feeder
+    from derbench.grid.manifest import load_manifest
+
+    path = HERE / f"{name}.toml"
+    manifest = load_manifest(path)
+    bare = replace(manifest, inverters=tuple(replace(i, node=None) for i in manifest.inverters))
+    path.write_text(with_nodes(path.read_text(), Feeder(bare).inverter_node))
+    print(f"wrote the nearest three-phase nodes of feeders/{name}.toml")
+
+
 def main() -> None:
     for name, spec in FEEDERS.items():
-        text = manifest_text(name, spec)
-        (HERE / f"{name}.toml").write_text(text)
-        print(f"wrote feeders/{name}.toml ({text.count('[[inverters]]')} inverters)")
+        if "--nodes" not in sys.argv[1:]:
+            text = manifest_text(name, spec)
+            (HERE / f"{name}.toml").write_text(text)
+            print(f"wrote feeders/{name}.toml ({text.count('[[inverters]]')} inverters)")
+        write_nodes(name)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ __all__ = ["RunningNorm", "row_statistics"]
 @torch.no_grad()
 def row_statistics(x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Per-row ``(count [R], mean [R, d], m2 [R, d])`` (float64) of the states ``x[r][mask[r]]``
-    (``x`` ``[R, T, d]``, ``mask`` ``[R, T]``).
+    (``x`` ``[R, T, d]`` or ``[R, T, N, d]``, N agents per step, ``mask`` ``[R, T]``).
 
     Each row is reduced on its own, so its statistics do not depend on the rows beside it:
     merged in row order (:meth:`RunningNorm.merge_rows`) they are the same bits whichever
@@ -41,7 +41,7 @@ def row_statistics(x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     mean = torch.zeros(rows, dim, dtype=torch.float64)
     m2 = torch.zeros(rows, dim, dtype=torch.float64)
     for r in range(rows):
-        states = x[r][mask[r]].to(torch.float64)
+        states = x[r][mask[r]].reshape(-1, dim).to(torch.float64)
         if states.shape[0]:
             count[r] = states.shape[0]
             mean[r] = states.mean(0)

@@ -203,7 +203,8 @@ class PopulationPolicy(nn.Module):
     The normaliser and the squash of ``policy`` are shared by every member. Call
     :meth:`set_population` with a ``[P, n_params]`` matrix (row order: ``parameters()`` order,
     as :func:`torch.nn.utils.parameters_to_vector`) before ``forward``. An observation batch of
-    ``P * S`` rows is split member-major: rows ``p*S .. p*S + S - 1`` use member ``p``.
+    ``P * S`` rows is split member-major: rows ``p*S .. p*S + S - 1`` use member ``p``; a row
+    may hold several agents (``[P * S, N, obs_dim]``, deploy="local"), all of its member.
     """
 
     def __init__(self, policy: DeterministicPolicy) -> None:
@@ -236,9 +237,9 @@ class PopulationPolicy(nn.Module):
         if self.theta is None:
             raise RuntimeError("PopulationPolicy.set_population() was not called")
         pop = self.theta.shape[0]
-        if observation.ndim != 2 or observation.shape[0] % pop:
+        if observation.ndim < 2 or observation.shape[0] % pop:
             raise ValueError(
-                f"observation batch {tuple(observation.shape)} is not [P*S, obs_dim] with P={pop}"
+                f"observation batch {tuple(observation.shape)} is not [P*S, (N,) obs_dim] with P={pop}"
             )
         x = self.policy.normalizer(observation).reshape(pop, -1, observation.shape[-1])
         theta = self.theta.to(x.dtype)
@@ -256,4 +257,4 @@ class PopulationPolicy(nn.Module):
                 x = torch.baddbmm(bias, x, weight.transpose(1, 2))
             else:
                 x = torch.bmm(x, weight.transpose(1, 2))
-        return self.policy.squash(x.reshape(observation.shape[0], -1))
+        return self.policy.squash(x.reshape(*observation.shape[:-1], -1))

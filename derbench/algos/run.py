@@ -192,9 +192,11 @@ def ars_policy(cfg: ARSConfig, env: EnvBase) -> DeterministicPolicy:
     """The zero-initialised policy of ``cfg`` (the paper's ``theta = 0``) for ``env``'s
     observation size and action bounds."""
     spec = env.action_spec_unbatched
+    # deploy="local": one copy per inverter, each with one inverter's bounds (all alike)
+    low, high = (x.reshape(-1, spec.shape[-1])[0] for x in (spec.space.low, spec.space.high))
     arch = policy_arch(
         kind=cfg.policy, obs_dim=env.observation_spec["observation"].shape[-1],
-        action_low=spec.space.low, action_high=spec.space.high, hidden=cfg.hidden,
+        action_low=low, action_high=high, hidden=cfg.hidden,
         activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
     )
     return make_policy(arch, zero_init=True)

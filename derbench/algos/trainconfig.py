@@ -213,6 +213,11 @@ class PPOConfig(TrainConfig):
         super().__post_init__()
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
+        if self.env.get("deploy") == "local":
+            raise DerbenchError(
+                "env.deploy = 'local' trains with ARS / Adam-ARS (one shared linear or MLP policy per "
+                "inverter); PPO's critic and log-probabilities would need a multi-agent form"
+            )
 
 
 # ---------------------------------------------------------------------- checks

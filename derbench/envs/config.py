@@ -33,6 +33,8 @@ RANGES = {
     "n_train_windows": "[1, inf)",
     "load_scale": "[0, inf)",
     "pv_scale": "[0, inf)",
+    "eval_load_scale": "[0, inf)",
+    "eval_pv_scale": "[0, inf)",
     "tap_range": "[0, 16]",
     "load_level": "[0, inf)",
     "pv_level": "[0, inf)",
@@ -117,6 +119,11 @@ class EnvConfig:
     """Training range of the scenario's load scaling (evaluation: 1)."""
     pv_scale: tuple[float, float] = (0.9, 1.1)
     """Training range of the scenario's PV scaling (evaluation: 1)."""
+    eval_load_scale: float = 1.0
+    """Load scaling of the evaluation sets' scenarios ('eval', 'heldout'; the generalisation
+    suite's 'scaling' member sets values outside the training range ``load_scale``)."""
+    eval_pv_scale: float = 1.0
+    """PV scaling of the evaluation sets' scenarios ('eval', 'heldout')."""
     regulator: Literal["control", "fixed"] | None = None
     """'control': the manifest's regulator under time-mode tap control (PyCIGAR's IEEE 37
     regulator circuits, data/ieee37busdata_regulator_attack/ieee37{,_b,_c}.dss: a three-phase
@@ -152,6 +159,12 @@ class EnvConfig:
     oscillations; 0.3 (tau 3.3 s) gives the paper's Fig. 6 magnitude. See docs/model.md."""
     action_max: float = 0.1
     """Bound of the per-phase breakpoint offset (pu)."""
+    deploy: Literal["central", "local"] = "central"
+    """'central': one agent sees the feeder's worst VO / VI and sets one offset per phase for
+    every defending inverter (the paper). 'local': the deployed mode, one copy of the policy
+    per inverter on local measurements at its nearest three-phase node, each setting its own
+    offsets (observation ``[*B, N, 9]``, action ``[*B, N, 3]``, the feeder-wide reward; the
+    paper's future work, docs/model.md section "Deployed agents")."""
 
     # --- sensing and observers -------------------------------------------------------------
     monitor: Literal["ln", "ll"] | None = None

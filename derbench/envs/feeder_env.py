@@ -18,6 +18,15 @@ with w_j the share of inverters on phase j (an offset moves all 5 breakpoints: L
 L2 distance sqrt(5)|a|). ``reward_terms="indicator"``, the paper's eq. (rt) literally:
     r = -(s_u vi + s_y vo + s_a sum_phi 1[a_phi != a'_phi] + s_0 sum_phi |a_phi|
           + s_p mean_j (1 - p_j / p_j_max)^2)
+Deployed mode (``deploy="local"``): every inverter k runs the policy on its own observation,
+the same 9 features measured at its nearest three-phase node m(k) (``Feeder.inverter_node``):
+    [vo_m, vi_m / 0.1, q_avail_nom_k, a_k, 20 (v_m - 1)]
+with vo_m the max over the last ``vo_frames`` steps of the step mean of node m's VO (an
+observer of the kind ``vo_observer`` on the mean of its phase voltages), vi_m and v_m at the
+step's end, q_avail_nom_k the inverter's own and a_k its own offsets in force. The
+observation is ``[*B, N, 9]``, the action ``[*B, N, 3]`` (inverter k applies the offset of its
+phase), the reward the feeder's, with the action terms a device mean of each inverter's own
+(the central terms when every inverter acts alike).
 A step whose power flow fails ends the episode (truncated, ``info/converged`` False) and
 costs ``failure_penalty``; a reset whose power flow fails is done straight away and its
 first step costs the penalty. Diagnostics that are not part of the observation sit under
@@ -121,8 +130,13 @@ class FeederEnv(EnvBase):
             default_taps=tuple(r.tap for r in self.feeder.regulators),
             regulator_phases=len(rc.phases) if (rc := self.feeder.regulator_control) else 0,
         )
-        self._prev_action = torch.zeros(self.n, ACT_DIM, device=self.device)
+        self.local = self.cfg.deploy == "local"
+        self._agents = (self.sim.n_inv,) if self.local else ()  # the policy copies per scenario
+        self._prev_action = torch.zeros(self.n, *self._agents, ACT_DIM, device=self.device)
         self._vo_frames = torch.zeros(self.n, self.cfg.vo_frames, dtype=torch.float64, device=self.device)
+        if self.local:  # the VO frames of each inverter's node
+            m = len(self.sim.local_nodes)
+            self._local_frames = torch.zeros(self.n, m, self.cfg.vo_frames, dtype=torch.float64, device=self.device)
         self._reset_failed = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # charged next step
         self._make_specs()
         self._set_seed(seed)
@@ -147,13 +161,14 @@ class FeederEnv(EnvBase):
             sim_time=Unbounded(shape=B, dtype=torch.int64, device=dev),
             shape=B,
         )
+        A = self._agents
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(*B, OBS_DIM), **f32), info=info, shape=B
+            observation=Unbounded(shape=(*B, *A, OBS_DIM), **f32), info=info, shape=B
         )
         if self.record_seconds:
             self.observation_spec["seconds"] = self._seconds_spec()
         a = self.cfg.action_max
-        self.action_spec = Bounded(low=-a, high=a, shape=(*B, ACT_DIM), **f32)
+        self.action_spec = Bounded(low=-a, high=a, shape=(*B, *A, ACT_DIM), **f32)
         self.reward_spec = Unbounded(shape=(*B, 1), **f32)
         self.done_spec = Composite(
             done=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev),
@@ -207,6 +222,8 @@ class FeederEnv(EnvBase):
         self._reset_failed[rows] = self.sim.failed[rows]
         stats = self.sim.observe()
         self._vo_frames[rows] = self._vo_signal(stats)[rows].view(-1, 1)
+        if self.local:
+            self._local_frames[rows] = stats.local.vo_mean[rows].unsqueeze(-1)
         return self._output(stats, reward=None)
 
     def _vo_signal(self, stats: StepStats) -> torch.Tensor:
@@ -214,7 +231,7 @@ class FeederEnv(EnvBase):
         return stats.vo_mean if self.sim.per_device_vo else stats.vo_max
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
-        action = self._flat(tensordict.get("action"), ACT_DIM).to(self.device)
+        action = self._flat(tensordict.get("action"), *self._agents, ACT_DIM).to(self.device)
         if not torch.isfinite(action).all():
             raise ValueError("action contains NaN or inf; offsets must be finite numbers")
         a = self.cfg.action_max
@@ -226,15 +243,25 @@ class FeederEnv(EnvBase):
         vo = self._vo_signal(stats)
         frames = torch.cat([self._vo_frames[:, 1:], vo.view(-1, 1)], dim=-1)
         self._vo_frames = torch.where(running.view(-1, 1), frames, self._vo_frames)
+        if self.local:
+            frames = torch.cat([self._local_frames[..., 1:], stats.local.vo_mean.unsqueeze(-1)], dim=-1)
+            self._local_frames = torch.where(running.view(-1, 1, 1), frames, self._local_frames)
         delta = action - self._prev_action
         if c.reward_terms == "pycigar":  # device means over the 5 breakpoints each offset moves
-            w = self.sim.phase_weight.to(action.dtype)
-            change = 5.0 * (delta.abs() * w).sum(-1)
-            distance = math.sqrt(5.0) * (action.abs() * w).sum(-1)
+            if self.local:  # each inverter's own phase offset; three-phase ones apply none
+                own = self.sim.single_phase_onehot.to(action.dtype)  # [N, 3]
+                change = 5.0 * (delta.abs() * own).sum(-1).mean(-1)
+                distance = math.sqrt(5.0) * (action.abs() * own).sum(-1).mean(-1)
+            else:
+                w = self.sim.phase_weight.to(action.dtype)
+                change = 5.0 * (delta.abs() * w).sum(-1)
+                distance = math.sqrt(5.0) * (action.abs() * w).sum(-1)
             curtail = (1.0 - stats.p_ratio.abs()) ** 2
         else:
             change = (delta != 0).float().sum(-1)
             distance = action.abs().sum(-1)
+            if self.local:
+                change, distance = change.mean(-1), distance.mean(-1)
             curtail = stats.curtail
         reward = -(
             c.s_u * stats.vi_end + c.s_y * vo + c.s_a * change + c.s_0 * distance + c.s_p * curtail
@@ -242,14 +269,15 @@ class FeederEnv(EnvBase):
         reward = torch.where(running, reward, 0.0)  # a finished episode earns nothing more
         reward = reward - c.failure_penalty * self._reset_failed.double()  # (not a free 0)
         self._reset_failed = torch.zeros_like(self._reset_failed)
-        self._prev_action = torch.where(running.view(-1, 1), action.float(), self._prev_action)
+        keep = running.view(-1, *([1] * (action.dim() - 1)))
+        self._prev_action = torch.where(keep, action.float(), self._prev_action)
         return self._output(stats, reward=reward)
 
     # -- assembling the output ---------------------------------------------------------------
     def _output(self, stats: StepStats, *, reward: torch.Tensor | None) -> TensorDict:
         B, cfg = self.batch_size, self.cfg
         f = lambda x, *tail: x.to(torch.float32).reshape(*B, *tail) if (len(B) or tail) else x.to(torch.float32).reshape(())  # noqa: E731
-        obs = torch.cat(
+        obs = self._local_observation(stats) if self.local else torch.cat(
             [
                 self._vo_frames.amax(dim=-1, keepdim=True),
                 stats.vi_end.view(-1, 1) / 0.1,
@@ -262,7 +290,7 @@ class FeederEnv(EnvBase):
         failed = self.sim.failed
         truncated = (self.sim.t >= cfg.episode_s) | failed
         out = {
-            "observation": f(obs, OBS_DIM),
+            "observation": f(obs, *self._agents, OBS_DIM),
             "info": {
                 "vo_worst": f(stats.vo_max),
                 "vi_worst": f(stats.vi_max),
@@ -288,6 +316,21 @@ class FeederEnv(EnvBase):
             out["seconds"] = (self.observation_spec["seconds"].zero() if per_second is None
                               else per_second.reshape(*B, cfg.step_s))
         return TensorDict(out, batch_size=B, device=self.device)
+
+
+    def _local_observation(self, stats: StepStats) -> torch.Tensor:
+        """``[n, N, 9]``: each inverter's observation at its node (see the module docstring)."""
+        node, loc = self.sim.inverter_node_index, stats.local
+        return torch.cat(
+            [
+                self._local_frames.amax(dim=-1)[:, node].unsqueeze(-1),
+                loc.vi_end[:, node].unsqueeze(-1) / 0.1,
+                loc.q_avail_nom.unsqueeze(-1),
+                self._prev_action.to(torch.float64),
+                (loc.v_end[:, node] - 1.0) * 20.0,
+            ],
+            dim=-1,
+        )
 
 
 def make_env(

@@ -51,6 +51,10 @@ def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: in
     return x.remainder(high + 1)
 
 
+def _f64(like: torch.Tensor) -> dict:
+    return dict(dtype=torch.float64, device=like.device)
+
+
 def _where(mask: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
     """``new`` on the rows of ``mask`` (all rows when None), ``old`` elsewhere."""
     if mask is None:
@@ -79,6 +83,17 @@ class StepStats:
     converged: torch.Tensor
     seconds: torch.Tensor  # seconds simulated in this step
     per_second: TensorDict | None = None  # [n, step_s] when asked for (see ``run``)
+    local: LocalStats | None = None  # deploy="local": what each inverter's node measured
+
+
+@dataclass
+class LocalStats:
+    """Per nearest three-phase node (``[n, M]``) and per inverter (``[n, N]``), deploy="local"."""
+
+    vo_mean: torch.Tensor  # [n, M] mean over the step's seconds of the node's VO
+    vi_end: torch.Tensor  # [n, M] the node's VI, last second
+    v_end: torch.Tensor  # [n, M, 3] its phase voltages, last second
+    q_avail_nom: torch.Tensor  # [n, N] each inverter's q_avail_nom observation feature
 
 
 class FeederSimulator:
@@ -130,6 +145,7 @@ class FeederSimulator:
         counts = torch.bincount(self.phase, minlength=4)[:3].to(torch.float64)
         self.phase_weight = (counts / n_inv).to(device)
         self.eta_default = torch.tensor(config.eta_default, **f64).expand(n_inv, 5)
+        self.single_phase_onehot = onehot[:, :3] * self.single_phase.view(-1, 1)  # [N, 3]
 
         self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device)
         vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device)
@@ -140,6 +156,17 @@ class FeederSimulator:
         else:
             self.vo_obs = OscillationObserver(n, layout.n_monitored, **vo_args)
             self.vo_bus = [c.bus for c in layout.channels]
+        self.local_vo = None
+        if config.deploy == "local":  # one observer per nearest three-phase node (docs/model.md)
+            buses = list(layout.imbalance_buses)
+            self.local_nodes = sorted(set(feeder.inverter_node), key=buses.index)
+            at = torch.as_tensor([buses.index(b) for b in self.local_nodes], device=device)
+            self.local_bus_index = at  # [M] into the three-phase buses
+            self.local_channels = self.imb_index[at]  # [M, 3] monitored channels of each node
+            self.inverter_node_index = torch.as_tensor(
+                [self.local_nodes.index(b) for b in feeder.inverter_node], device=device)  # [N]
+            observer = DeviceOscillationObserver if self.per_device_vo else OscillationObserver
+            self.local_vo = observer(n, len(self.local_nodes), **vo_args)
         self.attack = AttackState(
             n, self.phase, self.eta_default,
             osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm,
@@ -271,11 +298,14 @@ class FeederSimulator:
         v_mon = vmag[:, : self.n_monitored]
         v_all = self.inverter_average(vmag)
         self.vo_obs.reset(rows, (v_all if self.per_device_vo else v_mon)[rows])
+        if self.local_vo is not None:
+            self.local_vo.reset(rows, self._node_voltage(v_mon)[rows])
         kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
         end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
         self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
         vi_bus = imbalance(v_mon[:, self.imb_index])
-        self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail)
+        self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail,
+                       None if self.local_vo is None else self.local_vo.value)
         if cfg.warmup_s:
             self.run(mask, cfg.warmup_s, record=False)
             # The VO observer starts at rest with the controlled episode, so the warm-up's
@@ -284,12 +314,26 @@ class FeederSimulator:
             self.vo_obs.reset(rows, v_rest[rows])
             self.snap["vo"][rows] = 0.0
             self.snap["vo_worst"][rows] = 0.0
+            if self.local_vo is not None:
+                self.local_vo.reset(rows, self._node_voltage(self.snap["v_mon"])[rows])
+                self.snap["vo_local"][rows] = 0.0
 
     def apply_action(self, offsets: torch.Tensor, rows_mask: torch.Tensor) -> None:
-        """New per-phase offsets for the defending parts, each inverter after its own delay."""
+        """New offsets for the defending parts, each inverter after its own delay: per phase
+        (``[n, 3]``), or per inverter (``[n, N, 3]``, deploy="local": each applies its own
+        phase's). Three-phase inverters keep their default curves."""
         offsets = offsets.to(self.device, torch.float64)
-        self.offsets = torch.where(rows_mask.view(-1, 1), offsets, self.offsets)
-        shift = (offsets[:, self.phase.clamp(max=2)] * self.single_phase).unsqueeze(-1)
+        if offsets.dim() == 3:
+            idx = self.phase.clamp(max=2).view(1, -1, 1).expand(offsets.shape[0], -1, 1)
+            own = offsets.gather(2, idx).squeeze(-1) * self.single_phase  # [n, N]
+            # the per-phase record: the mean offset of each phase's single-phase inverters
+            per_phase = (own.unsqueeze(-1) * self.single_phase_onehot).sum(1)
+            per_phase = per_phase / self.single_phase_onehot.sum(0).clamp_min(1.0)
+            self.offsets = torch.where(rows_mask.view(-1, 1), per_phase, self.offsets)
+            shift = own.unsqueeze(-1)
+        else:
+            self.offsets = torch.where(rows_mask.view(-1, 1), offsets, self.offsets)
+            shift = (offsets[:, self.phase.clamp(max=2)] * self.single_phase).unsqueeze(-1)
         new_eta = self.eta_default + shift  # [n, N, 5]
         delay = _hash_delay(self.seed, self.decision, self.n_inv, self.cfg.delay_max_s)
         m = rows_mask.view(-1, 1)
@@ -313,6 +357,7 @@ class FeederSimulator:
         vi_max, vo_sum, ratio_sum = torch.zeros_like(vo_max), torch.zeros_like(vo_max), torch.zeros_like(vo_max)
         converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
         done_s = torch.zeros_like(remaining)
+        local_sum = None if self.local_vo is None else torch.zeros(self.n, len(self.local_nodes), **_f64(vo_max))
         kept: list[TensorDict] = []
         for _ in range(int(remaining.max())):
             active = (done_s < remaining) & ~self.failed
@@ -337,6 +382,10 @@ class FeederSimulator:
             v_mon = vmag[:, : self.n_monitored]
             v_inv = self.inverter_average(vmag)
             vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
+            vo_local = None
+            if self.local_vo is not None:
+                vo_local = self.local_vo.step(self._node_voltage(v_mon), every)
+                local_sum = _where(every, local_sum + vo_local, local_sum)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
             vi_worst, worst_bus = vi_bus.max(dim=-1)
@@ -349,7 +398,7 @@ class FeederSimulator:
                     self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
                     self.bank.set_output_filter(osc[~on], ATTACK, None)
             self.bank.step(v_inv, p_avail, self.s_rated, every)
-            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail)
+            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local)
             vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
             vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
             vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
@@ -360,7 +409,8 @@ class FeederSimulator:
             self.t += step
             done_s += step
         per_s = done_s.clamp_min(1).to(torch.float64)
-        stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s)
+        stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s,
+                            None if local_sum is None else local_sum / per_s.view(-1, 1))
         if keep_seconds:
             if len(kept) < seconds:  # the episode's last step, or rows already done
                 none = torch.zeros(self.n, dtype=torch.bool, device=self.device)
@@ -377,14 +427,20 @@ class FeederSimulator:
         return torch.where(n_sun > 0, ratio.sum(-1) / n_sun.clamp_min(1), 1.0)
 
     # ---------------------------------------------------------------------------------
-    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail) -> None:
+    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local=None) -> None:
         """Keep the latest second's quantities of the rows in ``mask`` (None: all rows)."""
         new = dict(v_mon=v_mon, v_inv=v_inv, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
                    worst_bus=worst_bus, p_avail=p_avail)
+        if vo_local is not None:
+            new["vo_local"] = vo_local
         if not self.snap or mask is None:
             self.snap = new
         else:
             self.snap = {k: _where(mask, v, self.snap[k]) for k, v in new.items()}
+
+    def _node_voltage(self, v_mon: torch.Tensor) -> torch.Tensor:
+        """[n, M] the mean phase voltage of each nearest three-phase node (its VO input)."""
+        return v_mon[:, self.local_channels].mean(-1)
 
     def worst_bus_voltages(self) -> torch.Tensor:
         """[n, 3] phase voltages of each row's worst-imbalance bus at its latest second."""
@@ -395,7 +451,7 @@ class FeederSimulator:
         """Per-phase totals of a per-inverter quantity, injection positive."""
         return -self.phase_split(x)
 
-    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None) -> StepStats:
+    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None, local_vo=None) -> StepStats:
         snap, bank = self.snap, self.bank
         share_def = bank.share[:, DEFEND]  # [n, 1]
         p_max = snap["p_avail"] * share_def
@@ -403,7 +459,15 @@ class FeederSimulator:
         ratio = torch.where(sun, -bank.p[:, DEFEND] / p_max.clamp_min(1e-9), 1.0)
         curtail = ((1.0 - ratio) ** 2 * sun).sum(-1) / sun.sum(-1).clamp_min(1)
         s_def = self.s_rated * share_def
-        q_nom = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt().mean(-1) * Q_NORM
+        q_inv = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt()
+        q_nom = q_inv.mean(-1) * Q_NORM
+        local = None
+        if self.local_vo is not None:
+            local = LocalStats(
+                vo_mean=snap["vo_local"] if local_vo is None else local_vo,
+                vi_end=snap["vi_bus"][:, self.local_bus_index],
+                v_end=snap["v_mon"][:, self.local_channels], q_avail_nom=q_inv * Q_NORM,
+            )
         return StepStats(
             vo_max=vo_max, vi_max=vi_max, vo_end=snap["vo_worst"], vi_end=snap["vi_worst"],
             vo_mean=snap["vo"].mean(-1) if vo_mean is None else vo_mean,
@@ -412,7 +476,7 @@ class FeederSimulator:
             p_def=self._phase_totals(bank.p[:, DEFEND]), q_def=self._phase_totals(bank.q[:, DEFEND]),
             p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
             curtail=curtail, q_avail_nom=q_nom, attack_active=self.attack.active(self.t - 1),
-            converged=converged, seconds=seconds,
+            converged=converged, seconds=seconds, local=local,
         )
 
     def observe(self) -> StepStats:

@@ -21,6 +21,7 @@ import numpy as np
 import opendssdirect
 
 from derbench.grid.manifest import Manifest, load_manifest
+from derbench.grid.topology import nearest_nodes
 
 PHASE_INDEX = {"a": 0, "b": 1, "c": 2, "abc": 3}
 _LL_PAIRS = ((1, 2), (2, 3), (3, 1))  # ab, bc, ca
@@ -190,6 +191,9 @@ class Feeder:
 
         self.source_pu = manifest.source_pu
         self.edges = self._edges(ctx)
+        ctx.Vsources.First()
+        self.source_bus = _parse_bus(ctx.CktElement.BusNames()[0])[0]
+        self.inverter_node = self._inverter_nodes()
         self.bus_xy = self._coords()
         self.regulators = manifest.tap_regulators
         self.regulator_control = manifest.regulator_control if manifest.regulator == "control" else None
@@ -202,6 +206,22 @@ class Feeder:
             ctx.Transformers.Wdg(rc.winding)
             wye = not ctx.Transformers.IsDelta() and ctx.CktElement.NumPhases() > 1
             self.regulator_base_v = ctx.Transformers.kV() * 1000.0 / (math.sqrt(3.0) if wye else 1.0)
+
+    def _inverter_nodes(self) -> list[str]:
+        """Each inverter's nearest three-phase bus (:mod:`derbench.grid.topology`); a manifest
+        that names them must agree with the graph."""
+        try:
+            nodes = nearest_nodes(self.edges, self.imbalance_buses, self.inverter_bus, root=self.source_bus)
+        except ValueError as err:
+            raise FeederError(f"feeder {self.name}: {err}") from None
+        for inv, node in zip(self.manifest.inverters, nodes, strict=True):
+            if inv.node is not None and inv.node != node:
+                raise FeederError(
+                    f"feeder {self.name}: the manifest names bus {inv.node!r} as the nearest three-phase "
+                    f"node of inverter {inv.load!r}, the feeder graph gives {node!r} "
+                    "(python feeders/make_manifests.py --nodes rewrites them)"
+                )
+        return nodes
 
     # -- voltage layouts -----------------------------------------------------------------
     def layout(self, monitor: str, sensing: str) -> VoltageLayout:

@@ -1,9 +1,10 @@
 """Feeder manifests: what derbench needs beyond the DSS files.
 
 A manifest (``feeders/<name>.toml``) names the master DSS file, the commands run after it
-compiles (fixed regulator taps, control mode), which loads get a PV inverter and on which
-phase, which voltages are monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading,
-on every feeder; line-to-line is a variant), the bus-coordinate file, the regulators whose tap a scenario may move
+compiles (fixed regulator taps, control mode), which loads get a PV inverter, on which
+phase and with which nearest three-phase bus (its deployed agent's node), which voltages are
+monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading, on every feeder;
+line-to-line is a variant), the bus-coordinate file, the regulators whose tap a scenario may move
 and, where the feeder has one, a regulator under time-mode tap control (``[regulator_control]``).
 """
 
@@ -29,6 +30,7 @@ class InverterSpec:
 
     load: str  # OpenDSS load name (lower case)
     phase: str  # "a", "b", "c" (single-phase: receives that phase's offset) or "abc"
+    node: str | None = None  # nearest three-phase bus (derbench.grid.topology); None: computed
 
 
 @dataclass(frozen=True)
@@ -154,10 +156,14 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
     coords = raw.get("bus_coords")
     inverters = []
     for item in need("inverters"):
-        inv = InverterSpec(load=str(item["load"]).lower(), phase=str(item["phase"]))
+        node = item.get("node")
+        inv = InverterSpec(load=str(item["load"]).lower(), phase=str(item["phase"]),
+                           node=None if node is None else str(node).lower())
         if inv.phase not in PHASES:
             raise ValueError(f"manifest {path}: inverter {inv.load!r} has phase {inv.phase!r}")
         inverters.append(inv)
+    if len({i.node is None for i in inverters}) > 1:
+        raise ValueError(f"manifest {path}: some inverters name their three-phase node and some do not")
     if len({i.load for i in inverters}) != len(inverters):
         raise ValueError(f"manifest {path}: a load is listed twice among the inverters")
     regulators = tuple(
