@@ -52,3 +52,18 @@ def test_unwritable_output_fails_before_the_work(tmp_path, capsys):
     blocker.write_text("")  # a file where a folder would have to be: unwritable even for root
     assert main(["evaluate", "--episodes", "1", "--out", str(blocker / "r.json")]) == 2
     assert "cannot write" in capsys.readouterr().err
+
+
+def test_evaluate_deploys_a_central_policy_on_every_inverter(tmp_path):
+    from tests.viz._helpers import write_policy
+
+    policy = write_policy(tmp_path / "policy.pt", task="imbalance", feeder="ieee13")
+    data = {}
+    for mode in ("central", "local"):
+        out = tmp_path / f"{mode}.json"
+        assert main(["evaluate", "--feeder", "ieee13", "--task", "imbalance", "--policy", str(policy),
+                     "--episodes", "1", "--backend", "torch", "--deploy", mode, "--out", str(out)]) == 0
+        data[mode] = json.loads(out.read_text())
+    assert data["local"]["config"]["deploy"] == "local" and data["central"]["config"]["deploy"] == "central"
+    # the inverters see different nodes, so the deployed policy acts differently
+    assert data["local"]["summary"]["reward"] != data["central"]["summary"]["reward"]

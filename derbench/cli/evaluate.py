@@ -16,12 +16,25 @@ def register(sub) -> None:
     p.add_argument("--regulator", default=None, choices=("control", "fixed"),
                    help="the feeder's regulator: time-mode tap control or fixed taps (default: the "
                         "feeder's, 'control' on IEEE 37)")
+    p.add_argument("--deploy", default="central", choices=("central", "local"),
+                   help="'central' (default): one agent for the feeder; 'local': the same policy run "
+                        "on every inverter with the measurements of its nearest three-phase node "
+                        "(docs/model.md, 'Deployed agents')")
+    p.add_argument("--suite", default=None, metavar="NAME",
+                   help="run the named evaluation suite instead ('generalisation': off-grid shares, "
+                        "held-out windows, load / PV scaling, re-arming attacks, other start times, "
+                        "the other feeders; docs/leaderboard.md), against no defence on the same "
+                        "episodes; it sets its own scenarios and episodes")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     if args.attack is not None and not 0.0 <= args.attack <= 0.5:
         raise ValueError(f"--attack must be in [0, 0.5], got {args.attack}")
+    if args.suite is not None:
+        from derbench.cli.suite import run_suite_command
+
+        return run_suite_command(args)
     if args.out:
         check_writable(args.out)  # fail before the work, not after it
     policy = load_policy_arg(args.policy, feeder=args.feeder, task=args.task)
@@ -29,6 +42,7 @@ def run(args) -> int:
         policy, feeder=args.feeder, task=args.task, attack_share=args.attack,
         episodes=args.episodes, seed=args.seed, scenarios=args.scenarios, backend=args.backend,
         **({} if args.regulator is None else {"regulator": args.regulator}),
+        **({} if args.deploy == "central" else {"deploy": args.deploy}),
     )
     result.config["policy"] = args.policy
     print(format_table([(args.policy if len(args.policy) < 24 else "policy", result.summary)]))

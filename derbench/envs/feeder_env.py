@@ -21,8 +21,9 @@ L2 distance sqrt(5)|a|). ``reward_terms="indicator"``, the paper's eq. (rt) lite
 Deployed mode (``deploy="local"``): every inverter k runs the policy on its own observation,
 the same 9 features measured at its nearest three-phase node m(k) (``Feeder.inverter_node``):
     [vo_m, vi_m / 0.1, q_avail_nom_k, a_k, 20 (v_m - 1)]
-with vo_m the max over the last ``vo_frames`` steps of the step mean of node m's VO (an
-observer of the kind ``vo_observer`` on the mean of its phase voltages), vi_m and v_m at the
+with vo_m the max over the last ``vo_frames`` steps of the step mean of node m's VO (per
+second, the worst of its three phases, one observer of the kind ``vo_observer`` on each
+phase voltage), vi_m and v_m at the
 step's end, q_avail_nom_k the inverter's own and a_k its own offsets in force. The
 observation is ``[*B, N, 9]``, the action ``[*B, N, 3]`` (inverter k applies the offset of its
 phase), the reward the feeder's, with the action terms a device mean of each inverter's own

@@ -66,6 +66,9 @@ class FeederGymEnv(gymnasium.Env):
             )
         if not isinstance(normalize_actions, bool):
             raise ValueError(f"normalize_actions must be True or False, got {normalize_actions!r}")
+        if overrides.get("deploy", "central") != "central":
+            raise ValueError("the Gymnasium env is the central agent; the deployed mode (one agent per "
+                             "inverter) is derbench.make_env(..., deploy='local')")
         self._env = FeederEnv(feeder=feeder, task=task, batch_size=(), **overrides)
         self.render_mode, self.normalize_actions = render_mode, normalize_actions
         a = self._env.cfg.action_max

@@ -77,11 +77,13 @@ class ScenarioSampler:
         self.eval_starts = (first, final) if pycigar else self.heldout_starts
 
     def evaluation_set(self, *, heldout: bool = False) -> list[Scenario]:
-        """The 8 fixed scenarios: shares x 2 windows (PyCIGAR's, or the held-out ones)."""
+        """The 8 fixed scenarios: shares x 2 windows (PyCIGAR's, or the held-out ones), at the
+        load and PV scaling ``eval_load_scale`` / ``eval_pv_scale`` (nominal: 1)."""
         shares = self.config.eval_shares
         starts = self.heldout_starts if heldout else self.eval_starts
+        load, pv = float(self.config.eval_load_scale), float(self.config.eval_pv_scale)
         return [
-            Scenario(self.task, self._share(p), int(start), 1.0, 1.0, self.default_taps, seed=k)
+            Scenario(self.task, self._share(p), int(start), load, pv, self.default_taps, seed=k)
             for k, (start, p) in enumerate((s, p) for s in starts for p in shares)
         ]
 

@@ -90,7 +90,7 @@ class StepStats:
 class LocalStats:
     """Per nearest three-phase node (``[n, M]``) and per inverter (``[n, N]``), deploy="local"."""
 
-    vo_mean: torch.Tensor  # [n, M] mean over the step's seconds of the node's VO
+    vo_mean: torch.Tensor  # [n, M] mean over the step's seconds of the node's VO (its worst phase's)
     vi_end: torch.Tensor  # [n, M] the node's VI, last second
     v_end: torch.Tensor  # [n, M, 3] its phase voltages, last second
     q_avail_nom: torch.Tensor  # [n, N] each inverter's q_avail_nom observation feature
@@ -157,7 +157,7 @@ class FeederSimulator:
             self.vo_obs = OscillationObserver(n, layout.n_monitored, **vo_args)
             self.vo_bus = [c.bus for c in layout.channels]
         self.local_vo = None
-        if config.deploy == "local":  # one observer per nearest three-phase node (docs/model.md)
+        if config.deploy == "local":  # VO observers on the nearest three-phase nodes (docs/model.md)
             buses = list(layout.imbalance_buses)
             self.local_nodes = sorted(set(feeder.inverter_node), key=buses.index)
             at = torch.as_tensor([buses.index(b) for b in self.local_nodes], device=device)
@@ -166,7 +166,7 @@ class FeederSimulator:
             self.inverter_node_index = torch.as_tensor(
                 [self.local_nodes.index(b) for b in feeder.inverter_node], device=device)  # [N]
             observer = DeviceOscillationObserver if self.per_device_vo else OscillationObserver
-            self.local_vo = observer(n, len(self.local_nodes), **vo_args)
+            self.local_vo = observer(n, 3 * len(self.local_nodes), **vo_args)  # one per phase
         self.attack = AttackState(
             n, self.phase, self.eta_default,
             osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm,
@@ -305,7 +305,7 @@ class FeederSimulator:
         self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
         vi_bus = imbalance(v_mon[:, self.imb_index])
         self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail,
-                       None if self.local_vo is None else self.local_vo.value)
+                       None if self.local_vo is None else self.local_vo.value.view(self.n, -1, 3).amax(-1))
         if cfg.warmup_s:
             self.run(mask, cfg.warmup_s, record=False)
             # The VO observer starts at rest with the controlled episode, so the warm-up's
@@ -383,8 +383,8 @@ class FeederSimulator:
             v_inv = self.inverter_average(vmag)
             vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
             vo_local = None
-            if self.local_vo is not None:
-                vo_local = self.local_vo.step(self._node_voltage(v_mon), every)
+            if self.local_vo is not None:  # a node's VO: its worst phase's
+                vo_local = self.local_vo.step(self._node_voltage(v_mon), every).view(self.n, -1, 3).amax(-1)
                 local_sum = _where(every, local_sum + vo_local, local_sum)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
@@ -439,8 +439,8 @@ class FeederSimulator:
             self.snap = {k: _where(mask, v, self.snap[k]) for k, v in new.items()}
 
     def _node_voltage(self, v_mon: torch.Tensor) -> torch.Tensor:
-        """[n, M] the mean phase voltage of each nearest three-phase node (its VO input)."""
-        return v_mon[:, self.local_channels].mean(-1)
+        """[n, 3 M] the phase voltages of the nearest three-phase nodes (the VO inputs)."""
+        return v_mon[:, self.local_channels.flatten()]
 
     def worst_bus_voltages(self) -> torch.Tensor:
         """[n, 3] phase voltages of each row's worst-imbalance bus at its latest second."""

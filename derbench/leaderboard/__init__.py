@@ -20,7 +20,12 @@ What is measured (all on the fixed 8-scenario evaluation set: attack share 10/20
 * the **final evaluation** of the last policy with :func:`derbench.evaluation.evaluate` at
   ``eval_seed`` (scenario seeds ``8 eval_seed + k``: the same 8 scenarios with inverter
   delays no training run and no curve evaluation drew), and the no-defence baseline on the
-  very same episodes.
+  very same episodes;
+* beside it the suites (:data:`SUITES`): the same 8 scenarios at a 30 % share, 16 fresh
+  training-like scenarios ('fresh') and the named generalisation suite
+  (:mod:`derbench.suites`: off-grid shares, held-out windows, load / PV scaling, re-arming
+  attacks, other attack starts, the other feeders), each against no defence on the same
+  episodes; the table shows the in-distribution cut and the suite's score side by side.
 
 Definitions used in the table (see ``docs/leaderboard.md``):
 
@@ -43,7 +48,7 @@ markdown) and ``run`` (the driver).
 from derbench.algos.config import ALGOS, TASKS  # re-exported: the CLI's choices
 from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
 from derbench.leaderboard.cells import train_and_evaluate
-from derbench.leaderboard.records import RECORD_VERSION, RunRecord, convergence
+from derbench.leaderboard.records import RECORD_VERSION, RunRecord, convergence, suite_summary
 from derbench.leaderboard.run import machine_description, run_leaderboard
 from derbench.leaderboard.scores import EVAL_SEED, GEN_SEED, SUITES, no_defense, scores
 from derbench.leaderboard.table import cut_pct, format_markdown, summarize, write_csv
@@ -66,6 +71,7 @@ __all__ = [
     "no_defense",
     "run_leaderboard",
     "scores",
+    "suite_summary",
     "summarize",
     "train_and_evaluate",
     "write_csv",

@@ -12,9 +12,10 @@ from derbench.algos.config import TrainConfig, to_dict
 from derbench.algos.resume import config_changes
 from derbench.errors import DerbenchError
 
-__all__ = ["RECORD_VERSION", "RunRecord", "convergence", "read_json", "reusable_record"]
+__all__ = ["RECORD_VERSION", "RunRecord", "convergence", "read_json", "reusable_record", "suite_summary"]
 
-RECORD_VERSION = 3  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites; 3: tap control
+RECORD_VERSION = 4  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites; 3: tap control;
+# 4: the generalisation suite (issue 13); the earlier suites["generalisation"] is now "fresh"
 
 
 @dataclass
@@ -55,6 +56,21 @@ class RunRecord:
     @classmethod
     def from_json(cls, data: dict) -> RunRecord:
         return cls(**data)
+
+
+def suite_summary(suites: dict, name: str) -> dict | None:
+    """Suite ``name`` of a record's (or a baseline's) ``suites``, None where it has none.
+
+    Records before version 4 hold the 'fresh' suite under 'generalisation', as one summary;
+    the generalisation suite (issue 13) is ``{"members": ...}``: each is told by its shape, so
+    an old record is never read as having the new suite."""
+    entry = suites.get(name)
+    if name == "generalisation":
+        return entry if isinstance(entry, dict) and isinstance(entry.get("members"), dict) else None
+    if name == "fresh" and entry is None:
+        old = suites.get("generalisation")
+        return old if isinstance(old, dict) and "members" not in old else None
+    return entry
 
 
 def convergence(

@@ -25,6 +25,7 @@ from derbench.leaderboard.remote import check_out_folder, default_workers, run_c
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
 from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
 from derbench.rundir import RunFolderLock, prepare_folder
+from derbench.suites import MEMBERS
 
 if TYPE_CHECKING:
     from derbench.cluster import Cluster, RaySettings
@@ -139,9 +140,11 @@ def _run_leaderboard(
         "budget": f"{budget.name} ({budget.description})" if budget.description else budget.name,
         "seeds": ", ".join(str(s) for s in seed_list),
         "evaluation": (
-            f"8 fixed evaluation scenarios, evaluate(seed={eval_seed}); the same at a 30 % share; "
-            f"generalisation: {GEN_EPISODES} fresh training-like scenarios at 25/35/45 %, "
-            f"evaluate(scenarios='generalisation', seed={GEN_SEED}); no-defence baseline on the same episodes"
+            f"8 fixed evaluation scenarios, evaluate(seed={eval_seed}) (in distribution); the same at "
+            f"a 30 % share; fresh: {GEN_EPISODES} training-like scenarios at 25/35/45 %, "
+            f"evaluate(scenarios='generalisation', seed={GEN_SEED}); generalisation suite: "
+            f"{', '.join(MEMBERS)} (derbench.suites, seed {eval_seed}), its score the mean cut over "
+            f"members; no-defence baseline on the same episodes"
         ),
         "machine": machine_description(),
         **({} if cluster is None else {"cells on Ray": (

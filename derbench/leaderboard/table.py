@@ -13,20 +13,31 @@ from pathlib import Path
 
 from derbench.algos.config import ALGOS, TASKS
 from derbench.files import write_text_atomic
-from derbench.leaderboard.records import RunRecord
-from derbench.leaderboard.scores import METRIC_KEYS, SUITES
+from derbench.leaderboard.records import RunRecord, suite_summary
+from derbench.leaderboard.scores import FLAT_SUITES, METRIC_KEYS
+from derbench.suites import MEMBERS, METRIC, compare
+from derbench.suites import cut_pct as _cut_or_none
 
-__all__ = ["CSV_COLUMNS", "SUITE_KEYS", "cut_pct", "format_markdown", "summarize", "write_csv",
-           "write_runs_csv"]
+__all__ = ["CSV_COLUMNS", "SCORE_COLUMNS", "SUITE_KEYS", "cut_pct", "format_markdown", "summarize",
+           "write_csv", "write_runs_csv"]
 
 SUITE_KEYS = ("vo_attack_mean", "vo_steady_max", "vi_attack_mean", "vi_steady_max")
 CSV_COLUMNS = (
     "task", "algorithm", "seeds", "reward_mean", "reward_std",
     *(f"{k}_{s}" for k in METRIC_KEYS for s in ("mean", "std", "cut_pct")),
-    *(f"{suite}_{k}_{s}" for suite in SUITES for k in SUITE_KEYS for s in ("mean", "std", "cut_pct")),
+    *(f"{suite}_{k}_{s}" for suite in FLAT_SUITES for k in SUITE_KEYS for s in ("mean", "std", "cut_pct")),
+    "in_dist_cut_pct_mean", "in_dist_cut_pct_std", "gen_score_pct_mean", "gen_score_pct_std", "gen_seeds",
+    *(f"gen_{m}_cut_pct_{s}" for m in MEMBERS for s in ("mean", "std")),
     "epochs_to_95_mean", "epochs_to_95_std", "wall_to_95_s_mean", "wall_to_95_s_std",
     "converged_runs", "epochs", "env_steps", "train_wall_s_mean", "train_wall_s_std",
 )
+
+
+SCORE_COLUMNS = ("in_dist_cut_pct", "gen_score_pct")
+"""Per (algorithm, task), mean and std over seeds of each seed's cut (%) of the task's metric
+(oscillation: VO, imbalance: VI attack-window mean) against no defence: on the fixed
+evaluation set (in distribution), and the generalisation suite's score (its members' mean cut,
+:mod:`derbench.suites`); a record without the suite (before version 4) counts as none."""
 
 
 def _mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
@@ -61,10 +72,17 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                    "reward_mean": base["reward"], "reward_std": 0.0}
             for key in METRIC_KEYS:
                 row[f"{key}_mean"], row[f"{key}_std"], row[f"{key}_cut_pct"] = _number(base[key]), 0.0, 0.0
-            for suite, summary in base.get("suites", {}).items():
+            for suite in FLAT_SUITES:
+                summary = suite_summary(base.get("suites", {}), suite)
+                if summary is None:
+                    continue
                 for key in SUITE_KEYS:
                     row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = _number(summary[key]), 0.0
                     row[f"{suite}_{key}_cut_pct"] = 0.0
+            row["in_dist_cut_pct_mean"], row["in_dist_cut_pct_std"] = 0.0, 0.0
+            has_gen = suite_summary(base.get("suites", {}), "generalisation") is not None
+            row["gen_score_pct_mean"] = 0.0 if has_gen else float("nan")
+            row["gen_score_pct_std"], row["gen_seeds"] = 0.0, 0
             rows.append(row)
         for algo in ALGOS:
             group = [r for r in records if r.task == task and r.algo == algo]
@@ -77,19 +95,21 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                 row[f"{key}_mean"], row[f"{key}_std"] = mean, std
                 base = baselines.get(task, {}).get(key)
                 row[f"{key}_cut_pct"] = cut_pct(mean, base) if base is not None else float("nan")
-            for suite in SUITES:
-                suite_base = baselines.get(task, {}).get("suites", {}).get(suite, {})
+            for suite in FLAT_SUITES:
+                suite_base = suite_summary(baselines.get(task, {}).get("suites", {}), suite) or {}
+                of = [suite_summary(r.suites, suite) or {} for r in group]
                 for key in SUITE_KEYS:
-                    mean, std, _ = _mean_std(r.suites.get(suite, {}).get(key) for r in group)
+                    mean, std, _ = _mean_std(s.get(key) for s in of)
                     row[f"{suite}_{key}_mean"], row[f"{suite}_{key}_std"] = mean, std
                     base = suite_base.get(key)
                     row[f"{suite}_{key}_cut_pct"] = cut_pct(mean, base) if base is not None else float("nan")
                 # the worst seed's cut: the claims are over seeds
                 for key in ("vo_attack_mean", "vi_attack_mean"):
-                    values = [r.suites.get(suite, {}).get(key) for r in group]
+                    values = [s.get(key) for s in of]
                     cuts = [cut_pct(v, suite_base[key]) for v in values
                             if v is not None and suite_base.get(key) is not None]
                     row[f"{suite}_{key}_cut_min_pct"] = min(cuts) if cuts else float("nan")
+            row.update(_scores(group, baselines.get(task, {}), task))
             conv = [r.convergence() for r in group]
             row["epochs_to_95_mean"], row["epochs_to_95_std"], n = _mean_std(c[0] for c in conv)
             row["wall_to_95_s_mean"], row["wall_to_95_s_std"], _ = _mean_std(c[1] for c in conv)
@@ -104,6 +124,26 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
             )
             rows.append(row)
     return rows
+
+
+def _scores(group: Sequence[RunRecord], base: dict, task: str) -> dict:
+    """The :data:`SCORE_COLUMNS` (and the suite's per-member cuts) of one (algorithm, task)."""
+    key = METRIC[task]
+    row = {}
+    row["in_dist_cut_pct_mean"], row["in_dist_cut_pct_std"], _ = _mean_std(
+        _cut_or_none(r.final.get(key), base.get(key)) for r in group)
+    base_gen = suite_summary(base.get("suites", {}), "generalisation")
+    scored = []
+    for r in group:
+        gen = suite_summary(r.suites, "generalisation")
+        if gen is not None and base_gen is not None:
+            scored.append(compare(gen["members"], base_gen["members"], task))
+    row["gen_score_pct_mean"], row["gen_score_pct_std"], row["gen_seeds"] = _mean_std(
+        s["score_pct"] for s in scored)
+    for m in MEMBERS:
+        row[f"gen_{m}_cut_pct_mean"], row[f"gen_{m}_cut_pct_std"], _ = _mean_std(
+            s["members"].get(m, {}).get("cut_pct") for s in scored)
+    return row
 
 
 def write_csv(rows: Sequence[dict], path: str | os.PathLike) -> Path:
@@ -140,6 +180,20 @@ def _metric_cell(row: dict, key: str, scale: float, fmt: str) -> str:
     return cell
 
 
+def _score_cell(row: dict, col: str) -> str:
+    """A :data:`SCORE_COLUMNS` cell: mean ± std over seeds; 'n/a' where no seed has it."""
+    if row["algorithm"] == "no defense":
+        return "—"
+    mean = row.get(f"{col}_mean", float("nan"))
+    if not math.isfinite(mean):
+        return "n/a"
+    n = row["gen_seeds"] if col == "gen_score_pct" else row["seeds"]
+    cell = _pm(mean, row[f"{col}_std"], ".1f", n)
+    if col == "gen_score_pct" and 0 < n < row["seeds"]:
+        cell += f" ({n}/{row['seeds']} seeds)"
+    return cell
+
+
 def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
     """The leaderboard as a markdown table (with a header listing ``meta``)."""
     meta = meta or {}
@@ -149,9 +203,10 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
     if meta:
         lines.append("")
     head = (
-        "| task | algorithm | final eval reward | VO max (cut) | VO mean (cut) | VO steady max (cut) "
+        "| task | algorithm | final eval reward | in-distribution cut % | generalisation suite cut % "
+        "| VO max (cut) | VO mean (cut) | VO steady max (cut) "
         "| VI max % (cut) | VI mean % (cut) | VI steady max % at 30 % (cut) "
-        "| generalisation VO mean (cut) | generalisation VI mean % (cut) "
+        "| fresh VO mean (cut) | fresh VI mean % (cut) "
         "| epochs to 95 % | wall to 95 % (s) | epochs | env steps | train wall (s) |"
     )
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
@@ -161,14 +216,15 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
             row["task"],
             row["algorithm"] + (f" ({seeds} seeds)" if seeds > 1 else ""),
             _pm(row["reward_mean"], row["reward_std"], ".1f", seeds),
+            *(_score_cell(row, col) for col in SCORE_COLUMNS),
             _metric_cell(row, "vo_attack_max", 1.0, ".3f"),
             _metric_cell(row, "vo_attack_mean", 1.0, ".3f"),
             _metric_cell(row, "vo_steady_max", 1.0, ".3f"),
             _metric_cell(row, "vi_attack_max", 100.0, ".2f"),
             _metric_cell(row, "vi_attack_mean", 100.0, ".2f"),
             _metric_cell(row, "share30_vi_steady_max", 100.0, ".2f"),
-            _metric_cell(row, "generalisation_vo_attack_mean", 1.0, ".3f"),
-            _metric_cell(row, "generalisation_vi_attack_mean", 100.0, ".2f"),
+            _metric_cell(row, "fresh_vo_attack_mean", 1.0, ".3f"),
+            _metric_cell(row, "fresh_vi_attack_mean", 100.0, ".2f"),
         ]
         if row["algorithm"] == "no defense":
             cells += ["—"] * 5

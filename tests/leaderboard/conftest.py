@@ -8,7 +8,7 @@ from derbench.leaderboard import no_defense
 #: ``evaluate(seed=...)`` of every evaluation in these tests: scenario seeds 7000..7007 (the 8
 #: fixed evaluation scenarios with inverter delays no training run drew; training draws random
 #: 'train' scenarios, at PyCIGAR's windows two of which the evaluation set shares, and the
-#: trainer's own evaluation is switched off here). The generalisation suite draws fresh
+#: trainer's own evaluation is switched off here). The 'fresh' suite draws
 #: training-like scenarios at 25 / 35 / 45 % (seeds 32000..; derbench.leaderboard.GEN_SEED).
 TEST_EVAL_SEED = 875
 

@@ -6,8 +6,9 @@ trainer's own evaluation is off (``eval_every=0``), so the trained policies neve
 evaluation episodes. Each policy and the no-defence baseline are evaluated on the 8 fixed
 evaluation scenarios (attack share 10/20/30/40 % x PyCIGAR's 2 evaluation windows) with
 ``evaluate(seed=TEST_EVAL_SEED)``, i.e. scenario seeds 7000..7007, which no training run drew
-(training draws random 'train' scenarios from its own generator), and on the generalisation
-suite (fresh training-like scenarios at 25 / 35 / 45 %, seeds 32000..).
+(training draws random 'train' scenarios from its own generator), and on the 'fresh' suite
+(training-like scenarios at 25 / 35 / 45 %, seeds 32000..; called 'generalisation' before
+issue 13).
 
 Definitions (the same as ``docs/leaderboard.md``): per episode, the feeder's worst VO (VI) of
 each second, i.e. the largest over all monitored nodes (three-phase buses); its *mean* or
@@ -174,9 +175,9 @@ def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios(run, request,
     attacked quantity."""
     rec = request.getfixturevalue(run)
     task = rec.task
-    gen, base = rec.suites["generalisation"], baseline(task)["suites"]["generalisation"]
+    gen, base = rec.suites["fresh"], baseline(task)["suites"]["fresh"]
     # the zero-initialised policy is no defence on these episodes too
-    assert math.isclose(rec.initial_suites["generalisation"]["reward"], base["reward"], rel_tol=1e-6)
+    assert math.isclose(rec.initial_suites["fresh"]["reward"], base["reward"], rel_tol=1e-6)
     key = "vo_attack_mean" if task == "oscillation" else "vi_attack_mean"
     cut = _cut(gen[key], base[key])
     print(f"{task}: generalisation reward {base['reward']:.1f} -> {gen['reward']:.1f}, {key} cut {cut:.1f} %")
@@ -220,9 +221,9 @@ def test_adam_ars_beats_no_defence_on_the_generalisation_scenarios_at_the_defaul
     cfg = paper_config("adam-ars", "oscillation", epochs=OSC_EPOCHS, eval_every=0, checkpoint_every=0, seed=0)
     assert "regulator" not in cfg.env
     rec = train_and_evaluate(cfg, out_dir=tmp_path_factory.mktemp("default_model"), eval_seed=TEST_EVAL_SEED)
-    base = no_defense(cfg, eval_seed=TEST_EVAL_SEED)["suites"]["generalisation"]
-    gen = rec.suites["generalisation"]
-    assert math.isclose(rec.initial_suites["generalisation"]["reward"], base["reward"], rel_tol=1e-6)
+    base = no_defense(cfg, eval_seed=TEST_EVAL_SEED)["suites"]["fresh"]
+    gen = rec.suites["fresh"]
+    assert math.isclose(rec.initial_suites["fresh"]["reward"], base["reward"], rel_tol=1e-6)
     cut = _cut(gen["vo_attack_mean"], base["vo_attack_mean"])
     print(f"default model: generalisation reward {base['reward']:.1f} -> {gen['reward']:.1f}, VO cut {cut:.1f} %")
     assert gen["converged"] and gen["reward"] > base["reward"] and cut > 10.0
