@@ -4,6 +4,8 @@
         --seeds 100-109 --epochs 100 --backend torch        # one job; rerun resumes it
     python recipes/claims.py report --out runs/claims [--figures docs/figures]
                                                             # claims.md / .json, leaderboard_<preset>.md
+    python recipes/claims.py run --out runs/noise --algo adam-ars --task oscillation \
+        --seeds 100-109 --epochs 40 --set noise_adapt=snes --tag snes   # a variant, own folders
 
 ``run`` trains one (configuration, algorithm, task) on each seed with
 ``derbench.leaderboard.train_and_evaluate``: the paper's hyperparameters (``--preset paper``)
@@ -12,6 +14,12 @@ deterministic policy evaluated every ``--eval-every`` epochs on the 8 evaluation
 then the final policy on the evaluation set, the same at a 30 % share and the generalisation
 suite (16 fresh training-like scenarios at 25 / 35 / 45 %, seeds never drawn in training).
 Seeds 100 and up were never used while the model or the configurations were tuned.
+
+``--set field=value`` (repeatable) overrides config fields (``derbench train``'s syntax) and
+needs ``--tag NAME``: such runs live in ``<preset>@<NAME>_<algo>_<task>_s<seed>`` folders (the
+overrides saved beside them in ``tag.json``), so they never collide with the plain runs, and
+``report`` treats ``<preset>@<NAME>`` as a configuration of its own (its leaderboard rows are
+labelled with the overrides, e.g. ``adam-ars, noise_adapt=snes``).
 
 ``report`` reads every finished run under ``OUT/runs`` and writes, per claim, the measured
 numbers and whether the target is met (``claims.md``, ``claims.json``), plus the leaderboard
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 from pathlib import Path
@@ -38,6 +47,7 @@ from derbench.leaderboard import (
     cut_pct,
     format_markdown,
     no_defense,
+    suite_summary,
     summarize,
     train_and_evaluate,
     write_csv,
@@ -52,17 +62,49 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
+_TAG = re.compile(r"[A-Za-z0-9.-]+")
+
+
+def run_overrides(args) -> list[str]:
+    """The run's ``field=value`` overrides: ``--regulator`` then the ``--set`` ones (checked:
+    ``--set`` needs a ``--tag`` made of letters, digits, '.' and '-')."""
+    sets = list(args.set or [])
+    if sets and not args.tag:
+        raise SystemExit("--set needs --tag NAME: runs with overrides get folders of their own")
+    if args.tag is not None and not _TAG.fullmatch(args.tag):
+        raise SystemExit(f"--tag {args.tag!r}: use letters, digits, '.' and '-' only")
+    return ([f"env.regulator={args.regulator}"] if args.regulator else []) + sets
+
+
+def run_folder(args, seed: int) -> Path:
+    """``OUT/runs/<preset>[@<tag>]_<algo>_<task>_s<seed>``."""
+    preset = args.preset if args.tag is None else f"{args.preset}@{args.tag}"
+    return args.out / "runs" / f"{preset}_{args.algo}_{args.task}_s{seed}"
+
+
 def run(args) -> None:
     budget = Budget("claims", epochs={args.algo: args.epochs}, eval_every=args.eval_every)
+    overrides = run_overrides(args)
     for seed in parse_seeds(args.seeds):
         cfg = budget_config(args.algo, args.task, budget, seed=seed, backend=args.backend,
-                            preset=args.preset,
-                            overrides={"env.regulator": args.regulator} if args.regulator else None)
-        out = args.out / "runs" / f"{args.preset}_{args.algo}_{args.task}_s{seed}"
+                            preset=args.preset, overrides=overrides or None)
+        out = run_folder(args, seed)
+        if args.tag is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(out / "tag.json", {"tag": args.tag, "set": list(args.set or [])})
         rec = train_and_evaluate(cfg, out_dir=out, eval_seed=EVAL_SEED)
         print(f"{args.preset} {args.algo} {args.task} seed {seed}: eval reward "
               f"{rec.initial['reward']:.1f} -> {rec.final_reward:.1f}, 95 % at epoch "
               f"{rec.convergence()[0]}, {rec.train_wall_s:.0f} s", flush=True)
+
+
+def _labels(out: Path) -> dict[str, str]:
+    """``{"<preset>@<tag>": "field=value, ..."}`` from the tagged runs' ``tag.json``."""
+    labels: dict[str, str] = {}
+    for path in sorted((out / "runs").glob("*@*/tag.json")):
+        preset = path.parent.name.split("_", 1)[0]
+        labels.setdefault(preset, ", ".join(json.loads(path.read_text()).get("set", [])))
+    return labels
 
 
 def _records(out: Path) -> dict[tuple[str, str, str], list[RunRecord]]:
@@ -82,7 +124,7 @@ def _ms(values: list[float]) -> str:
 
 def _group(recs: list[RunRecord], base: dict) -> dict:
     """Per-seed numbers of one (configuration, algorithm, task) against no defence."""
-    b, s30, gen = base, base["suites"]["share30"], base["suites"]["generalisation"]
+    b, s30, gen = base, base["suites"]["share30"], suite_summary(base["suites"], "fresh")
     key = "vo" if recs[0].task == "oscillation" else "vi"
     return {
         "seeds": [r.seed for r in recs], "epochs": max(r.epochs for r in recs),
@@ -94,8 +136,8 @@ def _group(recs: list[RunRecord], base: dict) -> dict:
         "vi_steady_max_30": [r.suites["share30"]["vi_steady_max"] for r in recs],
         "vi_steady_mean_30": [r.suites["share30"]["vi_steady_mean"] for r in recs],
         "attack_mean_cut_30": [cut_pct(r.suites["share30"][f"{key}_attack_mean"], s30[f"{key}_attack_mean"]) for r in recs],
-        "gen_cut": [cut_pct(r.suites["generalisation"][f"{key}_attack_mean"], gen[f"{key}_attack_mean"]) for r in recs],
-        "gen_reward": [r.suites["generalisation"]["reward"] for r in recs],
+        "gen_cut": [cut_pct(suite_summary(r.suites, "fresh")[f"{key}_attack_mean"], gen[f"{key}_attack_mean"]) for r in recs],
+        "gen_reward": [suite_summary(r.suites, "fresh")["reward"] for r in recs],
         "train_wall_s": [r.train_wall_s for r in recs],
     }
 
@@ -208,6 +250,10 @@ def report(args) -> None:
     for preset in sorted({k[0] for k in groups}):
         recs = [r for (p, _, _), rs in groups.items() if p == preset for r in rs]
         rows = summarize(recs, base)
+        label = _labels(args.out).get(preset)
+        for row in rows:
+            if label and row["algorithm"] != "no defense":
+                row["algorithm"] = f"{row['algorithm']}, {label}"
         meta = {"configuration": preset, "backend": backend,
                 "seeds": ", ".join(sorted({str(r.seed) for r in recs}, key=int))}
         write_text_atomic(args.out / f"leaderboard_{preset}.md", format_markdown(rows, meta=meta))
@@ -228,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--backend", choices=("opendss", "torch"), default="torch")
     r.add_argument("--regulator", choices=("control", "fixed"), default=None,
                    help="the env's regulator (default: the feeder's, 'control' on IEEE 37)")
+    r.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="override a config field (repeatable; needs --tag), e.g. noise_adapt=snes")
+    r.add_argument("--tag", default=None,
+                   help="name of the variant: runs go to <preset>@<tag>_<algo>_<task>_s<seed>")
     p = sub.add_parser("report", help="claims.md / claims.json / leaderboard_<preset>.md from OUT/runs")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--figures", type=Path, default=None, help="also draw Fig. 5 (fig5_convergence.png/.csv) here")

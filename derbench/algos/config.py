@@ -119,9 +119,15 @@ def preset_config(preset: str, algo: str, task: str, **overrides: Any) -> TrainC
 
 # ------------------------------------------------------------------------- conversion
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
-    """``{"algo": ..., field: value, "env": {...}}`` with tuples as lists (JSON/TOML friendly)."""
+    """``{"algo": ..., field: value, "env": {...}}`` with tuples as lists (JSON/TOML friendly).
+
+    Fields named in the class's ``OMIT_AT_DEFAULT`` are left out while at their default (they
+    came after runs were cached: those keep their ``config.toml``, ``policy.pt`` and digest)."""
     out: dict[str, Any] = {"algo": cfg.algo}
+    omit = getattr(cfg, "OMIT_AT_DEFAULT", frozenset())
     for f in dataclasses.fields(cfg):
+        if f.name in omit and getattr(cfg, f.name) == f.default:
+            continue  # a newer field at its default: older configs keep their bytes and digest
         out[f.name] = _plain(getattr(cfg, f.name))
     return out
 

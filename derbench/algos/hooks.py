@@ -37,6 +37,7 @@ __all__ = [
     "LossMetricsHook",
     "METRIC_COLUMNS",
     "MetricsCSV",
+    "NoiseHook",
     "NormalizerHook",
     "ProgressHook",
     "TrainMetricsHook",
@@ -99,6 +100,47 @@ class NormalizerHook(TrainerHookBase):
     def register(self, trainer: EpochTrainer, name: str = "normalizer") -> None:
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
+
+
+class NoiseHook(_Hook):
+    """Adapt ARS's exploration noise ``nu`` after each iteration (``post_steps_log``, after the
+    optimiser step and before evaluation, logging and the checkpoint): the collector's
+    ``noise`` becomes :func:`~derbench.algos.noise.snes_noise_update` of the batch's
+    ``r_plus`` / ``r_minus`` / ``deltas``, used by the next iteration's population (also on
+    Ray: :class:`~derbench.cluster.population.RayPopulationCollector` sends ``noise`` with
+    every call).
+
+    Logs ``train/noise`` (the nu of this iteration's population), ``train/noise_grad`` (``G``;
+    nan when a reward was not finite) and ``train/noise_skipped`` (1 when nu was kept for a
+    non-finite reward). Its state is the current nu, so a resumed run continues bitwise.
+    """
+
+    def __init__(self, collector, *, lr: float | None, noise_min: float, noise_max: float) -> None:
+        self.collector = collector
+        self.lr = lr
+        self.noise_min = float(noise_min)
+        self.noise_max = float(noise_max)
+
+    def post_steps_log(self, batch: TensorDictBase) -> None:
+        from derbench.algos.noise import snes_noise_update
+
+        used = float(self.collector.noise)
+        new, info = snes_noise_update(
+            used, batch["r_plus"], batch["r_minus"], batch["deltas"], lr=self.lr,
+            noise_min=self.noise_min, noise_max=self.noise_max,
+        )
+        self.collector.noise = new
+        self.trainer.metrics.update({"train/noise": used, "train/noise_grad": info["grad"],
+                                     "train/noise_skipped": info["skipped"]})
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"noise": float(self.collector.noise)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.collector.noise = float(state_dict["noise"])
+
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
+        super().register(trainer, name or "noise")
 
 
 class TrainMetricsHook(_Hook):

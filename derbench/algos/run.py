@@ -43,6 +43,7 @@ from derbench.algos.hooks import (
     EvaluationHook,
     LogHook,
     LossMetricsHook,
+    NoiseHook,
     NormalizerHook,
     ProgressHook,
     TrainMetricsHook,
@@ -185,6 +186,9 @@ def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | Non
         NormalizerHook(policy.normalizer).register(trainer)
     TrainMetricsHook(ars_batch_metrics).register(trainer)
     LossMetricsHook({"sigma_r": "train/sigma_r", "g_norm": "train/grad_norm"}).register(trainer)
+    if cfg.noise_adapt == "snes":  # nu adapted after each iteration (derbench.algos.noise)
+        lo, hi = cfg.noise_bounds
+        NoiseHook(collector, lr=cfg.noise_lr, noise_min=lo, noise_max=hi).register(trainer)
     return trainer
 
 

@@ -100,7 +100,15 @@ class ARSConfig(TrainConfig):
         "std_floor": "[0, inf)",
         "std_min": "[0, inf)",
         "reward_shift": "(-inf, inf)",
+        "noise_lr": "(0, inf)",
+        "noise_min": "(0, inf)",
+        "noise_max": "(0, inf)",
     }
+    #: fields left out of to_dict (config.toml, policy.pt, the run's digest) at their default, so
+    #: configs from before them keep their bytes and digests
+    OMIT_AT_DEFAULT: ClassVar[frozenset[str]] = frozenset(
+        {"noise_adapt", "noise_lr", "noise_min", "noise_max"}
+    )
 
     policy: Literal["linear", "mlp"] = "linear"
     """policy network: 'linear' (a = M x, no bias) or 'mlp' (zero-initialised)"""
@@ -130,15 +138,44 @@ class ARSConfig(TrainConfig):
     """the normaliser divides by max(std, std_min); PyCIGAR's ARS code: 0.1 (variance >= 1e-2); 0: off"""
     reward_shift: float = 0.0
     """subtracted from every training step's reward (the reference code's --shift)"""
+    noise_adapt: Literal["none", "snes"] = "none"
+    """adapt nu after every iteration: 'none' (fixed nu) or 'snes' (separable NES's scale update,
+    nu *= exp(noise_lr / 2 * G) from the rank utilities of the 2N rewards; derbench.algos.noise)"""
+    noise_lr: float | None = None
+    """learning rate of the 'snes' nu update; None: SNES's (3 + ln d) / (5 sqrt d), d = policy parameters"""
+    noise_min: float | None = None
+    """lower bound of the adapted nu ('snes' only); None: noise / 10"""
+    noise_max: float | None = None
+    """upper bound of the adapted nu ('snes' only); None: noise * 10"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self._check_noise_adapt()
         if self.top_directions is not None and not 1 <= self.top_directions <= self.directions:
             raise DerbenchError(
                 f"top_directions must be in 1..directions={self.directions}, got {self.top_directions}"
             )
         if self.policy == "mlp" and (not self.hidden or any(h <= 0 for h in self.hidden)):
             raise DerbenchError(f"hidden must be a list of positive sizes, got {self.hidden}")
+
+    def _check_noise_adapt(self) -> None:
+        if self.noise_adapt == "none":
+            given = [k for k in ("noise_lr", "noise_min", "noise_max") if getattr(self, k) is not None]
+            if given:
+                raise DerbenchError(f"{', '.join(given)} only apply with noise_adapt = 'snes' "
+                                    "(noise_adapt is 'none': nu stays fixed)")
+            return
+        lo, hi = self.noise_bounds
+        if not lo <= self.noise <= hi:
+            raise DerbenchError(f"noise_min <= noise <= noise_max is needed, got {lo} <= "
+                                f"{self.noise} <= {hi}")
+
+    @property
+    def noise_bounds(self) -> tuple[float, float]:
+        """``(noise_min, noise_max)`` of the adapted nu, the defaults filled in."""
+        lo = self.noise / 10 if self.noise_min is None else self.noise_min
+        hi = self.noise * 10 if self.noise_max is None else self.noise_max
+        return lo, hi
 
 
 @dataclass(frozen=True)

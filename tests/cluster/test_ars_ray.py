@@ -60,6 +60,20 @@ def test_every_worker_count_gives_the_single_process_run(ray_local, tmp_path, ta
     assert same(results(tmp_path / "recipe"), local), "the recipe on Ray differs from the local run"
 
 
+@pytest.mark.slow  # ~40 s alone: two 2-epoch runs of 300 s episodes
+def test_adaptive_noise_on_ray_gives_the_single_process_run(ray_local, tmp_path):
+    """noise_adapt = "snes": the workers get each iteration's adapted nu (the collector's
+    ``noise``), so K = 2 is the local run bit for bit, nu's column included. (Two epochs, as
+    the test above: from the third epoch on, K = 2 and the local run also differ in the
+    normaliser's last bits with a fixed nu.)"""
+    cfg = tiny("oscillation", noise_adapt="snes", noise_lr=5.0)
+    train(cfg, out_dir=tmp_path / "local", progress=False)
+    local = results(tmp_path / "local")
+    assert len({row["train/noise"] for row in local[0]}) == 2  # epoch 2 ran at an adapted nu
+    train(cfg, out_dir=tmp_path / "k2", progress=False, ray=RaySettings(workers=2, worker_cpus=0.5))
+    assert same(results(tmp_path / "k2"), local)
+
+
 def test_a_worker_killed_mid_epoch_is_replaced_and_the_epoch_is_unchanged(ray_local):
     import ray
 
