@@ -291,8 +291,14 @@ class FeederSimulator:
         unsettled = ~ok[rows] | (step > 1e-3)
         if unsettled.any():
             bank_reset(unsettled, v_start)
-            self.bank.set_unity_power_factor(rows[unsettled], p_avail[rows[unsettled]])
-            vmag, ok, _ = self._solve(self.t, rows.cpu())
+            moved = rows[unsettled]
+            self.bank.set_unity_power_factor(moved, p_avail[moved])
+            # only these rows are solved again: a settled row's solution must not depend on
+            # whether another row of its batch settled (the OpenDSS backend warm-starts)
+            again = torch.zeros(self.n, dtype=torch.bool, device=dev)
+            again[moved] = True
+            vmag2, ok2, _ = self._solve(self.t, moved.cpu())
+            vmag, ok = _where(again, vmag2, vmag), torch.where(again, ok2, ok)
             v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
         self.failed[rows] = ~ok[rows]
         v_mon = vmag[:, : self.n_monitored]

@@ -63,9 +63,7 @@ def test_every_worker_count_gives_the_single_process_run(ray_local, tmp_path, ta
 @pytest.mark.slow  # ~40 s alone: two 2-epoch runs of 300 s episodes
 def test_adaptive_noise_on_ray_gives_the_single_process_run(ray_local, tmp_path):
     """noise_adapt = "snes": the workers get each iteration's adapted nu (the collector's
-    ``noise``), so K = 2 is the local run bit for bit, nu's column included. (Two epochs, as
-    the test above: from the third epoch on, K = 2 and the local run also differ in the
-    normaliser's last bits with a fixed nu.)"""
+    ``noise``), so K = 2 is the local run bit for bit, nu's column included."""
     cfg = tiny("oscillation", noise_adapt="snes", noise_lr=5.0)
     train(cfg, out_dir=tmp_path / "local", progress=False)
     local = results(tmp_path / "local")

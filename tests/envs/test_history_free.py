@@ -81,6 +81,26 @@ def test_a_rows_bits_do_not_depend_on_its_batch_size(backend, task):
         _same(_row(together, r + 1), _row(three, r))
 
 
+@pytest.mark.parametrize("backend", ["opendss", "torch"])
+def test_a_settled_rows_start_does_not_depend_on_an_unsettled_row_beside_it(backend):
+    """(d) A scenario whose static operating point does not settle is started again at unity
+    power factor; only its own row is solved again. (Solving every row again gave the others
+    an extra warm-started OpenDSS solve: 3.9e-9 pu at their first second, found when a Ray
+    split of ARS rows diverged from the local run at its fourth epoch.) Scenario 1657658793
+    settles; 100819983 (drawn beside it) does not."""
+
+    def first_seconds(seeds):
+        env = make_env(feeder="ieee37", task="oscillation", batch_size=(len(seeds),), seed=0,
+                       backend=backend, record_seconds=True, episode_s=60, attack_start_s=30)
+        td = env.reset(TensorDict({"scenario_seed": torch.tensor(seeds)}, batch_size=[len(seeds)]))
+        td = env.step(td.set("action", torch.zeros(len(seeds), 3)))["next"]
+        return td["seconds", "v"], td["observation"]
+
+    together, obs_t = first_seconds([1657658793, 100819983])
+    alone, obs_a = first_seconds([1657658793])
+    assert torch.equal(together[0], alone[0]) and torch.equal(obs_t[0], obs_a[0])
+
+
 def test_partial_reset_starts_from_the_base_case():
     """A row reset alone (as a collector's auto-reset does) matches a fresh start."""
     env = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0, **LOOSE)
