@@ -21,14 +21,7 @@ from derbench.algos.config import load_toml
 from derbench.evaluation import evaluate
 from derbench.files import write_json_atomic
 from derbench.leaderboard.scores import EVAL_SEED
-
-METRIC = {"oscillation": "vo_attack_mean", "imbalance": "vi_attack_mean"}
-
-
-def cut(value: float | None, base: float | None) -> float | None:
-    if value is None or not base:
-        return None
-    return 100.0 * (1.0 - value / base)
+from derbench.suites import METRIC, cut_pct
 
 
 def evaluate_run(folder: Path, *, seed: int, backend: str | None, baselines: dict) -> dict:
@@ -46,7 +39,7 @@ def evaluate_run(folder: Path, *, seed: int, backend: str | None, baselines: dic
            "none": {"reward": base["reward"], metric: base[metric]}}
     for mode in ("central", "local"):
         s = evaluate(policy, deploy=mode, **common).summary
-        row[mode] = {"reward": s["reward"], metric: s[metric], "cut": cut(s[metric], base[metric]),
+        row[mode] = {"reward": s["reward"], metric: s[metric], "cut": cut_pct(s[metric], base[metric]),
                      "converged": s["converged"], "wall_s": s["wall_s"]}
     return row
 

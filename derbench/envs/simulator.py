@@ -51,10 +51,6 @@ def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: in
     return x.remainder(high + 1)
 
 
-def _f64(like: torch.Tensor) -> dict:
-    return dict(dtype=torch.float64, device=like.device)
-
-
 def _where(mask: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
     """``new`` on the rows of ``mask`` (all rows when None), ``old`` elsewhere."""
     if mask is None:
@@ -311,7 +307,7 @@ class FeederSimulator:
         self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
         vi_bus = imbalance(v_mon[:, self.imb_index])
         self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail,
-                       None if self.local_vo is None else self.local_vo.value.view(self.n, -1, 3).amax(-1))
+                       None if self.local_vo is None else self._node_vo(self.local_vo.value))
         if cfg.warmup_s:
             self.run(mask, cfg.warmup_s, record=False)
             # The VO observer starts at rest with the controlled episode, so the warm-up's
@@ -363,7 +359,7 @@ class FeederSimulator:
         vi_max, vo_sum, ratio_sum = torch.zeros_like(vo_max), torch.zeros_like(vo_max), torch.zeros_like(vo_max)
         converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
         done_s = torch.zeros_like(remaining)
-        local_sum = None if self.local_vo is None else torch.zeros(self.n, len(self.local_nodes), **_f64(vo_max))
+        local_sum = None if self.local_vo is None else vo_max.new_zeros(self.n, len(self.local_nodes))
         kept: list[TensorDict] = []
         for _ in range(int(remaining.max())):
             active = (done_s < remaining) & ~self.failed
@@ -390,7 +386,7 @@ class FeederSimulator:
             vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
             vo_local = None
             if self.local_vo is not None:  # a node's VO: its worst phase's
-                vo_local = self.local_vo.step(self._node_voltage(v_mon), every).view(self.n, -1, 3).amax(-1)
+                vo_local = self._node_vo(self.local_vo.step(self._node_voltage(v_mon), every))
                 local_sum = _where(every, local_sum + vo_local, local_sum)
             vi_bus = imbalance(v_mon[:, self.imb_index])
             vo_worst = vo.amax(dim=-1)
@@ -447,6 +443,10 @@ class FeederSimulator:
     def _node_voltage(self, v_mon: torch.Tensor) -> torch.Tensor:
         """[n, 3 M] the phase voltages of the nearest three-phase nodes (the VO inputs)."""
         return v_mon[:, self.local_channels.flatten()]
+
+    def _node_vo(self, vo_phases: torch.Tensor) -> torch.Tensor:
+        """[n, M] each node's VO from its phases' observers ``[n, 3 M]``: the worst phase's."""
+        return vo_phases.view(self.n, -1, 3).amax(-1)
 
     def worst_bus_voltages(self) -> torch.Tensor:
         """[n, 3] phase voltages of each row's worst-imbalance bus at its latest second."""

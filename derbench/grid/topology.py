@@ -27,7 +27,10 @@ def _adjacency(edges: Iterable[tuple[str, str]]) -> dict[str, set[str]]:
 
 def hops_from(edges: Iterable[tuple[str, str]], root: str) -> dict[str, int]:
     """Branches from ``root`` to every bus it reaches (breadth-first search)."""
-    adj = _adjacency(edges)
+    return _hops(_adjacency(edges), root)
+
+
+def _hops(adj: dict[str, set[str]], root: str) -> dict[str, int]:
     depth = {root: 0}
     queue = deque([root])
     while queue:
@@ -50,7 +53,7 @@ def nearest_nodes(
     if not targets:
         raise ValueError("no three-phase bus to map the inverters to")
     adj = _adjacency(edges)
-    depth = hops_from(edges, root)
+    depth = _hops(adj, root)
     # A multi-source breadth-first search started from the targets in order of preference
     # labels every bus with its nearest target, the preferred one on a tie.
     order = sorted(set(targets), key=lambda b: (depth.get(b, len(depth)), b))
