@@ -96,7 +96,7 @@ class EvalResult:
 def summarise(episodes: list[dict]) -> dict:
     summary = {}
     for key in METRICS:  # over the episodes that have the value (see the module docstring)
-        vals = torch.tensor([e[key] for e in episodes if e[key] is not None], dtype=torch.float64)
+        vals = torch.tensor([e[key] for e in episodes if e[key] is not None], dtype=torch.float64, device="cpu")
         summary[key] = float(vals.mean()) if len(vals) else None
         summary[f"{key}_std"] = float(vals.std(unbiased=False)) if len(vals) > 1 else 0.0
     summary["converged"] = all(e["converged"] for e in episodes)
@@ -117,11 +117,13 @@ def evaluate(
     backend: str = "opendss",
     env: FeederEnv | None = None,
     on_step: Callable[[TensorDict], None] | None = None,
+    device: torch.device | str = "cpu",
     **overrides,
 ) -> EvalResult:
     """Evaluate ``policy`` (None: no defence) on ``episodes`` episodes run as one batch
     (``env``: one built with ``record_seconds=True``; ``on_step``: see
-    :func:`derbench.rollout.step_episodes`)."""
+    :func:`derbench.rollout.step_episodes`), the env's tensors and the policy on ``device``
+    (that of ``env`` when it is given)."""
     if episodes < 1:
         raise DerbenchError(f"episodes must be >= 1, got {episodes}")
     if not 0 <= seed or (seed + 1) * episodes > 2**63 - 1:  # scenario seeds are int64
@@ -129,9 +131,12 @@ def evaluate(
     if env is None:
         env = make_env(
             feeder=feeder, task=task, batch_size=(episodes,), seed=seed, backend=backend,
-            scenarios=scenarios, attack_share=attack_share, record_seconds=True, **overrides,
+            scenarios=scenarios, attack_share=attack_share, record_seconds=True, device=device,
+            **overrides,
         )
-    seeds = torch.arange(episodes, dtype=torch.int64) + seed * episodes
+    if isinstance(policy, torch.nn.Module) and env.device is not None:
+        policy = policy.to(env.device)
+    seeds = torch.arange(episodes, dtype=torch.int64, device="cpu") + seed * episodes
     ro = rollout(env, policy, seeds, on_step=on_step)
     eps = episode_metrics(ro, env.cfg)
     config = dict(

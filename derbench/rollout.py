@@ -79,7 +79,7 @@ class EpisodeBatch:
 
     def at_end(self, key: str | tuple[str, ...]) -> Tensor:
         """``key`` at each row's last step (:attr:`last`): ``[B, ...]``."""
-        return self.rollout[key][torch.arange(len(self.last)), self.last]
+        return self.rollout[key][torch.arange(len(self.last), device=self.last.device), self.last]
 
     def info_max(self, key: tuple[str, ...]) -> float | None:
         """Max of a per-row diagnostic over alive steps, or ``None`` when the env lacks it."""
@@ -120,7 +120,7 @@ def _reset(env: EnvBase, scenario_seeds: Tensor | None) -> TensorDictBase:
         raise DerbenchError(f"episodes need an env with batch size [B], got {tuple(env.batch_size)}")
     if scenario_seeds is None:
         return env.reset()
-    seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64).reshape(env.batch_size)
+    seeds = torch.as_tensor(scenario_seeds, dtype=torch.int64, device="cpu").reshape(env.batch_size)
     return env.reset(TensorDict({"scenario_seed": seeds}, batch_size=env.batch_size))
 
 
@@ -160,7 +160,7 @@ def evaluate_policy(
     ``eval/vo_max`` / ``eval/vi_max`` (worst VO / VI over rows and steps).
     """
     if scenario_seeds is None:
-        scenario_seeds = torch.arange(env.batch_size.numel(), dtype=torch.int64)
+        scenario_seeds = torch.arange(env.batch_size.numel(), dtype=torch.int64, device="cpu")
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         batch = run_episodes(env, policy, max_steps=max_steps, scenario_seeds=scenario_seeds)
     out = {"eval/reward": float(batch.returns.mean())}

@@ -60,11 +60,11 @@ def sample_directions(
     Direction ``i`` depends only on ``(seed, i, dim)``: it can be rebuilt anywhere, so there is no
     shared noise table.
     """
-    out = torch.empty(len(indices), dim, dtype=dtype)
-    gen = torch.Generator()
+    out = torch.empty(len(indices), dim, dtype=dtype, device="cpu")
+    gen = torch.Generator()  # a CPU generator: the same directions whichever device trains
     for row, index in enumerate(indices):
         gen.manual_seed(direction_seed(seed, int(index)))
-        out[row] = torch.randn(dim, generator=gen, dtype=dtype)
+        out[row] = torch.randn(dim, generator=gen, dtype=dtype, device="cpu")
     return out
 
 
@@ -133,7 +133,7 @@ class ARSLoss(LossModule):
         return TensorDict(
             {
                 "loss_ars": -(g.to(theta.dtype) * theta).sum(),
-                "sigma_r": torch.tensor(info["sigma_r"]),
+                "sigma_r": torch.tensor(info["sigma_r"], device=theta.device),
                 "g_norm": g.norm().detach(),
             },
             batch_size=[],

@@ -50,7 +50,7 @@ def snes_utilities(n: int, *, dtype: torch.dtype = torch.float64) -> Tensor:
     al. 2014): ``max(0, ln(n/2 + 1) - ln k) / sum_j max(0, ln(n/2 + 1) - ln j) - 1/n``."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
-    ranks = torch.arange(1, n + 1, dtype=dtype)
+    ranks = torch.arange(1, n + 1, dtype=dtype, device="cpu")
     raw = (math.log(n / 2 + 1) - ranks.log()).clamp(min=0)
     return raw / raw.sum() - 1.0 / n
 
@@ -61,7 +61,7 @@ def _member_utilities(rewards: Tensor) -> Tensor:
     n = rewards.numel()
     table = snes_utilities(n)
     if bool((rewards == rewards[0]).all()):
-        return torch.zeros(n, dtype=table.dtype)  # no order at all (exactly 0, not a rounded mean)
+        return torch.zeros(n, dtype=table.dtype, device="cpu")  # no order at all (exactly 0, not a rounded mean)
     order = torch.argsort(rewards, descending=True, stable=True)
     sorted_r = rewards[order]
     util_sorted = table.clone()
@@ -72,7 +72,7 @@ def _member_utilities(rewards: Tensor) -> Tensor:
             stop += 1
         util_sorted[start:stop] = table[start:stop].mean()
         start = stop
-    out = torch.empty(n, dtype=table.dtype)
+    out = torch.empty(n, dtype=table.dtype, device="cpu")
     out[order] = util_sorted
     return out
 
@@ -91,11 +91,12 @@ def snes_noise_gradient(r_plus: Tensor, r_minus: Tensor, deltas: Tensor) -> floa
             f"shape mismatch: r_plus {tuple(r_plus.shape)}, r_minus {tuple(r_minus.shape)}, "
             f"deltas {tuple(deltas.shape)}"
         )
-    rewards = torch.stack([r_plus, r_minus], 1).reshape(-1).to(torch.float64)  # +, - per pair
+    # a few scalars: computed on the CPU, the same bits whichever device rolled them out
+    rewards = torch.stack([r_plus, r_minus], 1).reshape(-1).to("cpu", torch.float64)  # +, - per pair
     if not bool(torch.isfinite(rewards).all()):
         return math.nan
     d = deltas.shape[1]
-    sq = (deltas.to(torch.float64) ** 2).sum(1) / d - 1.0  # [N], the same for + and -
+    sq = (deltas.to("cpu", torch.float64) ** 2).sum(1) / d - 1.0  # [N], the same for + and -
     return float(_member_utilities(rewards) @ sq.repeat_interleave(2))
 
 

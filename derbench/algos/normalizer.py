@@ -37,9 +37,10 @@ def row_statistics(x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     workers the rows were rolled out on.
     """
     rows, dim = x.shape[0], x.shape[-1]
-    count = torch.zeros(rows, dtype=torch.float64)
-    mean = torch.zeros(rows, dim, dtype=torch.float64)
-    m2 = torch.zeros(rows, dim, dtype=torch.float64)
+    f64 = dict(dtype=torch.float64, device=x.device)
+    count = torch.zeros(rows, **f64)
+    mean = torch.zeros(rows, dim, **f64)
+    m2 = torch.zeros(rows, dim, **f64)
     for r in range(rows):
         states = x[r][mask[r]].reshape(-1, dim).to(torch.float64)
         if states.shape[0]:
@@ -103,14 +104,15 @@ class RunningNorm(nn.Module):
             return
         mean = x.mean(0)
         m2 = ((x - mean) ** 2).sum(0)
-        self.merge(torch.tensor(float(n), dtype=torch.float64), mean, m2)
+        self.merge(float(n), mean, m2)
 
     @torch.no_grad()
     def merge(self, count: Tensor | float, mean: Tensor, m2: Tensor) -> None:
         """Merge the statistics ``(count, mean, m2)`` of another set of states (Chan et al.)."""
-        count = torch.as_tensor(count, dtype=torch.float64)
-        mean = mean.to(torch.float64)
-        m2 = m2.to(torch.float64)
+        dev = self.count.device  # (statistics from another device merge here)
+        count = torch.as_tensor(count, dtype=torch.float64, device=dev)
+        mean = mean.to(dev, torch.float64)
+        m2 = m2.to(dev, torch.float64)
         if count <= 0:
             return
         total = self.count + count

@@ -100,8 +100,8 @@ class ActionSquash(nn.Module):
         super().__init__()
         if mode not in ("tanh", "clip"):
             raise ValueError(f"unknown squash {mode!r}: expected 'tanh' or 'clip'")
-        low = torch.as_tensor(low, dtype=torch.float32).flatten()
-        high = torch.as_tensor(high, dtype=torch.float32).flatten()
+        low = torch.as_tensor(low, dtype=torch.float32, device="cpu").flatten()  # (.to() moves them)
+        high = torch.as_tensor(high, dtype=torch.float32, device="cpu").flatten()
         if low.shape != high.shape or bool((high <= low).any()):
             raise ValueError(f"invalid action bounds low={low.tolist()} high={high.tolist()}")
         self.mode = mode
@@ -154,8 +154,8 @@ def policy_arch(
     std_min: float = 0.0,
 ) -> dict[str, Any]:
     """The plain-data description of a policy, stored next to its weights."""
-    low = [float(v) for v in torch.as_tensor(action_low).flatten().tolist()]
-    high = [float(v) for v in torch.as_tensor(action_high).flatten().tolist()]
+    low = [float(v) for v in torch.as_tensor(action_low, device="cpu").flatten().tolist()]
+    high = [float(v) for v in torch.as_tensor(action_high, device="cpu").flatten().tolist()]
     return {
         "kind": kind,
         "obs_dim": int(obs_dim),
@@ -171,8 +171,17 @@ def policy_arch(
     }
 
 
-def make_policy(arch: dict[str, Any], *, zero_init: bool = True) -> DeterministicPolicy:
-    """Build a :class:`DeterministicPolicy` from :func:`policy_arch`'s dict."""
+def make_policy(
+    arch: dict[str, Any], *, zero_init: bool = True, device: torch.device | str = "cpu"
+) -> DeterministicPolicy:
+    """Build a :class:`DeterministicPolicy` from :func:`policy_arch`'s dict, then move it to
+    ``device`` (initialised on the CPU: a seed gives the same weights on every device)."""
+    with torch.device("cpu"):
+        policy = _make_policy(arch, zero_init)
+    return policy.to(device)
+
+
+def _make_policy(arch: dict[str, Any], zero_init: bool) -> DeterministicPolicy:
     net = make_net(
         arch["kind"],
         arch["obs_dim"],
@@ -185,7 +194,7 @@ def make_policy(arch: dict[str, Any], *, zero_init: bool = True) -> Deterministi
     # Policies saved before std_min existed applied no minimum.
     norm = RunningNorm(arch["obs_dim"], std_floor=arch["std_floor"], std_min=arch.get("std_min", 0.0))
     squash = ActionSquash(
-        torch.tensor(arch["action_low"]), torch.tensor(arch["action_high"]), arch["squash"]
+        torch.tensor(arch["action_low"], device="cpu"), torch.tensor(arch["action_high"], device="cpu"), arch["squash"]
     )
     return DeterministicPolicy(norm, net, squash, arch=dict(arch))
 

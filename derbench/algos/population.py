@@ -52,14 +52,14 @@ def member_directions(
     if not 0 <= members.start <= members.stop <= 2 * directions:
         raise ValueError(f"members {members} outside 0..{2 * directions}")
     indices = [iteration * directions + m // 2 for m in members]
-    signs = torch.tensor([1.0 - 2.0 * (m % 2) for m in members])
+    signs = torch.tensor([1.0 - 2.0 * (m % 2) for m in members], device="cpu")
     return sample_directions(seed, indices, dim), signs
 
 
 def member_parameters(theta: Tensor, deltas: Tensor, signs: Tensor, noise: float) -> Tensor:
     """``[M, n]``: ``theta + nu * sign_m * delta_m``, elementwise (a member's bits do not depend
     on the others)."""
-    return theta + (noise * signs).unsqueeze(1) * deltas
+    return theta + (noise * signs.to(theta.device)).unsqueeze(1) * deltas.to(theta.device)
 
 
 @torch.no_grad()
@@ -146,15 +146,18 @@ class PopulationCollector:
     def population_parameters(self, deltas: Tensor) -> Tensor:
         """``[2N, n]``: rows ``2k`` and ``2k + 1`` are ``theta + nu delta_k`` and ``theta - nu delta_k``."""
         theta = parameters_to_vector(self.policy.net.parameters()).detach()
-        signs = torch.tensor([1.0, -1.0]).repeat(self.directions)
+        signs = torch.tensor([1.0, -1.0], device="cpu").repeat(self.directions)
         return member_parameters(theta, deltas.repeat_interleave(2, 0), signs, self.noise)
+
+    def _device(self) -> torch.device:
+        return next(self.policy.net.parameters()).device
 
     def scenario_seeds(self) -> Tensor:
         """``[2N * S]`` int64 seeds: fresh per iteration, shared by the two rows of a +/- pair
         (and by every direction with ``shared_scenarios``)."""
         seeds = torch.randint(
             0, 2**31 - 1, (1 if self.shared_scenarios else self.directions, 1, self.scenarios),
-            generator=self.generator, dtype=torch.int64,
+            generator=self.generator, dtype=torch.int64, device="cpu",
         )
         return seeds.expand(self.directions, 2, -1).reshape(-1)
 
@@ -163,7 +166,8 @@ class PopulationCollector:
         self.started_at = time.perf_counter()
         n = self.directions
         indices = range(self.iteration * n, (self.iteration + 1) * n)
-        deltas = sample_directions(self.seed, indices, self.population.num_params)
+        # drawn on the CPU (the same bits on every device), used where theta lives
+        deltas = sample_directions(self.seed, indices, self.population.num_params).to(self._device())
         rows = self.rollout(deltas, self.scenario_seeds())
         # Members are interleaved (+, -) per direction; a member's reward is its S-scenario mean.
         shifted = (rows["returns"] - self.reward_shift * rows["steps"]).reshape(2 * n, self.scenarios).mean(1)

@@ -94,56 +94,62 @@ class PPO:
             activation=activation,
             squash="tanh",
         )
-        # Deterministic view (tanh(loc) in the bounds); its net is the actor's loc network.
-        self.policy = make_policy(self.arch, zero_init=False)
-        loc_net = TensorDictModule(
-            nn.Sequential(self.policy.normalizer, self.policy.net),
-            in_keys=["observation"],
-            out_keys=["loc"],
-        )
-        scale = TensorDictModule(
-            AddStateIndependentNormalScale(low.numel(), init_value=init_log_std),
-            in_keys=["loc"],
-            out_keys=["loc", "scale"],
-        )
-        self.actor = ProbabilisticActor(
-            TensorDictSequential(loc_net, scale),
-            in_keys=["loc", "scale"],
-            spec=action_spec,
-            distribution_class=TanhNormal,
-            distribution_kwargs={"low": low, "high": high},
-            return_log_prob=True,
-        )
-        self.critic = ValueOperator(
-            MLP(
+        self.device = dev = torch.device(env.device) if env.device is not None else torch.device("cpu")
+        # Networks initialised on the CPU (a seed gives the same weights on every device), then
+        # moved; TorchRL's pieces are built on the env's device.
+        with torch.device("cpu"):
+            # Deterministic view (tanh(loc) in the bounds); its net is the actor's loc network.
+            self.policy = make_policy(self.arch, zero_init=False)
+            log_std = AddStateIndependentNormalScale(low.numel(), init_value=init_log_std)
+            critic_net = MLP(
                 in_features=obs_dim,
                 out_features=1,
                 num_cells=list(hidden),
                 activation_class=ACTIVATIONS[activation],
-            ),
-            in_keys=["observation"],
-        )
-        self.advantage = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic, average_gae=False)
-        self.loss = ClipPPOLoss(
-            self.actor,
-            self.critic,
-            clip_epsilon=clip_epsilon,
-            entropy_coeff=entropy_coeff,
-            critic_coeff=critic_coeff,
-            normalize_advantage=True,
-        )
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=lr)
-        self.frames_per_batch = env.batch_size.numel() * int(episode_steps)
-        if minibatch_size > self.frames_per_batch:
-            raise ValueError(
-                f"minibatch_size {minibatch_size} exceeds the {self.frames_per_batch} frames of an epoch"
             )
-        self.buffer = ReplayBuffer(
-            storage=LazyTensorStorage(self.frames_per_batch),
-            sampler=SamplerWithoutReplacement(drop_last=True),
-            batch_size=int(minibatch_size),
-        )
-        self.collector = EpisodeCollector(env, self.actor, frames_per_batch=self.frames_per_batch)
+        for module in (self.policy, log_std, critic_net):
+            module.to(dev)
+        with torch.device(dev):
+            loc_net = TensorDictModule(
+                nn.Sequential(self.policy.normalizer, self.policy.net),
+                in_keys=["observation"],
+                out_keys=["loc"],
+            )
+            scale = TensorDictModule(
+                log_std,
+                in_keys=["loc"],
+                out_keys=["loc", "scale"],
+            )
+            self.actor = ProbabilisticActor(
+                TensorDictSequential(loc_net, scale),
+                in_keys=["loc", "scale"],
+                spec=action_spec,
+                distribution_class=TanhNormal,
+                distribution_kwargs={"low": low, "high": high},
+                return_log_prob=True,
+            )
+            self.critic = ValueOperator(critic_net, in_keys=["observation"])
+            self.advantage = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic, average_gae=False)
+            self.loss = ClipPPOLoss(
+                self.actor,
+                self.critic,
+                clip_epsilon=clip_epsilon,
+                entropy_coeff=entropy_coeff,
+                critic_coeff=critic_coeff,
+                normalize_advantage=True,
+            )
+            self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=lr)
+            self.frames_per_batch = env.batch_size.numel() * int(episode_steps)
+            if minibatch_size > self.frames_per_batch:
+                raise ValueError(
+                    f"minibatch_size {minibatch_size} exceeds the {self.frames_per_batch} frames of an epoch"
+                )
+            self.buffer = ReplayBuffer(
+                storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
+                sampler=SamplerWithoutReplacement(drop_last=True),
+                batch_size=int(minibatch_size),
+            )
+            self.collector = EpisodeCollector(env, self.actor, frames_per_batch=self.frames_per_batch)
         # update_epochs passes over the batch, each of frames // minibatch_size minibatches
         self.optim_steps = int(update_epochs) * (self.frames_per_batch // int(minibatch_size))
         self.clip_norm = float(max_grad_norm) if max_grad_norm > 0 else None

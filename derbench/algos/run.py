@@ -65,7 +65,9 @@ __all__ = [
     "ars_batch_metrics",
     "ars_policy",
     "build_run",
+    "check_device",
     "check_workers",
+    "env_device",
     "resolve_workers",
     "feeder_env_factory",
     "make_evaluator",
@@ -81,9 +83,9 @@ EnvFactory = Callable[..., EnvBase]
 """``env_factory(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None)``"""
 
 
-def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
+def feeder_env_factory(cfg: TrainConfig, device: torch.device | str = "cpu") -> EnvFactory:
     """``derbench.make_env`` on ``cfg.feeder`` / ``cfg.task`` with the config's env fields
-    (``cfg.env``)."""
+    (``cfg.env``), its tensors on ``device``."""
 
     def make(batch_size: tuple[int, ...], *, seed: int, scenarios: str | None = None) -> EnvBase:
         import derbench
@@ -93,7 +95,7 @@ def feeder_env_factory(cfg: TrainConfig) -> EnvFactory:
             kwargs["scenarios"] = scenarios
         return derbench.make_env(
             feeder=cfg.feeder, task=cfg.task, batch_size=batch_size, seed=seed,
-            backend=cfg.backend, **kwargs,
+            backend=cfg.backend, device=device, **kwargs,
         )
 
     return make
@@ -203,7 +205,31 @@ def ars_policy(cfg: ARSConfig, env: EnvBase) -> DeterministicPolicy:
         action_low=low, action_high=high, hidden=cfg.hidden,
         activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
     )
-    return make_policy(arch, zero_init=True)
+    return make_policy(arch, zero_init=True, device=env_device(env))
+
+
+def env_device(env: EnvBase) -> torch.device:
+    """Where ``env``'s tensors live (the CPU for an env that names no device): the policy and
+    the learner's state follow it."""
+    return torch.device(env.device) if env.device is not None else torch.device("cpu")
+
+
+def check_device(device: torch.device | str, ray: RaySettings | None = None) -> torch.device:
+    """``device`` as a ``torch.device``, refused with a clear error when this machine has no
+    such device or when the rollouts run on Ray workers (they simulate on their CPUs)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise DerbenchError(f"unknown device {device!r} ({err})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise DerbenchError(f"device {device!r}: this machine has no CUDA device (torch {torch.__version__})")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise DerbenchError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if dev.type not in ("cpu", "cuda"):
+        raise DerbenchError(f"device {device!r}: derbench runs on 'cpu' or 'cuda'")
+    if ray is not None and dev.type != "cpu":
+        raise DerbenchError(f"--device {device} with --ray: the Ray workers simulate on their CPUs; use one of them")
+    return dev
 
 
 def ppo_parts(cfg: PPOConfig, env: EnvBase) -> PPO:
@@ -255,7 +281,7 @@ def make_evaluator(
 ) -> Callable[[TensorDictModule], dict[str, float]]:
     """Deterministic evaluation on the fixed evaluation scenarios ``0 .. eval_episodes - 1``."""
     env = env_factory((cfg.eval_episodes,), seed=cfg.seed + 1, scenarios="eval")
-    seeds = torch.arange(cfg.eval_episodes, dtype=torch.int64)
+    seeds = torch.arange(cfg.eval_episodes, dtype=torch.int64, device="cpu")
 
     def evaluate(policy: TensorDictModule) -> dict[str, float]:
         return evaluate_policy(env, policy, max_steps=cfg.episode_steps, scenario_seeds=seeds)
@@ -307,6 +333,7 @@ def train(
     logger: Logger | None = None,
     progress: bool = True,
     ray: RaySettings | None = None,
+    device: torch.device | str = "cpu",
 ) -> dict[str, float]:
     """Train ``cfg`` into ``out_dir`` (or continue the run there with ``resume=True``), with
     the rollouts on a Ray cluster when ``ray`` is given (:class:`~derbench.cluster.RaySettings`;
@@ -319,18 +346,22 @@ def train(
     A resumed run must use the saved config (only ``epochs`` may change; ``config.toml`` is
     rewritten only when they grow); it continues from ``checkpoint.pt``, which must belong to
     this run, and ends with the same policy as an uninterrupted run with the same seed.
+    ``device`` (``"cpu"``, ``"cuda"``) holds the envs, the policy and the learner's state;
+    it is not part of the run's identity, so a run may resume on another device (within the
+    limit cycle's tolerance, not bit for bit: the devices round differently).
     Returns the last epoch's metrics (empty when there was nothing left to do).
     """
+    device = check_device(device, ray)
     if ray is None:
         return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
-                      logger=logger, progress=progress)
+                      logger=logger, progress=progress, device=device)
     ray = resolve_workers(cfg, ray)
     with connect(ray):
         return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
-                      logger=logger, progress=progress, ray=ray)
+                      logger=logger, progress=progress, ray=ray, device=device)
 
 
-def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=None):
+def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=None, device="cpu"):
     out_dir = prepare_folder(out_dir)
     with RunFolderLock(folder=out_dir, force=force):
         if not resume:
@@ -338,7 +369,7 @@ def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=No
             trainer = None
             try:
                 trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory,
-                                       logger=logger, progress=progress, ray=ray)
+                                       logger=logger, progress=progress, ray=ray, device=device)
                 return trainer.train()
             except BaseException:
                 if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
@@ -351,7 +382,7 @@ def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=No
             return {}
         trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
                                progress=progress, write_config=cfg.epochs > status.saved.epochs,
-                               ray=ray)
+                               ray=ray, device=device)
         restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
         return trainer.train()
 
@@ -374,6 +405,7 @@ def build_run(
     progress: bool = True,
     write_config: bool = True,
     ray: RaySettings | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[EpochTrainer, Callable[[TensorDictModule], dict[str, float]] | None]:
     """Seed, build the algorithm's trainer with the run's hooks and its evaluation function
     (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
@@ -386,7 +418,7 @@ def build_run(
     out_dir = prepare_folder(out_dir)
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
-    env_factory = env_factory or feeder_env_factory(cfg)
+    env_factory = env_factory or feeder_env_factory(cfg, check_device(device, ray))
     trainer = make_trainer(cfg, env_factory, ray)
     evaluate_fn = make_evaluator(cfg, env_factory) if cfg.eval_every > 0 else None
     if write_config:

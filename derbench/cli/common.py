@@ -120,6 +120,15 @@ def load_policy_arg(spec: str, *, feeder: str, task: str):
     return policy
 
 
+def add_device_argument(p: argparse.ArgumentParser, *, what: str) -> None:
+    """``--device D``: where the env's tensors, the policy and (training) the learner live."""
+    p.add_argument(
+        "--device", default="cpu", metavar="D",
+        help=f"torch device of {what}: 'cpu' (default) or 'cuda[:i]'; with --backend torch the "
+             "power flow runs there too (the OpenDSS backend always runs on the CPU)",
+    )
+
+
 def add_ray_arguments(p: argparse.ArgumentParser, *, what: str, units: str = "the rollout's units") -> None:
     """``--ray [ADDRESS] --workers K --worker-cpus C`` (the optional extra derbench[ray]);
     ``units``: what bounds the default K."""

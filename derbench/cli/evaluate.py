@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from derbench.cli.common import EPISODES_MAX, add_env_arguments, episodes_arg, load_policy_arg
+from derbench.cli.common import (
+    EPISODES_MAX,
+    add_device_argument,
+    add_env_arguments,
+    episodes_arg,
+    load_policy_arg,
+)
 from derbench.evaluation import evaluate, format_table
 from derbench.files import check_writable
 
@@ -25,13 +31,19 @@ def register(sub) -> None:
                         "held-out windows, load / PV scaling, re-arming attacks, other start times, "
                         "the other feeders; docs/leaderboard.md), against no defence on the same "
                         "episodes; it sets its own scenarios and episodes")
+    add_device_argument(p, what="the env and the policy")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     if args.attack is not None and not 0.0 <= args.attack <= 0.5:
         raise ValueError(f"--attack must be in [0, 0.5], got {args.attack}")
+    from derbench.algos.run import check_device
+
+    device = check_device(args.device)
     if args.suite is not None:
+        if device.type != "cpu":
+            raise ValueError("--suite runs on the CPU (its members build envs of several feeders); drop --device")
         from derbench.cli.suite import run_suite_command
 
         return run_suite_command(args)
@@ -43,6 +55,7 @@ def run(args) -> int:
         episodes=args.episodes, seed=args.seed, scenarios=args.scenarios, backend=args.backend,
         **({} if args.regulator is None else {"regulator": args.regulator}),
         **({} if args.deploy == "central" else {"deploy": args.deploy}),
+        device=device,
     )
     result.config["policy"] = args.policy
     print(format_table([(args.policy if len(args.policy) < 24 else "policy", result.summary)]))

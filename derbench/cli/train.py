@@ -4,6 +4,7 @@
         --out runs/adam_ars_osc [--set noise=0.02 --set directions=16] [--config FILE]
     derbench train --resume runs/adam_ars_osc [--epochs 150]
     derbench train --algo adam-ars --task oscillation --out runs/osc --ray [HOST:PORT] --workers 4
+    derbench train --algo adam-ars --task oscillation --out runs/osc --set backend=torch --device cuda
 
 The run folder is locked while the run lasts (DIR/derbench.lock; a second process is refused
 with the owner's pid). A fresh run refuses a folder that already holds results; --force
@@ -39,6 +40,7 @@ from derbench.algos.config import (
     read_toml,
 )
 from derbench.cli.common import (
+    add_device_argument,
     add_ray_arguments,
     positive_int,
     ray_settings,
@@ -89,6 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="overwrite a run folder that holds results; take over a stale lock",
     )
     add_ray_arguments(parser, what="the rollouts")
+    add_device_argument(parser, what="the envs, the policy and the learner")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--logger",
@@ -179,11 +182,12 @@ def make_logger(args: argparse.Namespace, out_dir: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from derbench.algos.run import resolve_workers
+    from derbench.algos.run import check_device, resolve_workers
     from derbench.cluster import connect
 
     cfg, out_dir, resume = build_config(args)
     ray = ray_settings(args)
+    check_device(args.device, ray)  # before anything is written or joined
     if ray is None:
         return _run(args, cfg, out_dir, resume, None)
     ray = resolve_workers(cfg, ray)
@@ -205,7 +209,8 @@ def _run(args: argparse.Namespace, cfg, out_dir, resume: bool, ray) -> int:
         logger = make_logger(args, out_dir)
         try:
             metrics = train(cfg, out_dir=out_dir, resume=resume, force=force,
-                            progress=not args.no_progress, logger=logger, ray=ray)
+                            progress=not args.no_progress, logger=logger, ray=ray,
+                            device=args.device)
         finally:
             if logger is not None:
                 logger.shutdown()  # writes the recording's footer

@@ -99,11 +99,11 @@ STEP_RANGE, STEP_CORR = 0.004, 10.0  # pu; correlation threshold
 
 def _step_template(dtype, device) -> torch.Tensor:
     """The valid-mode convolution with PyCIGAR's step [1 x11, 1..-1 x7, -1 x11] as a matrix."""
-    f = dict(dtype=dtype)
+    f = dict(dtype=dtype, device=device)
     step = torch.cat([torch.ones(11, **f), torch.linspace(1, -1, 7, **f), -torch.ones(11, **f)])
     # scipy's fftconvolve(norm[15], step[29], 'valid') has 15 outputs: out_j = sum_i norm_i step[14 + j - i]
-    j, i = torch.meshgrid(torch.arange(WINDOW_S), torch.arange(WINDOW_S), indexing="ij")
-    return step[WINDOW_S - 1 + j - i].T.contiguous().to(device)  # [i, j]: norm @ K
+    j, i = torch.meshgrid(torch.arange(WINDOW_S, device=device), torch.arange(WINDOW_S, device=device), indexing="ij")
+    return step[WINDOW_S - 1 + j - i].T.contiguous()  # [i, j]: norm @ K
 
 
 class DeviceOscillationObserver(_EnergyChain):

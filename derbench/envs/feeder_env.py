@@ -215,7 +215,7 @@ class FeederEnv(EnvBase):
         if tensordict is not None and "scenario_seed" in tensordict.keys():
             seeds = self._flat(tensordict.get("scenario_seed").to(torch.int64))[rows.cpu()]
         else:
-            seeds = torch.randint(0, 2**31 - 1, (self.n,), generator=self.rng)[rows.cpu()]
+            seeds = torch.randint(0, 2**31 - 1, (self.n,), generator=self.rng, device="cpu")[rows.cpu()]
         scenarios = [self.sampler(int(s)) for s in seeds.tolist()]
         self.sim.reset(rows, scenarios)
         self._prev_action[rows] = 0.0

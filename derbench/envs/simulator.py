@@ -122,7 +122,7 @@ class FeederSimulator:
 
         self.phase = torch.as_tensor(feeder.inverter_phase, device=device)
         onehot = torch.zeros(n_inv, 4, **f64)
-        onehot[torch.arange(n_inv), self.phase] = 1.0
+        onehot[torch.arange(n_inv, device=device), self.phase] = 1.0
         # [N, 3], three-phase split evenly; products row by row (batch-size free, derbench.rowwise)
         self.phase_split = SparseRows(onehot[:, :3] + onehot[:, 3:] / 3.0)
         self.single_phase = (self.phase < 3).to(torch.float64)
@@ -235,7 +235,7 @@ class FeederSimulator:
         self.pv_base[rows] = self.pv_peak * (cfg.pv_level * col("pv_scale", torch.float64)).view(-1, 1)
         self.s_rated[rows] = cfg.sbar_ratio * self.pv_base[rows]
         if len(self.feeder.regulators):
-            taps = torch.tensor([s.taps for s in scenarios], dtype=torch.long)
+            taps = torch.tensor([s.taps for s in scenarios], dtype=torch.long, device="cpu")
             self.backend.set_taps(rows.cpu(), taps)
             if self.tap_control is not None:
                 self.tap_control.reset(rows, taps[:, 0])
@@ -253,10 +253,10 @@ class FeederSimulator:
         self.switch_at[rows] = 0
         # Output filter constants (+ noise when randomised), the same for both parts until an
         # oscillation attack rewrites the attacker parts' response time.
-        w_def = torch.full((len(rows), self.n_inv), cfg.w_out, dtype=torch.float64)
+        w_def = torch.full((len(rows), self.n_inv), cfg.w_out, dtype=torch.float64, device="cpu")  # CPU draws: the same bits on every device
         if cfg.w_out_std > 0:
             gens = [torch.Generator().manual_seed(s.seed) for s in scenarios]
-            noise = torch.stack([torch.randn(self.n_inv, generator=g, dtype=torch.float64) for g in gens])
+            noise = torch.stack([torch.randn(self.n_inv, generator=g, dtype=torch.float64, device="cpu") for g in gens])
             w_def = (w_def + cfg.w_out_std * noise).clamp_min(0.01)
         w_out = torch.stack([w_def, w_def], dim=1).to(dev)
 

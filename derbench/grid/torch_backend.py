@@ -179,15 +179,15 @@ class TorchBackend(PowerFlowBackend):
 
         # State: the last converged solution of every row (initially OpenDSS's base case) and
         # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
-        v_base = torch.as_tensor(ex.v_base_case, dtype=torch.complex128)
-        u_base = torch.as_tensor(loads.incidence(len(feeder.node_names)) @ ex.v_base_case)
+        v_base = torch.as_tensor(ex.v_base_case, dtype=torch.complex128, device=dev)
+        u_base = torch.as_tensor(loads.incidence(len(feeder.node_names)) @ ex.v_base_case, device=dev)
         self._v = v_base.to(dev).expand(n, -1).clone()
         self._u = u_base.to(dev, self.cdtype).expand(n, -1).clone()
         tables, lo, hi = self.models.slot_tables(self._u[:1].abs())
         self._tables = tables.expand(n, *tables.shape[1:]).clone()
         self._lo, self._hi = lo.expand(n, -1).clone(), hi.expand(n, -1).clone()
         self._initial = (self._u[0].clone(), self._v[0].clone(), tables[0], lo[0], hi[0])  # for ``reset``
-        self._arange, self._arange_cpu = torch.arange(n, device=dev), torch.arange(n)
+        self._arange, self._arange_cpu = torch.arange(n, device=dev), torch.arange(n, device="cpu")
 
     # -- regulator taps --------------------------------------------------------------------
     def _update(self, taps: tuple[int, ...]):

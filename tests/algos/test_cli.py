@@ -18,7 +18,7 @@ SMALL = ["--set", "env.episode_s=90", "--set", "eval_episodes=2", "--no-progress
 def standin_feeder(monkeypatch):
     """Train on the LQR stand-in instead of the feeder env."""
     factory = partial(make_lqr_env, obs_dim=9, action_dim=3, horizon=3, action_bound=0.1)
-    monkeypatch.setattr(train_module, "feeder_env_factory", lambda cfg: factory)
+    monkeypatch.setattr(train_module, "feeder_env_factory", lambda cfg, device="cpu": factory)
 
 
 def _epochs(path):
