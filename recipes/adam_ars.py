@@ -37,6 +37,7 @@ from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
 from derbench.algos.run import (
     ars_batch_metrics,
+    check_device,
     feeder_env_factory,
     make_evaluator,
     policy_metadata,
@@ -63,6 +64,8 @@ class Args:
     """ARS iterations (None: the paper's, 100)"""
     backend: Literal["opendss", "torch"] = "opendss"
     """power-flow backend of the training and evaluation envs"""
+    device: str = "cpu"
+    """torch device of the envs, the policy and the optimiser: 'cpu' or 'cuda[:i]'"""
     out: str | None = None
     """run folder (default runs/adam_ars_<task>_s<seed>)"""
     eval_every: int = 5
@@ -90,6 +93,7 @@ def train(args: Args) -> int:
     cfg = apply_overrides(cfg, list(args.set))
     ray = ray_settings(args)  # None without --ray; bad --ray / --workers fail here
     ray = ray and resolve_workers(cfg, ray)  # K checked against the 2N members
+    device = check_device(args.device, ray)  # the envs', the policy's and Adam's
     out = run_folder(args.out or f"runs/adam_ars_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # ARS seeds its own generators; this is for anything else
     set_torch_threads()  # one thread (DERBENCH_THREADS): small per-second tensors
@@ -101,13 +105,13 @@ def train(args: Args) -> int:
         # delta_k (k = jN .. jN+N-1), the 2N policies theta +- nu delta_k rolled out for one
         # episode each; the batch holds deltas, r_plus, r_minus, returns, states
         env, policy, collector = population_collector(
-            cfg, feeder_env_factory(cfg), ray)
+            cfg, feeder_env_factory(cfg, device), ray)
         # loss_ars = -(g . theta) with g = 1/(b sigma_R) sum_top-b (r+ - r-) delta held constant:
         # its gradient is -g, so the minimising Adam ascends along g
         loss_fn = ARSLoss(policy, top_directions=cfg.top_directions or cfg.directions)
         optimizer = torch.optim.Adam(policy.net.parameters(), lr=cfg.step_size,
                                      betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_eps)
-        evaluate = make_evaluator(cfg, feeder_env_factory(cfg)) if cfg.eval_every > 0 else None
+        evaluate = make_evaluator(cfg, feeder_env_factory(cfg, device)) if cfg.eval_every > 0 else None
         write_text_atomic(out / "config.toml", to_toml(cfg))
         metrics_csv, env_steps = MetricsCSV(out / "metrics.csv"), 0
 

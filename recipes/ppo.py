@@ -32,7 +32,13 @@ from derbench.algos.checkpoint import save_policy
 from derbench.algos.config import apply_overrides, paper_config, to_toml
 from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
-from derbench.algos.run import feeder_env_factory, make_evaluator, policy_metadata, ppo_parts
+from derbench.algos.run import (
+    check_device,
+    feeder_env_factory,
+    make_evaluator,
+    policy_metadata,
+    ppo_parts,
+)
 from derbench.cli.common import set_torch_threads
 from derbench.files import write_text_atomic
 
@@ -52,6 +58,8 @@ class Args:
     """collector batches of episodes_per_epoch episodes (None: the paper's, 300)"""
     backend: Literal["opendss", "torch"] = "opendss"
     """power-flow backend of the training and evaluation envs"""
+    device: str = "cpu"
+    """torch device of the envs, the policy and the optimiser: 'cpu' or 'cuda[:i]'"""
     out: str | None = None
     """run folder (default runs/ppo_<task>_s<seed>)"""
     eval_every: int = 5
@@ -70,17 +78,18 @@ def train(args: Args) -> int:
     cfg = paper_config("ppo", args.task, feeder=args.feeder, seed=args.seed, backend=args.backend,
                        eval_every=args.eval_every, eval_episodes=args.eval_episodes, **epochs)
     cfg = apply_overrides(cfg, list(args.set))
+    device = check_device(args.device)  # the envs', the networks' and Adam's
     out = run_folder(args.out or f"runs/ppo_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # network initialisation, action sampling, minibatch order
     set_torch_threads()  # one thread (DERBENCH_THREADS): small per-second tensors
 
     # ---- the pieces: an env of E rows (one episode each per epoch) and TorchRL's PPO parts
-    env = feeder_env_factory(cfg)((cfg.episodes_per_epoch,), seed=cfg.seed)
+    env = feeder_env_factory(cfg, device)((cfg.episodes_per_epoch,), seed=cfg.seed)
     ppo = ppo_parts(cfg, env)  # actor, critic, GAE, ClipPPOLoss, Adam, replay buffer, collector
     ppo.collector.iterations = cfg.epochs  # a fresh torchrl Collector per epoch: E whole episodes
     optimizer = ppo.optimizer  # Adam over the actor's and the critic's parameters
     params = [p for group in optimizer.param_groups for p in group["params"]]
-    evaluate = make_evaluator(cfg, feeder_env_factory(cfg)) if cfg.eval_every > 0 else None
+    evaluate = make_evaluator(cfg, feeder_env_factory(cfg, device)) if cfg.eval_every > 0 else None
     write_text_atomic(out / "config.toml", to_toml(cfg))
     metrics_csv, env_steps = MetricsCSV(out / "metrics.csv"), 0
 
