@@ -27,7 +27,9 @@ rest of the simulator.
 
 ``--solver dense sparse`` measures both torch solvers side by side (default ``auto``: sparse on
 IEEE 8500, dense on the others, see docs/powerflow.md). ``--device cuda`` runs the torch backend on a GPU (when one is present); ``--dtype float32``
-runs its iteration in complex64.
+runs its iteration in complex64; ``--fuse`` adds, for every torch solver, the same backend with
+``fuse=True`` (the iteration's elementwise part as fused C loops, derbench.grid.fused) to the
+same round-robin (rows "... fused").
 """
 
 from __future__ import annotations
@@ -126,9 +128,16 @@ def sync(device):
         torch.cuda.synchronize()
 
 
+def device_name(device) -> str:
+    """The card (or "CPU") the torch backend runs on, for the table's header."""
+    dev = torch.device(device)
+    return torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU"
+
+
 def part_table(args) -> None:
-    print(f"load average at start {os.getloadavg()[0]:.2f}; torch threads {torch.get_num_threads()}")
-    header = (f"{'feeder, solver':<18}{'B':>6}{'OpenDSS sim s/s':>17}{'torch sim s/s':>15}{'ratio':>8}"
+    print(f"load average at start {os.getloadavg()[0]:.2f}; torch threads {torch.get_num_threads()}; "
+          f"torch backend on {device_name(args.device)}, OpenDSS on one CPU core")
+    header = (f"{'feeder, solver':<24}{'B':>6}{'OpenDSS sim s/s':>17}{'torch sim s/s':>15}{'ratio':>8}"
               f"{'torch it/solve':>16}{'torch ms/solve':>16}")
     print(header)
     chunk = max(1, args.seconds // args.rounds)
@@ -140,11 +149,13 @@ def part_table(args) -> None:
             steps, taps = make(f, b, args.warmup + chunk * args.rounds)
             torch_runs = {}
             for solver in args.solver:
-                tb = TorchBackend(f, b, device=args.device, tolerance=args.tolerance, dtype=args.dtype,
-                                  solver=solver)
-                if taps is not None:
-                    tb.set_taps(torch.arange(b), taps)
-                torch_runs[tb.solver] = Runner(tb, [tuple(x.to(args.device) for x in s) for s in steps], args.warmup)
+                for fuse in (False, True) if args.fuse else (False,):
+                    tb = TorchBackend(f, b, device=args.device, tolerance=args.tolerance, dtype=args.dtype,
+                                      solver=solver, fuse=fuse)
+                    if taps is not None:
+                        tb.set_taps(torch.arange(b), taps)
+                    key = tb.solver + (" fused" if fuse else "")
+                    torch_runs[key] = Runner(tb, [tuple(x.to(args.device) for x in s) for s in steps], args.warmup)
             ob = OpenDSSBackend(f, n_dss, tolerance=args.tolerance)
             if taps is not None:
                 ob.set_taps(torch.arange(n_dss), taps[:n_dss])
@@ -166,7 +177,7 @@ def part_table(args) -> None:
                 wall_t = float(np.median(times[solver]))
                 sim_t = b * chunk / wall_t
                 iters = float(np.mean(run.iters[args.warmup :]))
-                print(f"{name + ' ' + solver:<18}{b:>6}{sim_d:>17.0f}{sim_t:>15.0f}{sim_t / sim_d:>8.1f}"
+                print(f"{name + ' ' + solver:<24}{b:>6}{sim_d:>17.0f}{sim_t:>15.0f}{sim_t / sim_d:>8.1f}"
                       f"{iters:>16.1f}{1e3 * wall_t / chunk:>16.3f}{note}", flush=True)
                 if args.profile:
                     profile(run.backend, run.steps[-5:], name, b)
@@ -186,13 +197,26 @@ def profile(tb, steps, name, b) -> None:
 
 
 def part_ars(args) -> None:
+    from derbench import make_env
     from derbench.algos.config import apply_overrides, paper_config
-    from derbench.algos.run import feeder_env_factory, make_trainer
+    from derbench.algos.run import make_trainer
 
     cfg = paper_config("adam-ars", "oscillation", seed=0)
+
+    def factory(run_cfg, device, extra):  # derbench.algos.run.feeder_env_factory with backend options
+        def make(batch_size, *, seed, scenarios=None):
+            kw = {**run_cfg.env_overrides(), **({"scenarios": scenarios} if scenarios else {})}
+            return make_env(feeder=run_cfg.feeder, task=run_cfg.task, batch_size=batch_size, seed=seed,
+                            backend=run_cfg.backend, device=device, extra=extra, **kw)
+        return make
+
     runs = {}
-    for backend_name in ("torch", "opendss"):
-        algo = make_trainer(cfg, feeder_env_factory(apply_overrides(cfg, {"backend": backend_name})))
+    settings = {"torch": ("torch", {}), "opendss": ("opendss", {})}
+    if args.fuse:
+        settings["torch fused"] = ("torch", {"fuse": True})
+    for backend_name, (kind, extra) in settings.items():
+        run_cfg = apply_overrides(cfg, {"backend": kind})
+        algo = make_trainer(run_cfg, factory(run_cfg, args.device if kind == "torch" else "cpu", extra))
         backend = algo.env.sim.backend
         solve, spent = backend.solve, [0.0, 0]
 
@@ -221,8 +245,9 @@ def part_ars(args) -> None:
         print(f"Adam-ARS oscillation epoch on IEEE 37, {name} backend ({rows} rows, {spent[1]} power "
               f"flows): best of {args.reps} {walls[k]:.3f} s = power flow {pf[k]:.3f} s + rest of the "
               f"simulator and the policy {walls[k] - pf[k]:.3f} s")
-    print(f"epoch ratio OpenDSS / torch: {best['opendss'] / best['torch']:.2f} "
-          f"(load average {os.getloadavg()[0]:.2f})")
+    print(f"epoch ratio OpenDSS / torch: {best['opendss'] / best['torch']:.2f}"
+          + (f", torch / torch fused: {best['torch'] / best['torch fused']:.2f}" if args.fuse else "")
+          + f" (load average {os.getloadavg()[0]:.2f})")
 
 
 def part_env(args) -> None:
@@ -234,17 +259,21 @@ def part_env(args) -> None:
     b = args.ieee8500_batch or 32
     settings = {"opendss": dict(backend="opendss")}
     for solver in args.solver:
-        settings[f"torch {solver}"] = dict(backend="torch", extra={"solver": solver})
+        settings[f"torch {solver}"] = dict(backend="torch", device=args.device, extra={"solver": solver})
+        if args.fuse:
+            settings[f"torch {solver} fused"] = dict(backend="torch", extra={"solver": solver, "fuse": True})
     envs = {k: make_env(feeder="ieee8500", task="oscillation", batch_size=(b,), seed=0, warmup_s=10,
                         episode_s=60, attack_start_s=20, attack_share=0.3, **kw) for k, kw in settings.items()}
     times = {k: [] for k in envs}
-    action = torch.zeros(b, 3)
     for _ in range(args.reps):
         for k, env in envs.items():
+            action = torch.zeros(b, 3, device=env.device)
+            sync(env.device)
             t = time.perf_counter()
             td = env.reset()
             while not bool(td["done"].all()):
                 td = env.step(td.set("action", action))["next"]
+            sync(env.device)
             times[k].append(time.perf_counter() - t)
     ref = float(np.median(times["opendss"]))
     print(f"IEEE 8500 env, B={b}, 70 simulated s per row (load average {os.getloadavg()[0]:.2f})")
@@ -269,6 +298,8 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="torch backend precision")
     ap.add_argument("--solver", nargs="+", default=["auto"], choices=["auto", "dense", "sparse"],
                     help="torch backend solvers, each measured in the same round-robin")
+    ap.add_argument("--fuse", action="store_true",
+                    help="also measure every torch solver with fuse=True (fused C loops), same round-robin")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--profile", action="store_true")

@@ -43,6 +43,7 @@ import torch
 from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
+from derbench.grid.fused import FusedStep
 from derbench.grid.loadmodels import LoadModels
 from derbench.grid.ybus import NetworkExtractor, reduce_network, reference_admittances, tap_update
 
@@ -111,6 +112,11 @@ class TorchBackend(PowerFlowBackend):
             solved for all rows at every iteration; CPU, fixed taps) or ``"auto"``: sparse on
             the CPU for feeders with at least ``SPARSE_MIN_BRANCHES`` load branches and no
             regulator under tap control, dense otherwise.
+        fuse: run the elementwise part of every iteration (load currents, step size, damping,
+            region check) as two fused C loops (:mod:`derbench.grid.fused`, built with the
+            system C compiler at first use) instead of ~16 eager ops; CPU only. The same
+            iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
+            dispatch dominates (small batches), not where the matrix products do.
     """
 
     name = "torch"
@@ -125,6 +131,7 @@ class TorchBackend(PowerFlowBackend):
         max_iterations: int = 100,
         dtype: torch.dtype | str = torch.float64,
         solver: str = "auto",
+        fuse: bool = False,
     ):
         super().__init__(feeder, n)
         dtype = _DTYPES.get(dtype, dtype) if isinstance(dtype, str) else dtype
@@ -148,7 +155,10 @@ class TorchBackend(PowerFlowBackend):
                 f"feeder {feeder.name}: solver='sparse' does not support a regulator under tap control "
                 "(one factorisation per tap setting and row); use solver='dense'"
             )
+        if fuse and dev.type != "cpu":
+            raise ValueError(f"fuse=True runs on the CPU (C loops on the tensors' storage), not on {dev}")
         self.dtype, self.cdtype = dtype, _COMPLEX[dtype]
+        self._fused = FusedStep(dtype) if fuse else None
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
         self.iterations = 0  # iterations of the last solve
 
@@ -325,6 +335,7 @@ class TorchBackend(PowerFlowBackend):
         are updated in place where a load changed region (``changed``: whether any did).
         """
         net, tol2 = self._net, self.tolerance**2
+        kern = self._fused
         b = u.shape[0]
         # Per-row iteration state, compacted together when rows leave.
         st = {"u": u, "w": w, "tables": tables, "lo": lo, "hi": hi, "abc": self.models.coefficients(tables, w),
@@ -348,9 +359,12 @@ class TorchBackend(PowerFlowBackend):
         while it < self.max_iterations:
             it += 1
             u, abc = st["u"], st["abc"]
-            inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
-            y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
-            j = torch.complex(y[:, 0], y[:, 1]) * u
+            if kern is not None:
+                j = kern.current(u, vm2, abc)
+            else:
+                inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
+                y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
+                j = torch.complex(y[:, 0], y[:, 1]) * u
             if net.sparse:  # U0 - D Z D^T J by one solve; Q J = (Z D^T J)[N]
                 if net.y_ref is not None:
                     j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
@@ -363,13 +377,17 @@ class TorchBackend(PowerFlowBackend):
             if k_t is not None:  # + P K Q J, row-wise
                 qj = net.at_nodes(x) if net.sparse else self._qj(j)
                 new = new + self._tap_term(qj, st["k_t"], net.p_t).to(new.dtype)
-            step = new - u
-            err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
-            done, grow = err2 <= tol2, err2 > prev
-            nxt = new if damp.beta is None else damp.mix(u, step, new)
-            vm2 = (nxt * nxt.conj()).real
-            stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
-            any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
+            if kern is not None:
+                err2, done, grow, nxt, vm2, stale_at, (any_done, any_grow, any_stale) = kern.check(
+                    new, u, vm2, prev, st["lo2"], st["hi2"], tol2, damp.beta)
+            else:
+                step = new - u
+                err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
+                done, grow = err2 <= tol2, err2 > prev
+                nxt = new if damp.beta is None else damp.mix(u, step, new)
+                vm2 = (nxt * nxt.conj()).real
+                stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
+                any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
             prev = err2
             st["u"] = nxt
             stale = None

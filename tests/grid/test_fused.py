@@ -1,0 +1,153 @@
+"""``TorchBackend(fuse=True)`` (the fused C loops of :mod:`derbench.grid.fused`) against the
+eager iteration: the same convergence flags, the same iteration counts and the same node
+voltages up to rounding, solve after solve (warm starts, region refreshes, damping,
+compaction of finished rows, per-row taps, rows that cannot be solved, partial batches)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from derbench.grid import damping, fused
+from derbench.grid.feeder import load_feeder
+from derbench.grid.torch_backend import TorchBackend
+
+pytestmark = pytest.mark.skipif(not fused.available(), reason="no C compiler to build the fused step")
+
+FEEDERS = ("ieee13", "ieee37", "ieee123")
+REL = 1e-12  # largest relative node-voltage difference accepted (float64)
+
+
+def points(feeder, n: int, seed: int, lo: float = 0.05, hi: float = 3.0):
+    """``n`` random injections, loads scaled ``lo..hi`` (each load +-10 %; up to 3x makes the
+    iteration cross load-model edges and damp), PV at 0..100 % of its peak, reactive power
+    anywhere within the 1.1 x peak rating."""
+    rng = np.random.default_rng(seed)
+    n_loads, n_inv = len(feeder.load_names), feeder.n_inverters
+    scale = rng.uniform(lo, hi, (n, 1)) * rng.uniform(0.9, 1.1, (n, n_loads))
+    peak = feeder.load_kw[feeder.inverter_load_index]
+    p = peak * rng.uniform(0.0, 1.0, (n, 1)) * rng.uniform(0.7, 1.0, (n, n_inv))
+    q = np.sqrt((1.1 * peak) ** 2 - p**2) * rng.uniform(-1.0, 1.0, (n, n_inv))
+    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+    return t(feeder.load_kw * scale), t(feeder.load_kvar * scale), t(-p), t(q)
+
+
+def tap_settings(feeder, n: int, seed: int):
+    """Per-row regulator taps drawn from three settings (the default among them)."""
+    default = torch.tensor([r.tap for r in feeder.regulators])
+    gen = torch.Generator().manual_seed(seed)
+    choices = torch.stack([default, default + 2, default - 3])
+    return choices[torch.randint(0, 3, (n,), generator=gen)]
+
+
+def max_rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(((a - b).abs() / b.abs()).max())
+
+
+@pytest.fixture
+def halvings(monkeypatch):
+    """Counts the damping halvings of every backend (the tests must exercise damping)."""
+    count = [0]
+    halve = damping.Damping._halve
+
+    def counted(self, rows):
+        count[0] += int(rows.sum())
+        return halve(self, rows)
+
+    monkeypatch.setattr(damping.Damping, "_halve", counted)
+    return count
+
+
+def compare(feeder, n, solves, *, taps=None, rel=REL, **kw):
+    """Solve the same sequence on an eager and a fused backend; returns the largest relative
+    voltage difference. ``solves``: ``(inputs, rows)`` pairs."""
+    eager, fast = TorchBackend(feeder, n, **kw), TorchBackend(feeder, n, fuse=True, **kw)
+    if taps is not None:
+        for tb in (eager, fast):
+            tb.set_taps(torch.arange(n), taps)
+    worst = 0.0
+    for k, (inputs, rows) in enumerate(solves):
+        ve, oke = eager.solve(*inputs, rows=rows)
+        vf, okf = fast.solve(*inputs, rows=rows)
+        assert okf.tolist() == oke.tolist(), f"solve {k}: convergence flags differ"
+        assert fast.iterations == eager.iterations, f"solve {k}: {fast.iterations} vs {eager.iterations} iterations"
+        worst = max(worst, max_rel(vf, ve))
+        assert worst <= rel, f"solve {k}: relative voltage difference {worst:.2e}"
+    return worst
+
+
+@pytest.mark.parametrize("name", FEEDERS)
+def test_fused_equals_eager_dense(name, halvings):
+    """Four warm-started solves of 96 rows (regions change, rows damp, finished rows leave the
+    batch), then one with unsolvable rows (loads x100, a NaN) and one of a subset of rows."""
+    f = load_feeder(name)  # (IEEE 37: its tap-controlled regulator, one network per row)
+    n = 96
+    solves = [(points(f, n, seed), None) for seed in range(4)]
+    kw, kvar, pkw, pkvar = points(f, n, 4)
+    kw[1], kvar[1] = kw[1] * 100, kvar[1] * 100
+    kw[2, 0] = math.nan
+    solves.append(((kw, kvar, pkw, pkvar), None))
+    rows = torch.arange(0, n, 3)
+    solves.append((points(f, n, 5, 0.2, 1.5), rows))  # (inputs for every row; only `rows` solve)
+    taps = None if f.regulator_control is not None else tap_settings(f, n, seed=1)
+    worst = compare(f, n, solves, taps=taps, solver="dense", tolerance=1e-9)
+    print(f"\n{name}: fused vs eager, max relative |dV| {worst:.1e}")
+    assert halvings[0] > 0
+
+
+@pytest.mark.parametrize("name", ["ieee13", "ieee37"])
+def test_fused_equals_eager_sparse(name, halvings):
+    f = load_feeder(name, regulator="fixed")
+    n = 64
+    compare(f, n, [(points(f, n, seed), None) for seed in range(3)], solver="sparse", tolerance=1e-9)
+    assert halvings[0] > 0
+
+
+def test_fused_float32():
+    """complex64 iteration: the same flags and iteration counts, voltages within float32 rounding."""
+    f = load_feeder("ieee37")
+    n = 64
+    worst = compare(f, n, [(points(f, n, seed, 0.2, 2.0), None) for seed in range(3)], rel=1e-5,
+                    solver="dense", tolerance=1e-6, dtype="float32")
+    print(f"\nieee37 float32: fused vs eager, max relative |dV| {worst:.1e}")
+
+
+def test_kernels_match_eager_ops():
+    """The two loops on random data against the eager expressions they replace."""
+    gen = torch.Generator().manual_seed(0)
+    b, nb = 37, 29  # (not multiples of the vector width)
+    u = torch.complex(torch.randn(b, nb, generator=gen, dtype=torch.float64) + 3,
+                      torch.randn(b, nb, generator=gen, dtype=torch.float64))
+    vm2 = (u * u.conj()).real
+    abc = torch.randn(b, 3, 2, nb, generator=gen, dtype=torch.float64)
+    step_ = fused.FusedStep(torch.float64)
+    inv = torch.rsqrt(vm2).unsqueeze(1)
+    y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
+    j = torch.complex(y[:, 0], y[:, 1]) * u
+    assert max_rel(step_.current(u, vm2, abc), j) <= 1e-15
+    new = u + 0.01 * torch.randn(b, nb, generator=gen, dtype=torch.complex128)
+    new[3, 4] = math.nan
+    prev = torch.rand(b, generator=gen, dtype=torch.float64) * 1e-4
+    lo2, hi2 = torch.full((b, nb), 9.0, dtype=torch.float64), torch.full((b, nb), 11.0, dtype=torch.float64)
+    beta = torch.where(torch.rand(b, 1, generator=gen) < 0.5, 0.25, 1.0).to(torch.float64)
+    for bt in (None, beta):
+        err2, done, grow, nxt, vm2n, stale, flags = step_.check(new, u, vm2, prev, lo2, hi2, 1e-5, bt)
+        s = new - u
+        e = ((s * s.conj()).real / vm2).amax(dim=-1)
+        ref_nxt = new if bt is None else torch.where(bt < 1.0, torch.addcmul(u, s, bt.to(u.dtype)), new)
+        ref_vm2 = (ref_nxt * ref_nxt.conj()).real
+        torch.testing.assert_close(err2, e, rtol=0, atol=0, equal_nan=True)
+        assert done.tolist() == (e <= 1e-5).tolist() and grow.tolist() == (e > prev).tolist()
+        torch.testing.assert_close(nxt, ref_nxt, rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(vm2n, ref_vm2, rtol=0, atol=0, equal_nan=True)
+        assert stale.tolist() == ((ref_vm2 <= lo2) | (ref_vm2 > hi2)).tolist()
+        assert flags == (bool(done.any()), bool(grow.any()), bool(stale.any()))
+        assert math.isnan(float(err2[3]))
+
+
+def test_fuse_is_cpu_only():
+    with pytest.raises(ValueError, match="CPU"):
+        TorchBackend(load_feeder("ieee13"), 1, device="cuda", fuse=True)
