@@ -37,7 +37,6 @@ from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
 from derbench.algos.run import (
     ars_batch_metrics,
-    check_device,
     feeder_env_factory,
     make_evaluator,
     policy_metadata,
@@ -46,6 +45,7 @@ from derbench.algos.run import (
 )
 from derbench.cli.common import ray_settings, set_torch_threads
 from derbench.cluster import connect
+from derbench.devices import check_device
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

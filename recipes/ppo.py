@@ -33,13 +33,13 @@ from derbench.algos.config import apply_overrides, paper_config, to_toml
 from derbench.algos.hooks import MetricsCSV
 from derbench.algos.policies import to_module
 from derbench.algos.run import (
-    check_device,
     feeder_env_factory,
     make_evaluator,
     policy_metadata,
     ppo_parts,
 )
 from derbench.cli.common import set_torch_threads
+from derbench.devices import check_device
 from derbench.files import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

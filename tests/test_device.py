@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from derbench.algos.config import paper_config
-from derbench.algos.run import check_device, train
+from derbench.algos.run import train
+from derbench.devices import check_device
 from derbench.envs import make_env
 from derbench.errors import DerbenchError
 from derbench.evaluation import evaluate

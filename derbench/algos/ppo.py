@@ -39,6 +39,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from derbench.algos.policies import ACTIVATIONS, make_policy, policy_arch
+from derbench.devices import env_device
 
 __all__ = ["PPO", "EpisodeCollector"]
 
@@ -94,7 +95,7 @@ class PPO:
             activation=activation,
             squash="tanh",
         )
-        self.device = dev = torch.device(env.device) if env.device is not None else torch.device("cpu")
+        self.device = dev = env_device(env)
         # Networks initialised on the CPU (a seed gives the same weights on every device), then
         # moved; TorchRL's pieces are built on the env's device.
         with torch.device("cpu"):

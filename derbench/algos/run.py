@@ -54,6 +54,7 @@ from derbench.algos.ppo import PPO
 from derbench.algos.resume import run_status
 from derbench.algos.trainer import EpochTrainer
 from derbench.cluster.connect import RaySettings, connect
+from derbench.devices import check_device, env_device
 from derbench.errors import DerbenchError
 from derbench.files import write_text_atomic
 from derbench.rollout import evaluate_policy
@@ -65,9 +66,7 @@ __all__ = [
     "ars_batch_metrics",
     "ars_policy",
     "build_run",
-    "check_device",
     "check_workers",
-    "env_device",
     "resolve_workers",
     "feeder_env_factory",
     "make_evaluator",
@@ -206,30 +205,6 @@ def ars_policy(cfg: ARSConfig, env: EnvBase) -> DeterministicPolicy:
         activation=cfg.activation, squash=cfg.squash, std_floor=cfg.std_floor, std_min=cfg.std_min,
     )
     return make_policy(arch, zero_init=True, device=env_device(env))
-
-
-def env_device(env: EnvBase) -> torch.device:
-    """Where ``env``'s tensors live (the CPU for an env that names no device): the policy and
-    the learner's state follow it."""
-    return torch.device(env.device) if env.device is not None else torch.device("cpu")
-
-
-def check_device(device: torch.device | str, ray: RaySettings | None = None) -> torch.device:
-    """``device`` as a ``torch.device``, refused with a clear error when this machine has no
-    such device or when the rollouts run on Ray workers (they simulate on their CPUs)."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as err:
-        raise DerbenchError(f"unknown device {device!r} ({err})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise DerbenchError(f"device {device!r}: this machine has no CUDA device (torch {torch.__version__})")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise DerbenchError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) here")
-    if dev.type not in ("cpu", "cuda"):
-        raise DerbenchError(f"device {device!r}: derbench runs on 'cpu' or 'cuda'")
-    if ray is not None and dev.type != "cpu":
-        raise DerbenchError(f"--device {device} with --ray: the Ray workers simulate on their CPUs; use one of them")
-    return dev
 
 
 def ppo_parts(cfg: PPOConfig, env: EnvBase) -> PPO:

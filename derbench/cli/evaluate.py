@@ -38,7 +38,7 @@ def register(sub) -> None:
 def run(args) -> int:
     if args.attack is not None and not 0.0 <= args.attack <= 0.5:
         raise ValueError(f"--attack must be in [0, 0.5], got {args.attack}")
-    from derbench.algos.run import check_device
+    from derbench.devices import check_device
 
     device = check_device(args.device)
     if args.suite is not None:

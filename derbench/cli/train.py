@@ -182,8 +182,9 @@ def make_logger(args: argparse.Namespace, out_dir: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from derbench.algos.run import check_device, resolve_workers
+    from derbench.algos.run import resolve_workers
     from derbench.cluster import connect
+    from derbench.devices import check_device
 
     cfg, out_dir, resume = build_config(args)
     ray = ray_settings(args)
