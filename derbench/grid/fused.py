@@ -31,12 +31,10 @@ CPU only, float64 and float32, contiguous tensors.
 from __future__ import annotations
 
 import ctypes
-import os
-import shutil
-import subprocess
-import tempfile
 
 import torch
+
+from derbench.grid import _cbuild
 
 __all__ = ["FusedStep", "available"]
 
@@ -108,40 +106,18 @@ DEF(double, )
 DEF(float, f)
 """
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
-_lib: ctypes.CDLL | None = None
 
 
-def _compiler() -> str | None:
-    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    for suffix, real in (("", ctypes.c_double), ("f", ctypes.c_float)):
+        cur, chk = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
+        cur.argtypes, cur.restype = [i64, i64, p, p, p, p], None
+        chk.argtypes, chk.restype = [i64, i64, p, p, p, p, p, p, real, p, p, p, p, p, p, p], ctypes.c_int
 
 
-def available() -> bool:
-    """Whether the fused step can be built here (a C compiler on the PATH or in ``$CC``)."""
-    return _compiler() is not None
-
-
-def _library() -> ctypes.CDLL:
-    """Compile the loops once per process (into a temporary directory) and load them."""
-    global _lib
-    if _lib is None:
-        cc = _compiler()
-        if cc is None:
-            raise RuntimeError("TorchBackend(fuse=True) needs a C compiler (gcc or $CC) to build its fused step")
-        with tempfile.TemporaryDirectory(prefix="derbench-fused-") as tmp:
-            src, so = os.path.join(tmp, "fused.c"), os.path.join(tmp, "fused.so")
-            with open(src, "w") as fh:
-                fh.write(_SOURCE)
-            run = subprocess.run([cc, *_FLAGS, src, "-o", so], capture_output=True, text=True)
-            if run.returncode != 0:
-                raise RuntimeError(f"building the fused step failed ({cc}):\n{run.stderr}")
-            lib = ctypes.CDLL(so)  # (stays mapped after the file is removed)
-        p, i64 = ctypes.c_void_p, ctypes.c_int64
-        for suffix, real in (("", ctypes.c_double), ("f", ctypes.c_float)):
-            cur, chk = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
-            cur.argtypes, cur.restype = [i64, i64, p, p, p, p], None
-            chk.argtypes, chk.restype = [i64, i64, p, p, p, p, p, p, real, p, p, p, p, p, p, p], ctypes.c_int
-        _lib = lib
-    return _lib
+_LIBRARY = _cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
+available = _cbuild.available
 
 
 class FusedStep:
@@ -150,7 +126,7 @@ class FusedStep:
     def __init__(self, dtype: torch.dtype):
         if dtype not in (torch.float64, torch.float32):
             raise ValueError(f"fused step: dtype must be float64 or float32, got {dtype}")
-        lib, suffix = _library(), "" if dtype == torch.float64 else "f"
+        lib, suffix = _LIBRARY.get(), "" if dtype == torch.float64 else "f"
         self._current, self._check = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
 
     def current(self, u: torch.Tensor, vm2: torch.Tensor, abc: torch.Tensor) -> torch.Tensor:

@@ -45,6 +45,7 @@ from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
 from derbench.grid.fused import FusedStep
 from derbench.grid.loadmodels import LoadModels
+from derbench.grid.sparse_solve import BatchLU
 from derbench.grid.ybus import NetworkExtractor, reduce_network, reference_admittances, tap_update
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -58,9 +59,11 @@ class _Network:
 
     Dense: ``-Zb^T`` and ``X^T`` as matrices. Sparse: the factors of ``Y`` (with the reference
     branch admittances folded in) and the sparse ``D``; every product ``Zb J`` and ``X J`` is
-    then one pair of triangular solves for all rows (SciPy's SuperLU, on the CPU)."""
+    then one pair of triangular solves for all rows (SciPy's SuperLU, on the CPU; with
+    ``batch_solve``, the same factors solved by :class:`derbench.grid.sparse_solve.BatchLU`,
+    row-major: the rows of every unknown side by side)."""
 
-    def __init__(self, reduced, loads, *, device, cdtype):
+    def __init__(self, reduced, loads, *, device, cdtype, batch_solve: bool = False):
         c = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).to(cdtype).contiguous()  # noqa: E731
         self.reduced = reduced
         self.v0_64 = torch.as_tensor(reduced.v0, dtype=torch.complex128, device=device)
@@ -79,11 +82,14 @@ class _Network:
         self.d = loads.incidence(len(reduced.v0))  # csr [Nb, n]
         self.nodes = reduced.nodes
         self.y_ref = None if reduced.y_ref is None else c(reduced.y_ref)
+        self.batch_lu = BatchLU(reduced.lu) if batch_solve else None
 
     def solve(self, j: torch.Tensor) -> np.ndarray:
         """``X J`` (sparse): ``[b, Nb]`` branch currents -> node voltage drops ``[n, b]``
-        (complex128, column per row: SuperLU's layout; ``.T`` is row-major)."""
-        return self.reduced.lu.solve(self.d.T @ j.detach().to(torch.complex128).numpy().T)
+        (complex128; SuperLU: column per row, ``.T`` is row-major; ``batch_lu``: row-major,
+        ``.T`` is column per row)."""
+        rhs = self.d.T @ j.detach().to(torch.complex128).numpy().T
+        return self.reduced.lu.solve(rhs) if self.batch_lu is None else self.batch_lu.solve(rhs)
 
     def branch_drops(self, x: np.ndarray, dtype) -> torch.Tensor:
         """``D x``: node values ``[n, b]`` -> branch values ``[b, Nb]``."""
@@ -116,7 +122,10 @@ class TorchBackend(PowerFlowBackend):
             region check) as two fused C loops (:mod:`derbench.grid.fused`, built with the
             system C compiler at first use) instead of ~16 eager ops; CPU only. The same
             iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
-            dispatch dominates (small batches), not where the matrix products do.
+            dispatch dominates (small batches), not where the matrix products do. With
+            ``solver="sparse"`` it also solves the factors with a compiled batch-vectorised
+            substitution (:mod:`derbench.grid.sparse_solve`) instead of SuperLU's solve; the
+            same results up to rounding (tests/grid/test_sparse_solve.py).
     """
 
     name = "torch"
@@ -176,7 +185,7 @@ class TorchBackend(PowerFlowBackend):
             kvar = np.concatenate([feeder.load_kvar, np.zeros(feeder.n_inverters)])
             y_ref = reference_admittances(loads, kw, kvar)
         reduced = reduce_network(y, v0, loads, ex.regulator_nodes, dense=solver == "dense", y_ref=y_ref)
-        self._net = _Network(reduced, loads, device=dev, cdtype=self.cdtype)
+        self._net = _Network(reduced, loads, device=dev, cdtype=self.cdtype, batch_solve=fuse and solver == "sparse")
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
         # Tap control: one exact network per setting, and each row's copy of its matrices.
@@ -295,7 +304,7 @@ class TorchBackend(PowerFlowBackend):
         ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt)
         if net.sparse:
             x = net.solve(j)
-            drop = torch.from_numpy(x).T
+            drop = torch.from_numpy(x).T.contiguous()  # (a copy only after BatchLU's row-major solve)
             if k_t is not None:
                 drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
         else:

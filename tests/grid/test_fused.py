@@ -102,7 +102,8 @@ def test_fused_equals_eager_dense(name, halvings):
 def test_fused_equals_eager_sparse(name, halvings):
     f = load_feeder(name, regulator="fixed")
     n = 64
-    compare(f, n, [(points(f, n, seed), None) for seed in range(3)], solver="sparse", tolerance=1e-9)
+    solves = [(points(f, n, seed, 0.05, 4.0), None) for seed in range(3)]  # (up to 4x: it damps)
+    compare(f, n, solves, solver="sparse", tolerance=1e-9)
     assert halvings[0] > 0
 
 
