@@ -215,6 +215,11 @@ class EnvConfig:
     """Power-flow convergence tolerance (relative voltage change)."""
     max_iterations: int = 100
     """Power-flow iteration limit; beyond it the scenario is reported non-converged."""
+    fuse: bool = False
+    """Torch backend on the CPU: each power-flow iteration's elementwise work and (sparse
+    solver) its solve of the network's factors as compiled C kernels, built with the system C
+    compiler at first use; the same results up to rounding, 1.2-1.5x per solve on IEEE 37 /
+    123, 3.7x OpenDSS on IEEE 8500 at B = 32 (docs/performance.md)."""
 
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     """Backend-specific options passed through unchanged."""

@@ -63,6 +63,8 @@ def make_backend(name: str, feeder, n: int, config: EnvConfig, device):
     if name == "opendss":
         from derbench.grid.opendss import OpenDSSBackend
 
+        if config.fuse:
+            raise ValueError("fuse=True is an option of the torch backend (backend='torch')")
         return OpenDSSBackend(
             feeder, n, tolerance=config.tolerance, max_iterations=config.max_iterations
         )
@@ -73,7 +75,7 @@ def make_backend(name: str, feeder, n: int, config: EnvConfig, device):
             raise ValueError("the torch power-flow backend is not available in this build") from err
         return TorchBackend(
             feeder, n, device=device, tolerance=config.tolerance,
-            max_iterations=config.max_iterations, **config.extra,
+            max_iterations=config.max_iterations, **{"fuse": config.fuse, **config.extra},
         )
     raise ValueError(f"unknown backend {name!r}; choose from {BACKENDS}")
 
