@@ -16,9 +16,18 @@ storage, compiled with the system C compiler at first use (~0.4 s) and called th
   coefficient planes (one pass, no temporaries);
 * :meth:`FusedStep.check`: the step, its largest relative size per row, acceptance and growth,
   the damped next iterate, its ``|U|^2`` and region check, and the three "any" flags as the C
-  function's return value (no tensor sync).
+  function's return value (no tensor sync);
+* :meth:`FusedStep.gather_mm` (a regulator under tap control): ``base[r] + J[r] @ M[sel[r]]``
+  for every row, ``M`` the stacked matrices of the distinct tap settings (``-Zb^T`` or
+  ``X^T``), ``sel`` each row's index. It replaces a ``torch.bmm`` over per-row matrix copies
+  (each row streaming its own 16 KB ``Zb`` on IEEE 37) and keeps its property: every output
+  element is one sum over the branches in a fixed order (explicit FMAs, vectorised across the
+  output columns only), so a row's bits depend on its own inputs, not on the other rows or on
+  the batch size. Against ``bmm`` it differs by rounding: on IEEE 37 node voltages within
+  ~5e-16 relative in float64; in float32 (tolerance 1e-6) the slowest row's iteration count
+  can differ by one.
 
-The matrix products, the table refreshes and the compaction stay in torch. The loops evaluate
+The shared matrix products, the table refreshes and the compaction stay in torch. The loops evaluate
 the eager ops' expressions in the same order (``addcmul`` as a fused multiply-add, as torch's
 vectorised kernel does; no other contraction, ``-ffp-contract=off``). Where the eager kernels
 take their scalar tail loops (no FMA) the last bit can differ: on the recorded IEEE 37 workload
@@ -37,6 +46,8 @@ import torch
 from derbench.grid import _cbuild
 
 __all__ = ["FusedStep", "available"]
+
+_COMPLEX = {torch.float64: torch.complex128, torch.float32: torch.complex64}
 
 _SOURCE = r"""
 #include <math.h>
@@ -101,6 +112,58 @@ int check_##SUF(int64_t b, int64_t nb, const T *nw, const T *u, const T *vm2, co
         flags |= any << 2;                                                                   \
     }                                                                                        \
     return flags;                                                                            \
+}                                                                                            \
+/* out[r] = base[r] + j[r] @ M[sel[r]] (base may be NULL): table [S, nb, 2, nc] (each matrix row \
+   as a real plane then an imaginary plane), j / base / out interleaved complex. The sum runs   \
+   over k = 0..nb-1 in order for every output element, with explicit FMAs, so a row's bits      \
+   depend only on its j, its matrix and its base: not on the other rows or on b. */             \
+void gather_mm_##SUF(int64_t b, int64_t nb, int64_t nc, const T *base, const T *j,              \
+                     const T *table, const int64_t *sel, T *out, T *restrict are,               \
+                     T *restrict aim) {                                                          \
+    for (int64_t r = 0; r < b; r++) {                                                        \
+        const T *m = table + sel[r] * nb * 2 * nc, *jr = j + r * 2 * nb;                     \
+        for (int64_t c = 0; c < nc; c++) { are[c] = (T)0; aim[c] = (T)0; }                   \
+        int64_t k = 0;                                                                       \
+        for (; k + 4 <= nb; k += 4) {  /* four k per pass (the same order per element) */     \
+            const T x0 = jr[2 * k], y0 = jr[2 * k + 1], x1 = jr[2 * k + 2], y1 = jr[2 * k + 3];  \
+            const T x2 = jr[2 * k + 4], y2 = jr[2 * k + 5], x3 = jr[2 * k + 6], y3 = jr[2 * k + 7]; \
+            const T n0 = -y0, n1 = -y1, n2 = -y2, n3 = -y3;                                  \
+            const T *restrict r0 = m + k * 2 * nc, *restrict i0 = r0 + nc;                   \
+            const T *restrict r1 = i0 + nc, *restrict i1 = r1 + nc;                          \
+            const T *restrict r2 = i1 + nc, *restrict i2 = r2 + nc;                          \
+            const T *restrict r3 = i2 + nc, *restrict i3 = r3 + nc;                          \
+            for (int64_t c = 0; c < nc; c++) {                                               \
+                T p = are[c], q = aim[c];                                                    \
+                p = fma##SUF(n0, i0[c], fma##SUF(x0, r0[c], p));                             \
+                q = fma##SUF(y0, r0[c], fma##SUF(x0, i0[c], q));                             \
+                p = fma##SUF(n1, i1[c], fma##SUF(x1, r1[c], p));                             \
+                q = fma##SUF(y1, r1[c], fma##SUF(x1, i1[c], q));                             \
+                p = fma##SUF(n2, i2[c], fma##SUF(x2, r2[c], p));                             \
+                q = fma##SUF(y2, r2[c], fma##SUF(x2, i2[c], q));                             \
+                p = fma##SUF(n3, i3[c], fma##SUF(x3, r3[c], p));                             \
+                q = fma##SUF(y3, r3[c], fma##SUF(x3, i3[c], q));                             \
+                are[c] = p; aim[c] = q;                                                      \
+            }                                                                                \
+        }                                                                                    \
+        for (; k < nb; k++) {                                                                \
+            const T x = jr[2 * k], y = jr[2 * k + 1], ny = -y;                               \
+            const T *restrict mr = m + k * 2 * nc, *restrict mi = mr + nc;                   \
+            for (int64_t c = 0; c < nc; c++) {                                               \
+                are[c] = fma##SUF(ny, mi[c], fma##SUF(x, mr[c], are[c]));                    \
+                aim[c] = fma##SUF(y, mr[c], fma##SUF(x, mi[c], aim[c]));                     \
+            }                                                                                \
+        }                                                                                    \
+        T *o = out + r * 2 * nc;                                                             \
+        if (base != 0) {                                                                     \
+            const T *br = base + r * 2 * nc;                                                 \
+            for (int64_t c = 0; c < nc; c++) {                                               \
+                o[2 * c] = br[2 * c] + are[c];                                               \
+                o[2 * c + 1] = br[2 * c + 1] + aim[c];                                       \
+            }                                                                                \
+        } else {                                                                             \
+            for (int64_t c = 0; c < nc; c++) { o[2 * c] = are[c]; o[2 * c + 1] = aim[c]; }   \
+        }                                                                                    \
+    }                                                                                        \
 }
 DEF(double, )
 DEF(float, f)
@@ -114,6 +177,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         cur, chk = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
         cur.argtypes, cur.restype = [i64, i64, p, p, p, p], None
         chk.argtypes, chk.restype = [i64, i64, p, p, p, p, p, p, real, p, p, p, p, p, p, p], ctypes.c_int
+        gmm = getattr(lib, f"gather_mm_{suffix}")
+        gmm.argtypes, gmm.restype = [i64, i64, i64, p, p, p, p, p, p, p], None
 
 
 _LIBRARY = _cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
@@ -121,13 +186,48 @@ available = _cbuild.available
 
 
 class FusedStep:
-    """The two fused loops of a dense iteration for one real ``dtype`` (float64 or float32)."""
+    """The fused loops of a dense iteration for one real ``dtype`` (float64 or float32): the
+    two elementwise loops and the per-row product with a table of matrices (tap control)."""
 
     def __init__(self, dtype: torch.dtype):
         if dtype not in (torch.float64, torch.float32):
             raise ValueError(f"fused step: dtype must be float64 or float32, got {dtype}")
         lib, suffix = _LIBRARY.get(), "" if dtype == torch.float64 else "f"
         self._current, self._check = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
+        self._gather_mm = getattr(lib, f"gather_mm_{suffix}")
+        self.dtype = dtype
+
+    @staticmethod
+    def table(matrices) -> torch.Tensor:
+        """The stacked table :meth:`gather_mm` reads: complex ``[S, nb, nc]`` matrices (or a
+        list of ``[nb, nc]``) -> real ``[S, nb, 2, nc]`` (each row's real, then imaginary part)."""
+        m = torch.stack(list(matrices)) if not torch.is_tensor(matrices) else matrices
+        return torch.stack([m.real, m.imag], dim=2).contiguous()
+
+    def gather_mm(self, j: torch.Tensor, table: torch.Tensor, sel: torch.Tensor,
+                  base: torch.Tensor | None = None) -> torch.Tensor:
+        """``base[r] + j[r] @ M[sel[r]]`` for every row ``r``: ``j`` complex ``[b, nb]``, ``table``
+        the real ``[S, nb, 2, nc]`` of :meth:`table`, ``sel`` int64 ``[b]`` (indices into it, not
+        checked), ``base`` complex ``[b, nc]`` or None (zero); complex ``[b, nc]``. Each output
+        element is one sum over ``k = 0..nb-1`` in order (fused multiply-adds), so a row's bits
+        depend only on its own ``j``, matrix and ``base``: not on the other rows nor on ``b``; it
+        reads only the ``S`` matrices, not one copy per row (cf. ``torch.bmm``)."""
+        j, sel = j.contiguous(), sel.contiguous()
+        b, nb = j.shape
+        nc = table.shape[3]
+        if table.dtype != self.dtype or j.dtype != _COMPLEX[self.dtype] or sel.dtype != torch.int64:
+            raise TypeError(f"gather_mm: table {table.dtype}, j {j.dtype}, sel {sel.dtype} for a {self.dtype} step")
+        if table.shape[1:3] != (nb, 2) or not table.is_contiguous():
+            raise ValueError(f"gather_mm: table of shape {tuple(table.shape)} for j of shape {tuple(j.shape)}")
+        out = torch.empty(b, nc, dtype=j.dtype)
+        scratch = torch.empty(2, nc, dtype=self.dtype)
+        if base is not None:
+            base = base.contiguous()
+            if base.shape != (b, nc) or base.dtype != j.dtype:
+                raise ValueError(f"gather_mm: base {tuple(base.shape)} {base.dtype}, expected {(b, nc)} {j.dtype}")
+        self._gather_mm(b, nb, nc, None if base is None else base.data_ptr(), j.data_ptr(), table.data_ptr(),
+                        sel.data_ptr(), out.data_ptr(), scratch[0].data_ptr(), scratch[1].data_ptr())
+        return out
 
     def current(self, u: torch.Tensor, vm2: torch.Tensor, abc: torch.Tensor) -> torch.Tensor:
         """Branch currents ``J = (A + B/|U| + C/|U|^2) U``: ``u`` complex ``[b, Nb]``, ``vm2`` its

@@ -25,7 +25,10 @@ at most 33 settings, taps moving inside the episode) gets one exact network per 
 instead: IEEE 37's near-ideal regulator (XHL 0.01 %) makes the Woodbury system too
 ill-conditioned (condition ~1e12, errors up to 2e-6 pu). Each row then carries its setting's
 ``Zb`` and ``X`` (``[n, Nb, Nb]``, ``[n, Nb, N]``; IEEE 37: Nb = 32) and iterates with a
-batched matrix product, so a row's bits never depend on the settings of the other rows.
+batched matrix product, so a row's bits never depend on the settings of the other rows
+(with ``fuse=True``: one compiled product over a table of the distinct settings' matrices and
+a per-row index into it, :meth:`derbench.grid.fused.FusedStep.gather_mm`, the same property
+without streaming a matrix copy per row).
 
 Large feeders (``solver="sparse"``, chosen by ``"auto"`` on the CPU from ``SPARSE_MIN_BRANCHES``
 load branches: IEEE 8500) skip the dense ``Zb`` and ``X``: every iteration solves the sparse
@@ -122,7 +125,9 @@ class TorchBackend(PowerFlowBackend):
             region check) as two fused C loops (:mod:`derbench.grid.fused`, built with the
             system C compiler at first use) instead of ~16 eager ops; CPU only. The same
             iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
-            dispatch dominates (small batches), not where the matrix products do. With
+            dispatch dominates (small batches), not where the matrix products do. Under tap
+            control it also replaces the per-row ``bmm`` products by ``gather_mm`` (a fixed
+            summation order per row over the table of distinct settings). With
             ``solver="sparse"`` it also solves the factors with a compiled batch-vectorised
             substitution (:mod:`derbench.grid.sparse_solve`) instead of SuperLU's solve; the
             same results up to rounding (tests/grid/test_sparse_solve.py).
@@ -190,11 +195,19 @@ class TorchBackend(PowerFlowBackend):
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
         # Tap control: one exact network per setting, and each row's copy of its matrices.
         self._nets = None
+        # fuse=True: instead of per-row matrix copies, the stacked tables of the distinct
+        # settings' -Zb^T and X^T (FusedStep.table, in the order the settings were first met)
+        # and each row's index into them (FusedStep.gather_mm reads only those S matrices).
+        self._sel = self._slots = self._zbt_table = self._xt_table = None
         if feeder.regulator_control is not None:
             self._nets = {ex.default_taps: self._net}
             net = self._net
-            self._row_net = {k: getattr(net, k).expand(n, *getattr(net, k).shape).clone()
-                             for k in ("u0", "neg_zbt", "xt", "v0_64")}
+            keys = ("u0", "neg_zbt", "xt", "v0_64") if not fuse else ("u0", "v0_64")
+            self._row_net = {k: getattr(net, k).expand(n, *getattr(net, k).shape).clone() for k in keys}
+            if fuse:
+                self._slots = {ex.default_taps: 0}
+                self._zbt_table, self._xt_table = FusedStep.table([net.neg_zbt]), FusedStep.table([net.xt])
+                self._sel = torch.zeros(n, dtype=torch.int64, device=dev)
 
         # State: the last converged solution of every row (initially OpenDSS's base case) and
         # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
@@ -228,7 +241,11 @@ class TorchBackend(PowerFlowBackend):
         if taps not in self._nets:
             y, v0 = self._extractor.network(taps)
             reduced = reduce_network(y, v0, self.loads, self._extractor.regulator_nodes)
-            self._nets[taps] = _Network(reduced, self.loads, device=self.device, cdtype=self.cdtype)
+            self._nets[taps] = net = _Network(reduced, self.loads, device=self.device, cdtype=self.cdtype)
+            if self._slots is not None:  # (fused: the new setting joins the tables)
+                self._slots[taps] = len(self._slots)
+                self._zbt_table = torch.cat([self._zbt_table, FusedStep.table([net.neg_zbt])])
+                self._xt_table = torch.cat([self._xt_table, FusedStep.table([net.xt])])
         return self._nets[taps]
 
     def set_taps(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
@@ -241,6 +258,8 @@ class TorchBackend(PowerFlowBackend):
                 net = self._network(setting)
                 for k, store in self._row_net.items():
                     store[r] = getattr(net, k)
+                if self._sel is not None:
+                    self._sel[r] = self._slots[setting]
             return
         default = self._extractor.default_taps
         if self._row_taps is None:
@@ -289,24 +308,30 @@ class TorchBackend(PowerFlowBackend):
         taps = self._row_taps
         if taps is not None:
             state += taps
+        elif self._sel is not None:  # per-row settings (tap control, fused): indices into the tables
+            state += [self._row_net["u0"], self._sel, self._row_net["v0_64"]]
         elif self._nets is not None:  # per-row networks (tap control)
             state += [self._row_net[k] for k in ("u0", "neg_zbt", "xt", "v0_64")]
         if not whole:
             state = [x.index_select(0, rows) for x in state]
         u, tables, lo, hi = state[:4]
-        k_t, zbt, xt = None, None, None
+        k_t, zbt, xt, sel = None, None, None, None
         if taps is not None:
             k_t, u0, v0 = state[4:]
+        elif self._sel is not None:
+            u0, sel, v0 = state[4:]
         elif self._nets is not None:
             u0, zbt, xt, v0 = state[4:]
         else:
             u0, v0 = net.u0, net.v0_64
-        ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt)
+        ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt, sel)
         if net.sparse:
             x = net.solve(j)
             drop = torch.from_numpy(x).T.contiguous()  # (a copy only after BatchLU's row-major solve)
             if k_t is not None:
                 drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
+        elif sel is not None:
+            drop = self._fused.gather_mm(j, self._xt_table, sel)
         else:
             drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
             if k_t is not None:
@@ -324,12 +349,13 @@ class TorchBackend(PowerFlowBackend):
             converged[self._arange[~ok] if whole else rows[~ok]] = False
         return self._v, converged  # (never written in place afterwards)
 
-    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None):
+    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None, sel=None):
         """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
         ``w``, starting with the coefficient ``tables`` valid for ``|u|`` in ``(lo, hi]``;
         ``u0``: no-load branch voltages (``[Nb]``, or ``[b, Nb]`` with per-row taps), ``k_t``:
         the per-row tap corrections (``[b, m, m]``) or None, ``zbt``: per-row ``-Zb^T``
-        (``[b, Nb, Nb]``, tap control) or None for the shared network.
+        (``[b, Nb, Nb]``, tap control) or None for the shared network, ``sel``: per-row
+        indices into the fused tables of ``-Zb^T`` (tap control, ``fuse=True``) or None.
 
         Every iterate is checked against its rows' validity intervals; where a load changed
         region, that row's tables are re-read at the new iterate before the next step, so each
@@ -355,6 +381,8 @@ class TorchBackend(PowerFlowBackend):
             st["k_t"] = k_t
         if zbt is not None:
             st["zbt"] = zbt
+        if sel is not None:
+            st["sel"] = sel
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
@@ -379,6 +407,8 @@ class TorchBackend(PowerFlowBackend):
                     j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
                 x = net.solve(j)
                 new = st.get("u0", net.u0) - net.branch_drops(x, u.dtype)
+            elif sel is not None:  # per-row setting, one fixed-order sum per row (fused)
+                new = kern.gather_mm(j, self._zbt_table, st["sel"], st["u0"])
             elif zbt is None:
                 new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
             else:

@@ -61,9 +61,10 @@ def halvings(monkeypatch):
     return count
 
 
-def compare(feeder, n, solves, *, taps=None, rel=REL, **kw):
+def compare(feeder, n, solves, *, taps=None, rel=REL, iterations=0, **kw):
     """Solve the same sequence on an eager and a fused backend; returns the largest relative
-    voltage difference. ``solves``: ``(inputs, rows)`` pairs."""
+    voltage difference. ``solves``: ``(inputs, rows)`` pairs; ``iterations``: how many
+    iterations the two may differ by (0: equal)."""
     eager, fast = TorchBackend(feeder, n, **kw), TorchBackend(feeder, n, fuse=True, **kw)
     if taps is not None:
         for tb in (eager, fast):
@@ -73,7 +74,8 @@ def compare(feeder, n, solves, *, taps=None, rel=REL, **kw):
         ve, oke = eager.solve(*inputs, rows=rows)
         vf, okf = fast.solve(*inputs, rows=rows)
         assert okf.tolist() == oke.tolist(), f"solve {k}: convergence flags differ"
-        assert fast.iterations == eager.iterations, f"solve {k}: {fast.iterations} vs {eager.iterations} iterations"
+        assert abs(fast.iterations - eager.iterations) <= iterations, \
+            f"solve {k}: {fast.iterations} vs {eager.iterations} iterations"
         worst = max(worst, max_rel(vf, ve))
         assert worst <= rel, f"solve {k}: relative voltage difference {worst:.2e}"
     return worst
@@ -98,6 +100,93 @@ def test_fused_equals_eager_dense(name, halvings):
     assert halvings[0] > 0
 
 
+def control_taps(feeder, n: int, seed: int):
+    """Per-row taps of IEEE 37's ganged regulator under tap control: five settings (the
+    default among them), the same tap on every phase of a row."""
+    default = torch.tensor([r.tap for r in feeder.regulators])
+    gen = torch.Generator().manual_seed(seed)
+    offsets = torch.tensor([0, 3, -4, 7, -9])[torch.randint(0, 5, (n,), generator=gen)]
+    return default + offsets[:, None]
+
+
+def test_fused_equals_eager_tap_control(halvings):
+    """IEEE 37, regulator under tap control, rows on five tap settings (the fused path's
+    ``gather_mm`` over the stacked settings against the eager per-row ``bmm``): the same flags
+    and iteration counts, voltages within 1e-12 relative, also after some rows move taps."""
+    f = load_feeder("ieee37")
+    assert f.regulator_control is not None
+    n = 96
+    eager, fast = (TorchBackend(f, n, solver="dense", tolerance=1e-9, fuse=fuse) for fuse in (False, True))
+    worst = 0.0
+    for k, seed in enumerate(range(5)):
+        if k in (0, 3):  # new settings for all rows, then for a third of them
+            rows = torch.arange(n) if k == 0 else torch.arange(1, n, 3)
+            taps = control_taps(f, len(rows), seed=10 + k)
+            for tb in (eager, fast):
+                tb.set_taps(rows, taps)
+        rows = torch.arange(0, n, 2) if k == 4 else None
+        inputs = points(f, n, seed)
+        ve, oke = eager.solve(*inputs, rows=rows)
+        vf, okf = fast.solve(*inputs, rows=rows)
+        assert okf.tolist() == oke.tolist(), f"solve {k}: convergence flags differ"
+        assert fast.iterations == eager.iterations, f"solve {k}: {fast.iterations} vs {eager.iterations}"
+        worst = max(worst, max_rel(vf, ve))
+        assert worst <= REL, f"solve {k}: relative voltage difference {worst:.2e}"
+    assert len(fast._slots) >= 5 and fast._zbt_table.shape[0] == len(fast._slots)
+    print(f"\nieee37 tap control: fused vs eager, max relative |dV| {worst:.1e}")
+    assert halvings[0] > 0
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_fused_tap_control_row_is_batch_independent(dtype):
+    """A row's fused solution under tap control has the same bits whether it is solved alone
+    (B = 1) or in a batch whose other rows sit on other tap settings (and leave the batch at
+    other iterations): the per-row product reads only that row's setting, in a fixed order."""
+    f = load_feeder("ieee37")
+    n = 24
+    tol = 1e-9 if dtype == "float64" else 1e-6
+    taps = control_taps(f, n, seed=3)
+    assert len({tuple(t) for t in taps.tolist()}) >= 4
+    inputs = points(f, n, seed=7, lo=0.1, hi=2.5)
+    batch = TorchBackend(f, n, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+    batch.set_taps(torch.arange(n), taps)
+    v_batch, ok_batch = batch.solve(*inputs)
+    assert bool(ok_batch.all())
+    for r in (0, 5, 11, 23):
+        alone = TorchBackend(f, 1, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+        alone.set_taps(torch.arange(1), taps[r:r + 1])
+        v, ok = alone.solve(*(x[r:r + 1] for x in inputs))
+        assert bool(ok.all())
+        assert torch.equal(v[0], v_batch[r]), f"row {r}: alone and in the batch differ"
+    # The same row in a bigger batch with other settings before it in the tables.
+    big = TorchBackend(f, 2 * n, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+    big.set_taps(torch.arange(2 * n), torch.cat([taps.flip(0), taps]))
+    v_big, _ = big.solve(*(torch.cat([x.flip(0), x]) for x in inputs))
+    assert torch.equal(v_big[n:], v_batch) and torch.equal(v_big[:n], v_batch.flip(0))
+
+
+def test_gather_mm_matches_bmm():
+    """``gather_mm`` on random data against ``base + bmm(j, M[sel])``; a row alone gives the
+    same bits as in the batch; contraction sizes that are not multiples of 4 (the unrolling)."""
+    gen = torch.Generator().manual_seed(1)
+    for dtype, cdtype, rel in ((torch.float64, torch.complex128, 1e-12), (torch.float32, torch.complex64, 1e-3)):
+        step_ = fused.FusedStep(dtype)
+        for nb, nc in ((32, 32), (33, 117), (3, 5)):
+            m = torch.randn(4, nb, nc, dtype=cdtype, generator=gen)
+            j = torch.randn(19, nb, dtype=cdtype, generator=gen)
+            base = torch.randn(19, nc, dtype=cdtype, generator=gen) + 10  # (no cancellation)
+            sel = torch.randint(0, 4, (19,), generator=gen)
+            table = step_.table(m)
+            out = step_.gather_mm(j, table, sel, base)
+            ref = base + torch.bmm(j.unsqueeze(1), m[sel]).squeeze(1)
+            assert max_rel(out, ref) <= rel
+            assert max_rel(step_.gather_mm(j, table, sel) + base, ref) <= rel
+            for r in (0, 7, 18):
+                assert torch.equal(step_.gather_mm(j[r:r + 1], table, sel[r:r + 1], base[r:r + 1])[0], out[r])
+    with pytest.raises(TypeError):
+        fused.FusedStep(torch.float64).gather_mm(j, table, sel)  # (a float32 table)
+
+
 @pytest.mark.parametrize("name", ["ieee13", "ieee37"])
 def test_fused_equals_eager_sparse(name, halvings):
     f = load_feeder(name, regulator="fixed")
@@ -108,11 +197,14 @@ def test_fused_equals_eager_sparse(name, halvings):
 
 
 def test_fused_float32():
-    """complex64 iteration: the same flags and iteration counts, voltages within float32 rounding."""
+    """complex64 iteration: the same flags, voltages within float32 rounding. IEEE 37 is under
+    tap control, where the fused path's per-row product (``gather_mm``) sums in another order
+    than ``torch.bmm``: at tolerance 1e-6, ~10x float32's rounding noise, a row's last step can
+    land on either side of it, so the slowest row's count may differ by one."""
     f = load_feeder("ieee37")
     n = 64
     worst = compare(f, n, [(points(f, n, seed, 0.2, 2.0), None) for seed in range(3)], rel=1e-5,
-                    solver="dense", tolerance=1e-6, dtype="float32")
+                    iterations=1, solver="dense", tolerance=1e-6, dtype="float32")
     print(f"\nieee37 float32: fused vs eager, max relative |dV| {worst:.1e}")
 
 
