@@ -1,4 +1,4 @@
-"""The elementwise part of one dense Z-bus iteration as two fused C loops (``TorchBackend(fuse=True)``).
+"""The elementwise part of one Z-bus iteration, and the per-row tap products, as fused C loops (``TorchBackend(fuse=True)``).
 
 Why: on the CPU a dense iteration of :class:`derbench.grid.torch_backend.TorchBackend` is one
 matrix product and ~16 small eager ops on ``[b, Nb]`` complex tensors (``|U|^2``, ``rsqrt``,
@@ -219,8 +219,8 @@ class FusedStep:
             raise TypeError(f"gather_mm: table {table.dtype}, j {j.dtype}, sel {sel.dtype} for a {self.dtype} step")
         if table.shape[1:3] != (nb, 2) or not table.is_contiguous():
             raise ValueError(f"gather_mm: table of shape {tuple(table.shape)} for j of shape {tuple(j.shape)}")
-        out = torch.empty(b, nc, dtype=j.dtype)
-        scratch = torch.empty(2, nc, dtype=self.dtype)
+        out = torch.empty(b, nc, dtype=j.dtype, device="cpu")
+        scratch = torch.empty(2, nc, dtype=self.dtype, device="cpu")
         if base is not None:
             base = base.contiguous()
             if base.shape != (b, nc) or base.dtype != j.dtype:
