@@ -4,6 +4,7 @@
     python benchmarks/powerflow.py --feeders ieee37 --batch 256 --profile
     python benchmarks/powerflow.py --parts ars              # only the Adam-ARS epoch
     python benchmarks/powerflow.py --parts env --solver dense sparse --reps 2   # IEEE 8500 env
+    python benchmarks/powerflow.py --parts env --env-feeder ieee37 --env-batch 128 --fuse   # IEEE 37 env
 
 Workload (the same injections for both backends): by default *recorded* from the
 environment -- an oscillation-attack training batch of ``B`` scenarios (random profile
@@ -251,19 +252,25 @@ def part_ars(args) -> None:
 
 
 def part_env(args) -> None:
-    """IEEE 8500 through the whole environment: wall seconds per simulated second of a
-    ``B``-row oscillation batch (10 s warm-up, then the attack from 20 s, 60 s), the OpenDSS
-    backend and each torch solver, round-robin over ``--reps`` rounds (median)."""
+    """A feeder (``--env-feeder``, IEEE 8500 by default) through the whole environment: wall
+    seconds per simulated second of a ``B``-row oscillation batch at a 30 % share (IEEE 8500:
+    10 s warm-up, then the attack from 20 s, 60 s; the others: the default 50 s + 700 s
+    episode), the OpenDSS backend and each torch solver, round-robin over ``--reps`` rounds
+    (median)."""
     from derbench import make_env
 
-    b = args.ieee8500_batch or 32
+    name = args.env_feeder
+    b = args.env_batch or args.ieee8500_batch or 32
+    short = dict(warmup_s=10, episode_s=60, attack_start_s=20) if name == "ieee8500" else {}
     settings = {"opendss": dict(backend="opendss")}
     for solver in args.solver:
         settings[f"torch {solver}"] = dict(backend="torch", device=args.device, extra={"solver": solver})
         if args.fuse:
             settings[f"torch {solver} fused"] = dict(backend="torch", extra={"solver": solver, "fuse": True})
-    envs = {k: make_env(feeder="ieee8500", task="oscillation", batch_size=(b,), seed=0, warmup_s=10,
-                        episode_s=60, attack_start_s=20, attack_share=0.3, **kw) for k, kw in settings.items()}
+    envs = {k: make_env(feeder=name, task="oscillation", batch_size=(b,), seed=0, attack_share=0.3,
+                        **short, **kw) for k, kw in settings.items()}
+    cfg = next(iter(envs.values())).cfg
+    seconds = cfg.warmup_s + cfg.episode_s
     times = {k: [] for k in envs}
     for _ in range(args.reps):
         for k, env in envs.items():
@@ -276,10 +283,11 @@ def part_env(args) -> None:
             sync(env.device)
             times[k].append(time.perf_counter() - t)
     ref = float(np.median(times["opendss"]))
-    print(f"IEEE 8500 env, B={b}, 70 simulated s per row (load average {os.getloadavg()[0]:.2f})")
+    print(f"{name} env, B={b}, {seconds} simulated s per row, torch on {device_name(args.device)} "
+          f"(load average {os.getloadavg()[0]:.2f})")
     for k, ts in times.items():
         med = float(np.median(ts))
-        print(f"  {k:<16} {med / 70:.3f} s per simulated second   OpenDSS / this {ref / med:.2f}x")
+        print(f"  {k:<22} {med / seconds:.4f} s per simulated second   OpenDSS / this {ref / med:.2f}x")
 
 
 def main() -> None:
@@ -288,6 +296,8 @@ def main() -> None:
     ap.add_argument("--feeders", nargs="+", default=["ieee37", "ieee123"])
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 32, 256, 1024])
     ap.add_argument("--ieee8500-batch", type=int, default=32, help="B of the IEEE 8500 row (0: none)")
+    ap.add_argument("--env-feeder", default="ieee8500", help="feeder of the env part")
+    ap.add_argument("--env-batch", type=int, default=0, help="B of the env part (0: --ieee8500-batch)")
     ap.add_argument("--seconds", type=int, default=30, help="timed simulated seconds per backend")
     ap.add_argument("--rounds", type=int, default=5, help="round-robin chunks the seconds are cut in")
     ap.add_argument("--warmup", type=int, default=5)
