@@ -69,7 +69,7 @@ def _rows(path):
 @pytest.fixture
 def standin(monkeypatch):
     """The CLI trains on the LQR stand-in instead of the feeder env."""
-    monkeypatch.setattr(run_module, "feeder_env_factory", lambda cfg: FACTORY)
+    monkeypatch.setattr(run_module, "feeder_env_factory", lambda cfg, device="cpu": FACTORY)
 
 
 def _one_error_line(err: str, *must: str) -> str:
