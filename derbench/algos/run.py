@@ -384,7 +384,9 @@ def build_run(
 ) -> tuple[EpochTrainer, Callable[[TensorDictModule], dict[str, float]] | None]:
     """Seed, build the algorithm's trainer with the run's hooks and its evaluation function
     (``None`` when ``cfg.eval_every`` is 0), and write ``out_dir/config.toml`` once the envs
-    are built (so a feeder that fails to load leaves no config behind).
+    are built (so a feeder that fails to load leaves no config behind). ``device`` is that of
+    the default env factory's envs (a given ``env_factory`` decides its own); the policy and
+    the learner follow the env.
 
     The trainer is not run: :func:`train` and the leaderboard (which first evaluates the
     initial policy, ``trainer.policy_module()``) call ``trainer.train()`` themselves. The caller
