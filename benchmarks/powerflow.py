@@ -198,26 +198,18 @@ def profile(tb, steps, name, b) -> None:
 
 
 def part_ars(args) -> None:
-    from derbench import make_env
     from derbench.algos.config import apply_overrides, paper_config
-    from derbench.algos.run import make_trainer
+    from derbench.algos.run import feeder_env_factory, make_trainer
 
     cfg = paper_config("adam-ars", "oscillation", seed=0)
-
-    def factory(run_cfg, device, extra):  # derbench.algos.run.feeder_env_factory with backend options
-        def make(batch_size, *, seed, scenarios=None):
-            kw = {**run_cfg.env_overrides(), **({"scenarios": scenarios} if scenarios else {})}
-            return make_env(feeder=run_cfg.feeder, task=run_cfg.task, batch_size=batch_size, seed=seed,
-                            backend=run_cfg.backend, device=device, extra=extra, **kw)
-        return make
-
     runs = {}
-    settings = {"torch": ("torch", {}), "opendss": ("opendss", {})}
-    if args.fuse:
-        settings["torch fused"] = ("torch", {"fuse": True})
-    for backend_name, (kind, extra) in settings.items():
-        run_cfg = apply_overrides(cfg, {"backend": kind})
-        algo = make_trainer(run_cfg, factory(run_cfg, args.device if kind == "torch" else "cpu", extra))
+    settings = {"torch": {"backend": "torch"}, "opendss": {"backend": "opendss"}}
+    if args.fuse:  # (CPU only)
+        settings["torch fused"] = {"backend": "torch", "env.fuse": True}
+    for backend_name, overrides in settings.items():
+        run_cfg = apply_overrides(cfg, overrides)
+        device = args.device if backend_name == "torch" else "cpu"
+        algo = make_trainer(run_cfg, feeder_env_factory(run_cfg, device))
         backend = algo.env.sim.backend
         solve, spent = backend.solve, [0.0, 0]
 
@@ -266,7 +258,7 @@ def part_env(args) -> None:
     for solver in args.solver:
         settings[f"torch {solver}"] = dict(backend="torch", device=args.device, extra={"solver": solver})
         if args.fuse:
-            settings[f"torch {solver} fused"] = dict(backend="torch", extra={"solver": solver, "fuse": True})
+            settings[f"torch {solver} fused"] = dict(backend="torch", fuse=True, extra={"solver": solver})
     envs = {k: make_env(feeder=name, task="oscillation", batch_size=(b,), seed=0, attack_share=0.3,
                         **short, **kw) for k, kw in settings.items()}
     cfg = next(iter(envs.values())).cfg

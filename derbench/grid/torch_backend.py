@@ -213,8 +213,8 @@ class TorchBackend(PowerFlowBackend):
         # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
         v_base = torch.as_tensor(ex.v_base_case, dtype=torch.complex128, device=dev)
         u_base = torch.as_tensor(loads.incidence(len(feeder.node_names)) @ ex.v_base_case, device=dev)
-        self._v = v_base.to(dev).expand(n, -1).clone()
-        self._u = u_base.to(dev, self.cdtype).expand(n, -1).clone()
+        self._v = v_base.expand(n, -1).clone()
+        self._u = u_base.to(self.cdtype).expand(n, -1).clone()
         tables, lo, hi = self.models.slot_tables(self._u[:1].abs())
         self._tables = tables.expand(n, *tables.shape[1:]).clone()
         self._lo, self._hi = lo.expand(n, -1).clone(), hi.expand(n, -1).clone()
