@@ -43,7 +43,7 @@ import ctypes
 
 import torch
 
-from derbench.grid import _cbuild
+from derbench import cbuild
 
 __all__ = ["FusedStep", "available"]
 
@@ -181,8 +181,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         gmm.argtypes, gmm.restype = [i64, i64, i64, p, p, p, p, p, p, p], None
 
 
-_LIBRARY = _cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
-available = _cbuild.available
+_LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
+available = cbuild.available
 
 
 class FusedStep:

@@ -15,7 +15,7 @@ The factors come from :func:`scipy.sparse.linalg.splu` (``Pr A Pc = L U``, ``L``
 triangular): ``A x = B`` is ``L y = Pr B`` (forward, row by row over the strictly lower
 part of ``L`` in CSR), ``U z = y`` (backward over the strictly upper part of ``U``, times the
 stored reciprocal of its diagonal) and ``x = Pc z``. The C source is compiled with the system
-C compiler at first use (:mod:`derbench.grid._cbuild`, ``-O3 -march=native``, contractions to
+C compiler at first use (:mod:`derbench.cbuild`, ``-O3 -march=native``, contractions to
 FMA allowed) and called through ``ctypes``. The results agree with ``SuperLU.solve`` to
 rounding (largest difference per right-hand side < 1e-14 of its largest value on IEEE 8500's
 network; not bit for bit: another order of the operations, FMAs, a reciprocal instead of a
@@ -30,7 +30,7 @@ import ctypes
 import numpy as np
 import scipy.sparse as sp
 
-from derbench.grid import _cbuild
+from derbench import cbuild
 
 __all__ = ["BatchLU", "available"]
 
@@ -90,8 +90,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lu_solve.argtypes, lib.lu_solve.restype = [ctypes.c_int64] * 2 + [ctypes.c_void_p] * 12, None
 
 
-_LIBRARY = _cbuild.LazyLibrary(_SOURCE, _FLAGS, "the batched sparse LU solve", _declare)
-available = _cbuild.available
+_LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "the batched sparse LU solve", _declare)
+available = cbuild.available
 
 
 def _csr_part(m: sp.spmatrix, lower: bool):

@@ -1,6 +1,6 @@
 """Build a C source string into a shared library at first use and load it with ``ctypes``.
 
-Shared by the compiled kernels (:mod:`derbench.grid.fused`, :mod:`derbench.grid.sparse_solve`):
+Shared by the compiled kernels (:mod:`derbench.grid.fused`, :mod:`derbench.grid.sparse_solve`, and the simulator's):
 the system C compiler (``$CC``, else ``gcc``, else ``cc``) writes the library into a temporary
 directory that is removed at once (the mapping stays); ~0.4 s per library and process.
 """
