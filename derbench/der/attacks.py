@@ -13,14 +13,52 @@ Re-arming variants (off by default): the oscillation attack re-centres its curve
 present operating point when the worst VO has stayed below 0.02 for a 40 s countdown; the
 imbalance attack, when the worst VI has stayed below 0.012 for 40 s, rotates its shift
 pattern to the next phase (a->b->c), derbench's reading of "re-triggers".
+
+``fuse=True`` (the env's ``fuse`` option, CPU, no re-arming): the per-second record and the
+launch / stop test run as one C loop (:mod:`derbench.cbuild`); the seconds that launch or
+stop an attack take the eager code (tests/der/test_attacks.py).
 """
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
+
+from derbench import cbuild
 
 KINDS = ("none", "oscillation", "imbalance")
 NONE, OSCILLATION, IMBALANCE = 0, 1, 2
+
+_SOURCE = r"""
+#include <stdint.h>
+/* Record the active rows' voltages in their history slot; whether any active row launches or
+   stops its attack at this second (the eager test, row by row). */
+int attack_record(int64_t n, int64_t n_inv, int64_t window, const int64_t *t, const double *v,
+                  const uint8_t *active, const int64_t *kind, const uint8_t *launched,
+                  const int64_t *start, const int64_t *end, double *v_hist) {
+    int any = 0;
+    for (int64_t r = 0; r < n; r++) {
+        if (!active[r]) continue;
+        int64_t slot = ((t[r] % window) + window) % window;  /* (torch.remainder: never negative) */
+        double *h = v_hist + (r * window + slot) * n_inv;
+        const double *x = v + r * n_inv;
+        for (int64_t k = 0; k < n_inv; k++) h[k] = x[k];
+        int in_window = t[r] >= start[r] && t[r] < end[r];
+        any |= (kind[r] != 0 && !launched[r] && in_window) || (launched[r] && t[r] >= end[r]);
+    }
+    return any;
+}
+"""
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    lib.attack_record.argtypes = [i64, i64, i64, p, p, p, p, p, p, p, p]
+    lib.attack_record.restype = ctypes.c_int
+
+
+_LIBRARY = cbuild.LazyLibrary(_SOURCE, ["-O2", "-shared", "-fPIC"], "the fused attack record", _declare)
 
 
 class AttackState:
@@ -39,8 +77,12 @@ class AttackState:
         rearm_vo: float = 0.02,
         rearm_vi: float = 0.012,
         countdown_s: int = 40,
+        fuse: bool = False,
     ):
         dtype, device = eta_default.dtype, eta_default.device
+        if fuse and (device.type != "cpu" or dtype != torch.float64):
+            raise ValueError(f"the fused attack record runs on float64 CPU tensors, not {dtype} on {device}")
+        self._lib = _LIBRARY.get() if fuse and not rearm else None  # (re-arming: the eager code)
         self.n, self.n_inv = n, phase.numel()
         self.phase = phase
         self.eta_default = eta_default  # [n_inv, 5]
@@ -83,8 +125,12 @@ class AttackState:
         ``v_inv`` are the inverters' raw voltages of this second; ``vo_worst``/``vi_worst`` the
         feeder's worst observer values; only ``active`` rows move.
         """
-        slot = t.remainder(self.window_s)
-        self.v_hist[self._rows, slot] = torch.where(active.view(-1, 1), v_inv, self.v_hist[self._rows, slot])
+        if self._lib is not None:  # (the record written, and nothing launches or stops: done)
+            if not self._fused_record(t, v_inv, active):
+                return self._rows[:0], None
+        else:
+            slot = t.remainder(self.window_s)
+            self.v_hist[self._rows, slot] = torch.where(active.view(-1, 1), v_inv, self.v_hist[self._rows, slot])
         window = (t >= self.start) & (t < self.end)
         launch = active & (self.kind != NONE) & ~self.launched & window
         stop = active & self.launched & (t >= self.end)
@@ -118,3 +164,12 @@ class AttackState:
         if imb.any():
             eta[imb] = self._imbalance_eta(rows[imb])
         return rows, eta
+
+    def _fused_record(self, t, v_inv, active) -> bool:
+        t, v, active = t.contiguous(), v_inv.to(torch.float64).contiguous(), active.contiguous()
+        if v.shape != (self.n, self.n_inv) or not self.v_hist.is_contiguous():
+            raise ValueError(f"attack record: voltages {tuple(v.shape)}, expected {(self.n, self.n_inv)}")
+        return bool(self._lib.attack_record(
+            self.n, self.n_inv, self.window_s, t.data_ptr(), v.data_ptr(), active.data_ptr(),
+            self.kind.contiguous().data_ptr(), self.launched.contiguous().data_ptr(),
+            self.start.contiguous().data_ptr(), self.end.contiguous().data_ptr(), self.v_hist.data_ptr()))

@@ -10,24 +10,84 @@ change and the armed action are dropped. After a tap move OpenDSS solves the sam
 again and samples once more; :meth:`TapControl.sample` is called again for those rows.
 
 Rows are independent: each has its own clock (the simulator's second), tap and action.
+
+``fuse=True`` (the env's ``fuse`` option, CPU) runs :meth:`TapControl.sample` and
+:meth:`TapControl.act` as one C loop each (:mod:`derbench.cbuild`) instead of ~25 eager ops:
+the same expressions in the same order, so the same bits (tests/grid/test_regulator.py).
 """
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
 
+from derbench import cbuild
 from derbench.grid.manifest import RegControlSpec
 
 TAP_STEPS = 16  # +-16 steps of 0.625 %: OpenDSS's default MinTap 0.9 / MaxTap 1.1, 32 taps
+
+_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+void tap_sample(int64_t n, const int64_t *t, const double *vs, const uint8_t *rows, double vreg, double half_band,
+                double ptratio, double base_v, int64_t delay, int64_t steps, const int64_t *tap, int64_t *pending,
+                uint8_t *armed, int64_t *due) {
+    for (int64_t r = 0; r < n; r++) {
+        double v = vs[r] / ptratio;
+        int out = fabs(vreg - v) > half_band;
+        double x = nearbyint((vreg - v) * ptratio / base_v / 0.00625);  /* half to even, as torch.round */
+        int64_t p = out && x == x ? (int64_t)x : 0;  /* (a NaN voltage is never out of band) */
+        int can = p > 0 ? tap[r] < steps : tap[r] > -steps;
+        int arm = rows[r] && out && p != 0 && !armed[r] && can;
+        if (arm) due[r] = t[r] + delay;
+        if (rows[r]) { pending[r] = p; armed[r] = (armed[r] && out) || arm; }
+    }
+}
+int tap_act(int64_t n, const int64_t *t, const uint8_t *rows, int64_t tap_delay, int64_t steps, int64_t *tap,
+            int64_t *pending, uint8_t *armed, int64_t *due, uint8_t *moved) {
+    int any = 0;
+    for (int64_t r = 0; r < n; r++) {
+        moved[r] = 0;
+        if (!(rows[r] && armed[r] && due[r] <= t[r])) continue;
+        int64_t step = (pending[r] > 0) - (pending[r] < 0);
+        if (step != 0) {
+            int64_t nt = tap[r] + step;
+            nt = nt < -steps ? -steps : (nt > steps ? steps : nt);
+            moved[r] = nt != tap[r];
+            any |= moved[r];
+            tap[r] = nt;
+            pending[r] -= step;
+        }
+        int more = step != 0 && pending[r] != 0;
+        if (more) due[r] = t[r] + tap_delay;
+        armed[r] = more;
+    }
+    return any;
+}
+"""
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+    lib.tap_sample.argtypes, lib.tap_sample.restype = [i64, p, p, p, f64, f64, f64, f64, i64, i64, p, p, p, p], None
+    lib.tap_act.argtypes, lib.tap_act.restype = [i64, p, p, i64, i64, p, p, p, p, p], ctypes.c_int
+
+
+_LIBRARY = cbuild.LazyLibrary(_SOURCE, ["-O2", "-ffp-contract=off", "-shared", "-fPIC"], "the fused tap control", _declare)
 
 
 class TapControl:
     """One controlled (ganged) regulator per row; see the module docstring."""
 
-    def __init__(self, spec: RegControlSpec, n: int, *, base_v: float, device: torch.device | str = "cpu"):
+    def __init__(self, spec: RegControlSpec, n: int, *, base_v: float, device: torch.device | str = "cpu",
+                 fuse: bool = False):
         self.spec = spec
         self.base_v = float(base_v)
         dev = torch.device(device)
+        if fuse and dev.type != "cpu":
+            raise ValueError(f"fused tap control runs on the CPU, not on {dev}")
+        self._lib = _LIBRARY.get() if fuse else None
         self.tap = torch.full((n,), spec.tap, dtype=torch.long, device=dev)
         self.pending = torch.zeros(n, dtype=torch.long, device=dev)  # taps still wanted
         self.armed = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -46,6 +106,9 @@ class TapControl:
         if s.max_tap_change == 0:  # OpenDSS: MaxTapChange 0 fixes the tap
             self.pending = torch.where(rows, 0, self.pending)
             return
+        if self._lib is not None:
+            self._fused_sample(t, v_sensed, rows)
+            return
         v = v_sensed / s.ptratio
         out = (s.vreg - v).abs() > s.band / 2.0
         # torch.round rounds half to even, as Delphi's Round in RegControl.pas.
@@ -60,6 +123,8 @@ class TapControl:
     def act(self, t: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Run the actions due at ``t`` on the rows in ``rows``; returns the bool mask of the
         rows whose tap moved (their new positions are in ``tap``)."""
+        if self._lib is not None:
+            return self._fused_act(t, rows)
         due = rows & self.armed & (self.due <= t)
         if not bool(due.any()):
             return due
@@ -73,4 +138,25 @@ class TapControl:
         more = fire & (left != 0)
         self.due = torch.where(more, t + int(round(self.spec.tap_delay_s)), self.due)
         self.armed = torch.where(due, more, self.armed)
+        return moved
+
+    # -- fuse=True: the same updates as one C loop each, on fresh copies of the state ------
+    def _fresh_state(self):
+        """New state tensors (the eager updates rebind, so callers holding the old ones keep them)."""
+        self.pending, self.armed, self.due = self.pending.clone(), self.armed.clone(), self.due.clone()
+        return self.pending.data_ptr(), self.armed.data_ptr(), self.due.data_ptr()
+
+    def _fused_sample(self, t, v_sensed, rows) -> None:
+        s = self.spec
+        t, v, rows = t.contiguous(), v_sensed.to(torch.float64).contiguous(), rows.contiguous()
+        tap = self.tap.contiguous()
+        self._lib.tap_sample(len(t), t.data_ptr(), v.data_ptr(), rows.data_ptr(), s.vreg, s.band / 2.0, s.ptratio,
+                             self.base_v, int(round(s.delay_s)), TAP_STEPS, tap.data_ptr(), *self._fresh_state())
+
+    def _fused_act(self, t, rows) -> torch.Tensor:
+        t, rows = t.contiguous(), rows.contiguous()
+        self.tap = self.tap.clone()
+        moved = torch.empty_like(rows)
+        self._lib.tap_act(len(t), t.data_ptr(), rows.data_ptr(), int(round(self.spec.tap_delay_s)), TAP_STEPS,
+                          self.tap.data_ptr(), *self._fresh_state(), moved.data_ptr())
         return moved

@@ -70,3 +70,33 @@ def test_attack_ends_at_its_end_time_and_does_not_come_back():
     assert [t for t, _ in changes] == [20, 50]
     assert torch.allclose(changes[1][1], ETA.expand(4, 5))  # back to the default curve
     assert not bool(att.active(torch.tensor([60])))
+
+
+def test_fused_record_equals_eager():
+    """``fuse=True``: the C record / launch test gives the eager state and the same changed
+    rows and curves at every second (rows on their own clocks, warm-up seconds, masked rows,
+    both attack kinds and none, launches and stops)."""
+    n, n_inv = 12, 4
+    g = torch.Generator().manual_seed(0)
+    atts = [AttackState(n, PHASE, ETA.expand(4, 5).clone(), fuse=f) for f in (False, True)]
+    assert atts[0]._lib is None and atts[1]._lib is not None
+    kind = torch.arange(n) % 3
+    for att in atts:
+        att.reset(torch.arange(n), kind, torch.full((n,), 20) + torch.arange(n), torch.full((n,), 60),
+                  torch.ones(n, n_inv, dtype=torch.float64))
+    changes = 0
+    for second in range(-15, 80):
+        t = torch.full((n,), second) - torch.arange(n) % 4
+        v = 1.0 + 0.05 * torch.randn(n, n_inv, generator=g, dtype=torch.float64)
+        active = torch.rand(n, generator=g) < 0.8
+        out = [att.step(t, v, torch.rand(n, generator=g), torch.rand(n, generator=g), active) for att in atts]
+        assert torch.equal(out[0][0], out[1][0])
+        if out[0][1] is None:
+            assert out[1][1] is None
+        else:
+            changes += len(out[0][0])
+            assert torch.equal(out[0][1], out[1][1])
+        for name in ("v_hist", "launched"):
+            assert torch.equal(getattr(atts[0], name), getattr(atts[1], name)), (second, name)
+    assert changes >= 2 * 8  # every attacked row launched and stopped
+    assert AttackState(n, PHASE, ETA.expand(4, 5), rearm=True, fuse=True)._lib is None  # (eager)

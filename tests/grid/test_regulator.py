@@ -98,3 +98,32 @@ def test_tap_control_state_is_per_row():
     assert ctl.tap.tolist() == [15, 16, 16]
     ctl.sample(t + 20, torch.tensor([2760.0, 2760.0, 2600.0]), on)  # back in band: disarmed
     assert not ctl.armed[0] and ctl.pending[0] == 0
+
+
+def test_fused_tap_control_equals_eager():
+    """``fuse=True``: the C loops of sample / act give the eager updates bit for bit, over a
+    long random run of many rows (in and out of band, masked rows, taps at their limits, NaN
+    voltages of failed rows)."""
+    rc = load_feeder("ieee37", "control").regulator_control
+    n, g = 64, torch.Generator().manual_seed(0)
+    eager, fused = TapControl(rc, n, base_v=1600.0), TapControl(rc, n, base_v=1600.0, fuse=True)
+    start = torch.randint(-16, 17, (n,), generator=g)
+    start[:4] = torch.tensor([16, -16, 16, -16])
+    for ctl in (eager, fused):
+        ctl.reset(torch.arange(n), start)
+    moves = 0
+    for second in range(400):
+        t = torch.full((n,), second, dtype=torch.long) + torch.arange(n) % 3  # rows on their own clocks
+        v = 2760.0 + 160.0 * torch.randn(n, generator=g, dtype=torch.float64) * (torch.arange(n) % 4 != 0)
+        v[torch.rand(n, generator=g) < 0.02] = torch.nan
+        rows = torch.rand(n, generator=g) < 0.9
+        for ctl in (eager, fused):
+            ctl.sample(t, v, rows)
+        moved = [ctl.act(t, rows) for ctl in (eager, fused)]
+        assert torch.equal(moved[0], moved[1])
+        moves += int(moved[0].sum())
+        for name in ("tap", "pending", "armed", "due"):
+            assert torch.equal(getattr(eager, name), getattr(fused, name)), (second, name)
+    assert moves > 100 and bool((eager.tap.abs() == 16).any())
+    with pytest.raises(ValueError, match="CPU"):
+        TapControl(rc, 1, base_v=1600.0, device="meta", fuse=True)
