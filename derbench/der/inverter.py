@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import torch
 
-from derbench.der.curves import volt_var_volt_watt
+from derbench.der import fused as _fused
+from derbench.der.curves import NO_SUN, volt_var_volt_watt
 from derbench.der.filters import LowPass
 
 DEFEND, ATTACK = 0, 1
@@ -36,9 +37,13 @@ class InverterBank:
         dt: float = 1.0,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
+        fused: bool = False,
     ):
         self.n, self.n_inv, self.dt = n, n_inv, dt
         self.meas_filter = LowPass(w_meas, dt)
+        # fused: ``step`` as one compiled call (derbench.der.fused; CPU, float64), same bits
+        self.fused = _fused.kernels(dtype, device) if fused else None
+        self._coef = torch.tensor([self.meas_filter.a, self.meas_filter.b, NO_SUN], dtype=torch.float64)
         z = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
         # output filter constant per (row, part, inverter): randomisable per scenario
         self.w_out = torch.full((n, 2, n_inv), w_out, dtype=dtype, device=device)
@@ -100,6 +105,12 @@ class InverterBank:
         active: torch.Tensor | None = None,
     ) -> None:
         """Advance the rows where ``active`` (bool [n]; None: all) by one second under ``v``."""
+        if self.fused is not None:
+            f = self.out_filter
+            self.v_in, self.v_hat, self.u_p, self.u_q, self.p, self.q = self.fused.bank(
+                v, p_avail, s_rated, self.share, self.eta, f.a, f.b, self._coef,
+                self.v_in, self.v_hat, self.u_p, self.u_q, self.p, self.q, active)
+            return
         v_hat = self.meas_filter(v, self.v_in, self.v_hat)
         share = self.share
         up, uq = volt_var_volt_watt(

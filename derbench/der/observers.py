@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import torch
 
+from derbench.der import fused as _fused
 from derbench.der.filters import HighPass, LowPass
 from derbench.rowwise import small_matmul
 
@@ -44,11 +45,16 @@ class _EnergyChain:
         dt: float = 1.0,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
+        fused: bool = False,
     ):
         self.c, self.gain = c, gain
         self.hp, self.lp_filter = HighPass(h, dt), LowPass(l, dt)
         z = lambda: torch.zeros(n, units, dtype=dtype, device=device)  # noqa: E731
         self.psi, self.s, self.lp = z(), z(), z()
+        # fused: ``step`` as one compiled call (derbench.der.fused; CPU, float64), same bits
+        self.fused = _fused.kernels(dtype, device) if fused else None
+        self._coef = _fused.FusedSecond.observer_coefficients(
+            self.hp.a, self.hp.b, c, self.lp_filter.a, self.lp_filter.b, gain, STEP_RANGE, STEP_CORR)
 
     def _rest(self, rows: torch.Tensor) -> None:
         self.psi[rows] = 0.0
@@ -87,6 +93,10 @@ class OscillationObserver(_EnergyChain):
 
     def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
         """Advance the ``active`` rows (None: all) by one second; returns VO ``[n, channels]``."""
+        if self.fused is not None:
+            self.x, self.psi, self.s, self.lp, vo = self.fused.observer(
+                self.x, self.psi, self.s, self.lp, v.contiguous(), self._coef, active)
+            return vo
         m = None if active is None else active.view(-1, 1)
         vo = self._advance(v, self.x, m)
         self.x = v if m is None else torch.where(m, v, self.x)
@@ -133,6 +143,10 @@ class DeviceOscillationObserver(_EnergyChain):
 
     def step(self, v: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
         """Advance the ``active`` rows (None: all) by one second; returns VO ``[n, devices]``."""
+        if self.fused is not None:
+            self.window, self.rejected, self.psi, self.s, self.lp, vo = self.fused.device_observer(
+                self.window, self.rejected, self.psi, self.s, self.lp, v.contiguous(), self.kernel, self._coef, active)
+            return vo
         window = torch.cat([self.window[..., 1:], v.unsqueeze(-1)], dim=-1)
         reject = self.step_mask(window, self.kernel)
         d = torch.where(reject, 0.0, window[..., -1 - STEP_BUFFER] - window[..., -2 - STEP_BUFFER])

@@ -219,7 +219,9 @@ class EnvConfig:
     """Torch backend on the CPU: each power-flow iteration's elementwise work and (sparse
     solver) its solve of the network's factors as compiled C kernels, built with the system C
     compiler at first use; the same results up to rounding, 1.2-1.5x per solve on IEEE 37 /
-    123, 3.7x OpenDSS on IEEE 8500 at B = 32 (docs/performance.md)."""
+    123, 3.7x OpenDSS on IEEE 8500 at B = 32 (docs/performance.md). Also the simulator's
+    second outside the power flow (observers, inverters, VI, the step's accumulators;
+    derbench.der.fused), bit for bit the eager ops."""
 
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     """Backend-specific options passed through unchanged."""

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
+from derbench.der import fused
 from derbench.der.attacks import KINDS, OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
 from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
@@ -37,6 +38,7 @@ from derbench.grid.profiles import derive_profiles
 from derbench.grid.regulator import TapControl
 from derbench.rowwise import SparseRows
 
+SUN_KW, P_MAX_FLOOR = 1e-6, 1e-9  # _p_ratio: a defending part with sun; the p_max clamp
 INIT_ITERATIONS = 8  # damped power flows to find the static operating point before the warm-up
 Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
 
@@ -143,8 +145,12 @@ class FeederSimulator:
         self.eta_default = torch.tensor(config.eta_default, **f64).expand(n_inv, 5)
         self.single_phase_onehot = onehot[:, :3] * self.single_phase.view(-1, 1)  # [N, 3]
 
-        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device)
-        vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device)
+        # fuse: the per-second work outside the power flow as compiled C calls (derbench.der.fused)
+        self._fused = fused.kernels(torch.float64, device) if config.fuse else None
+        self._ratio_coef = torch.tensor([SUN_KW, P_MAX_FLOOR], dtype=torch.float64)
+        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fused=config.fuse)
+        vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device,
+                       fused=config.fuse)
         self.per_device_vo = config.vo_observer == "device"
         if self.per_device_vo:
             self.vo_obs = DeviceOscillationObserver(n, n_inv, **vo_args)
@@ -165,7 +171,7 @@ class FeederSimulator:
             self.local_vo = observer(n, 3 * len(self.local_nodes), **vo_args)  # one per phase
         self.attack = AttackState(
             n, self.phase, self.eta_default,
-            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm,
+            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm, fuse=config.fuse,
         )
         li = lambda v=0: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
         self.t, self.start, self.seed, self.decision = li(), li(), li(), li()
@@ -179,7 +185,8 @@ class FeederSimulator:
         self._switch_seconds = 0  # seconds left in which a delayed setting may still be due
         self.failed = torch.zeros(n, dtype=torch.bool, device=device)
         rc = feeder.regulator_control
-        self.tap_control = None if rc is None else TapControl(rc, n, base_v=feeder.regulator_base_v, device=device)
+        self.tap_control = None if rc is None else TapControl(
+            rc, n, base_v=feeder.regulator_base_v, device=device, fuse=config.fuse)
         if rc is not None:  # the node each row's control senses (its scenario's phase)
             self._sense_nodes = torch.as_tensor(feeder.regulator_sense_nodes, device=device)
             self.sense_node = self._sense_nodes[0].expand(n).clone()
@@ -388,9 +395,12 @@ class FeederSimulator:
             if self.local_vo is not None:  # a node's VO: its worst phase's
                 vo_local = self._node_vo(self.local_vo.step(self._node_voltage(v_mon), every))
                 local_sum = _where(every, local_sum + vo_local, local_sum)
-            vi_bus = imbalance(v_mon[:, self.imb_index])
-            vo_worst = vo.amax(dim=-1)
-            vi_worst, worst_bus = vi_bus.max(dim=-1)
+            if self._fused is None:
+                vi_bus = imbalance(v_mon[:, self.imb_index])
+                vo_worst = vo.amax(dim=-1)
+                vi_worst, worst_bus = vi_bus.max(dim=-1)
+            else:
+                vi_bus, vi_worst, worst_bus, vo_worst = self._fused.stats(vmag, self.n_monitored, self.imb_index, vo)
             changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
             if eta_att is not None:
                 self.bank.eta[changed, ATTACK] = eta_att
@@ -400,11 +410,16 @@ class FeederSimulator:
                     self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
                     self.bank.set_output_filter(osc[~on], ATTACK, None)
             self.bank.step(v_inv, p_avail, self.s_rated, every)
-            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local)
-            vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
-            vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
-            vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
-            ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
+            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local,
+                           None if self._fused is None else vo_worst)
+            if self._fused is None:
+                vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
+                vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
+                vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
+                ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
+            else:  # in place: the four are this loop's own tensors, read only after it
+                self._fused.accumulate(vo, vo_worst, vi_worst, p_avail, self.bank.share, self.bank.u_p,
+                                       self._ratio_coef, vo_max, vi_max, vo_sum, ratio_sum, every)
             if keep_seconds:
                 kept.append(self.second(solved, active).clone())  # state may change in place later
             step = active.long()
@@ -423,15 +438,18 @@ class FeederSimulator:
     def _p_ratio(self, p_avail: torch.Tensor) -> torch.Tensor:
         """Mean over sunny defending inverters of |p_set| / p_max (1 when none has sun)."""
         p_max = p_avail * self.bank.share[:, DEFEND]
-        sun = p_max > 1e-6
-        ratio = (self.bank.u_p[:, DEFEND].abs() / p_max.clamp_min(1e-9)) * sun
+        sun = p_max > SUN_KW
+        ratio = (self.bank.u_p[:, DEFEND].abs() / p_max.clamp_min(P_MAX_FLOOR)) * sun
         n_sun = sun.sum(-1)
         return torch.where(n_sun > 0, ratio.sum(-1) / n_sun.clamp_min(1), 1.0)
 
     # ---------------------------------------------------------------------------------
-    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local=None) -> None:
-        """Keep the latest second's quantities of the rows in ``mask`` (None: all rows)."""
-        new = dict(v_mon=v_mon, v_inv=v_inv, vo=vo, vi_bus=vi_bus, vo_worst=vo.amax(dim=-1), vi_worst=vi_worst,
+    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local=None,
+                  vo_worst=None) -> None:
+        """Keep the latest second's quantities of the rows in ``mask`` (None: all rows);
+        ``vo_worst``: ``vo.amax(-1)`` when already computed."""
+        vo_worst = vo.amax(dim=-1) if vo_worst is None else vo_worst
+        new = dict(v_mon=v_mon, v_inv=v_inv, vo=vo, vi_bus=vi_bus, vo_worst=vo_worst, vi_worst=vi_worst,
                    worst_bus=worst_bus, p_avail=p_avail)
         if vo_local is not None:
             new["vo_local"] = vo_local

@@ -1,0 +1,461 @@
+"""The simulator's per-second work outside the power flow as fused C loops (``EnvConfig.fuse``).
+
+Why: after the power flow, one simulated second of :class:`derbench.envs.simulator.
+FeederSimulator` is ~100 small eager ops on ``[n, N]`` tensors (IEEE 37: 16 rows x 30
+inverters): the per-device VO observer (window shift, step test, the ``[15] x [15, 15]``
+template product, high-pass / square / low-pass), the inverters' filters and curves, VI, the
+worst values and the step's accumulators. Each op costs 2-8 us of dispatch and a temporary
+and does almost no arithmetic, so together they are a third of an Adam-ARS epoch on the fused
+power flow; ``torch.compile`` was slower than eager here. So they are written once in C, built
+at first use with the system C compiler (:mod:`derbench.cbuild`, as
+:mod:`derbench.grid.fused`) and called through ``ctypes``:
+
+* :meth:`FusedSecond.device_observer`: :meth:`DeviceOscillationObserver.step
+  <derbench.der.observers.DeviceOscillationObserver.step>` with its step mask;
+* :meth:`FusedSecond.observer`: :meth:`OscillationObserver.step
+  <derbench.der.observers.OscillationObserver.step>`;
+* :meth:`FusedSecond.bank`: :meth:`InverterBank.step <derbench.der.inverter.InverterBank.step>`
+  (measurement filter, Volt-VAR / Volt-Watt curves, output filters);
+* :meth:`FusedSecond.stats`: VI of every three-phase bus, the worst VI and its bus, the worst VO;
+* :meth:`FusedSecond.accumulate`: the run loop's step maxima and sums (mean VO, ``_p_ratio``).
+
+Each takes an optional active-row mask (a masked row keeps its state) and computes every row
+on its own. The results are the eager ops' bit for bit (tests/der/test_fused_second.py, and the
+env's observations and rewards): the loops evaluate the same expressions in the same order
+(``-ffp-contract=off``), with three of torch's own roundings reproduced:
+
+* ``add(x, y, alpha=b)`` (the high-pass) is one fused multiply-add in torch's vectorised and
+  its scalar loops alike, so ``fma`` here;
+* the sums (the template product's ``sum(-2)``, ``mean(-1)``, ``_p_ratio``'s ``sum(-1)``) follow
+  torch's cascade sum (``aten/src/ATen/native/cpu/SumKernel.cpp``: four interleaved partial
+  sums, the vectorised inner sum's lanes, 16-step levels), with the lane count of torch's
+  vectors (4 doubles on AVX2, tested; 8 on AVX512, untested);
+* ``torch.sqrt`` (the curves' ``q_avail``) runs MKL's ``vmdSqrt`` in torch's x86 builds, which
+  is not correctly rounded for ~1 % of values (the C ``sqrt`` differed from it by 1 ulp): the
+  bank's kernel runs in two passes around ``torch.sqrt`` itself.
+
+Outputs are fresh tensors (the eager code rebinds its state each second and others keep
+references), or, where the eager code aliases its input (an observer's or the bank's last
+voltage), that input; the run loop's accumulators, its own tensors, are updated in place.
+CPU only, float64, contiguous tensors.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import torch
+
+from derbench import cbuild
+
+__all__ = ["FusedSecond", "available", "kernels"]
+
+_SOURCE = r"""
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* torch's cascade sum (SumKernel.cpp, multi_row_sum): nrows sums over `size` steps, element
+   (i, k) at x[i * rs + k * cs]; each level holds 16 steps (level_power = 4 below 2^20 steps). */
+static void multi_row_sum(const double *x, int64_t rs, int64_t cs, int64_t size, int nrows, double *out) {
+    double acc[4][4] = {{0.0}};
+    int64_t i = 0;
+    while (i + 16 <= size) {
+        for (int64_t j = 0; j < 16; j++)
+            for (int k = 0; k < nrows; k++) acc[0][k] += x[(i + j) * rs + k * cs];
+        for (int j = 1; j < 4; j++) {
+            for (int k = 0; k < nrows; k++) { acc[j][k] += acc[j - 1][k]; acc[j - 1][k] = 0.0; }
+            if (i & ((int64_t)15 << (4 * j))) break;
+        }
+        i += 16;
+    }
+    for (; i < size; i++)
+        for (int k = 0; k < nrows; k++) acc[0][k] += x[i * rs + k * cs];
+    for (int j = 1; j < 4; j++)
+        for (int k = 0; k < nrows; k++) acc[0][k] += acc[j][k];
+    for (int k = 0; k < nrows; k++) out[k] = acc[0][k];
+}
+
+/* row_sum: four interleaved partial sums, the tail into the first, then combined */
+static double row_sum(const double *x, int64_t stride, int64_t size) {
+    double p[4];
+    int64_t m = size / 4;
+    multi_row_sum(x, 4 * stride, stride, m, 4, p);
+    for (int64_t i = 4 * m; i < size; i++) p[0] += x[i * stride];
+    p[0] += p[1]; p[0] += p[2]; p[0] += p[3];
+    return p[0];
+}
+
+/* x.sum(-1) of a contiguous row: vectorized_inner_sum (L lanes of row_sum, the scalar tail,
+   then the lanes; L doubles per torch vector: 4 for AVX2, 8 for AVX512) from L elements on,
+   scalar_inner_sum below */
+static double inner_sum(const double *x, int64_t size, int64_t L) {
+    if (size < L) return row_sum(x, 1, size);
+    int64_t nv = size / L;
+    double lane[8], f = 0.0;
+    for (int64_t l = 0; l < L; l++) lane[l] = row_sum(x + l, L, nv);
+    for (int64_t k = L * nv; k < size; k++) f += x[k];
+    for (int64_t l = 0; l < L; l++) f += lane[l];
+    return f;
+}
+
+/* amax / amin / maximum as torch's: a NaN wins */
+static inline double nmax(double m, double x) { return (x > m || x != x) ? x : m; }
+static inline double nmin(double m, double x) { return (x < m || x != x) ? x : m; }
+static inline double maximum(double a, double b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
+
+/* co: high-pass a, b; c; low-pass a, b; gain; step range; step correlation */
+void device_vo(int64_t n, int64_t u, const double *win, const uint8_t *rej, const double *psi,
+               const double *s, const double *lp, const double *v, const double *K,
+               const uint8_t *active, const double *co, double *win_o, uint8_t *rej_o,
+               double *psi_o, double *s_o, double *lp_o, double *vo) {
+    const double ha = co[0], hb = co[1], c = co[2], la = co[3], lb = co[4], g = co[5];
+    for (int64_t r = 0; r < n; r++) {
+        int on = active == 0 || active[r];
+        for (int64_t e = r * u; e < (r + 1) * u; e++) {
+            const double *wo = win + 15 * e;
+            double *w = win_o + 15 * e;
+            if (!on) {
+                memcpy(w, wo, 15 * sizeof(double));
+                rej_o[e] = rej[e]; psi_o[e] = psi[e]; s_o[e] = s[e]; lp_o[e] = lp[e];
+                vo[e] = g * lp[e];
+                continue;
+            }
+            for (int i = 0; i < 14; i++) w[i] = wo[i + 1];
+            w[14] = v[e];
+            /* step_mask: the middle seven samples' range, the normalised window's template
+               correlation (small_matmul's products, summed as sum(-2) does) */
+            double mx = w[4], mn = w[4];
+            for (int i = 5; i < 11; i++) { mx = nmax(mx, w[i]); mn = nmin(mn, w[i]); }
+            int big = (mx - mn) > co[6];
+            double hi = w[0], lo = w[0];
+            for (int i = 1; i < 15; i++) { hi = nmax(hi, w[i]); lo = nmin(lo, w[i]); }
+            double span = hi - lo, sc = span < 1e-300 ? 1e-300 : span, x[15], y[15];
+            for (int i = 0; i < 15; i++) x[i] = 2.0 * (w[i] - lo) / sc + -1.0;
+            /* y_j = sum_i x_i K_ij in row_sum's order for 15 terms (partials over i = k, k + 4,
+               k + 8, the tail 12..14 into the first, then the four combined), across j at once */
+            for (int j = 0; j < 15; j++) {
+                const double *c = K + j;
+                double p0 = 0.0 + x[0] * c[0], p1 = 0.0 + x[1] * c[15];
+                double p2 = 0.0 + x[2] * c[30], p3 = 0.0 + x[3] * c[45];
+                p0 += x[4] * c[60]; p1 += x[5] * c[75]; p2 += x[6] * c[90]; p3 += x[7] * c[105];
+                p0 += x[8] * c[120]; p1 += x[9] * c[135]; p2 += x[10] * c[150]; p3 += x[11] * c[165];
+                p0 += x[12] * c[180]; p0 += x[13] * c[195]; p0 += x[14] * c[210];
+                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;  /* the empty upper levels */
+                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
+                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
+                p0 += p1; p0 += p2; p0 += p3;
+                y[j] = p0;
+            }
+            double corr = fabs(y[0]);
+            for (int j = 1; j < 15; j++) corr = nmax(corr, fabs(y[j]));
+            int reject = big && corr > co[7] && span > 0.0;
+            double d = reject ? 0.0 : w[10] - w[9];
+            double ps = fma(psi[e], hb, (d - 0.0) * ha);   /* add_(y, alpha=b): one rounding */
+            double sq = ps * ps * c;
+            double l = (sq + s[e]) * la + lp[e] * lb;
+            rej_o[e] = (uint8_t)reject; psi_o[e] = ps; s_o[e] = sq; lp_o[e] = l;
+            vo[e] = g * l;
+        }
+    }
+}
+
+/* OscillationObserver.step; x_o (NULL: no mask, the caller keeps v) */
+void channel_vo(int64_t n, int64_t u, const double *x, const double *psi, const double *s,
+                const double *lp, const double *v, const uint8_t *active, const double *co,
+                double *x_o, double *psi_o, double *s_o, double *lp_o, double *vo) {
+    const double ha = co[0], hb = co[1], c = co[2], la = co[3], lb = co[4], g = co[5];
+    for (int64_t r = 0; r < n; r++) {
+        int on = active == 0 || active[r];
+        for (int64_t e = r * u; e < (r + 1) * u; e++) {
+            if (!on) {
+                x_o[e] = x[e]; psi_o[e] = psi[e]; s_o[e] = s[e]; lp_o[e] = lp[e];
+                vo[e] = g * lp[e];
+                continue;
+            }
+            double ps = fma(psi[e], hb, (v[e] - x[e]) * ha);
+            double sq = ps * ps * c;
+            double l = (sq + s[e]) * la + lp[e] * lb;
+            if (x_o) x_o[e] = v[e];
+            psi_o[e] = ps; s_o[e] = sq; lp_o[e] = l;
+            vo[e] = g * l;
+        }
+    }
+}
+
+/* curves.py's _ramp: clamp((v - lo) / max(hi - lo, 1e-12), 0, 1), NaN kept */
+static inline double ramp(double v, double lo, double hi) {
+    double w = hi - lo;
+    w = w < 1e-12 ? 1e-12 : w;
+    double t = (v - lo) / w;
+    t = t < 0.0 ? 0.0 : t;
+    return t > 1.0 ? 1.0 : t;
+}
+
+/* InverterBank.step over [n, 2, u]; co: measurement low-pass a, b; no-sun share.
+   v_in_o NULL: no mask, the caller keeps v as the filter memory. Two passes around torch's
+   own square root of q_avail^2 (torch.sqrt is MKL's vmdSqrt in torch's x86 builds, not
+   always correctly rounded, so the caller takes it with torch): pass 1, the measurement
+   filter, the Volt-Watt powers and q_avail^2 (in qa); pass 2, the rest. */
+void bank(int64_t n, int64_t u, const double *v, const double *pav, const double *srat,
+          const double *share, const double *eta, const double *fa, const double *fb,
+          const double *co, const double *v_in, const double *v_hat, const double *u_p,
+          const double *u_q, const double *p, const double *q, const uint8_t *active,
+          double *v_in_o, double *v_hat_o, double *u_p_o, double *u_q_o, double *p_o, double *q_o,
+          double *qa, int64_t pass) {
+    const double ma = co[0], mb = co[1], nosun = co[2];
+    for (int64_t r = 0; pass == 1 && r < n; r++) {
+        const int64_t o1 = r * u, o2 = 2 * r * u;
+        if (!(active == 0 || active[r])) {
+            for (int64_t e = o2; e < o2 + 2 * u; e++) qa[e] = 0.0;
+            continue;
+        }
+        for (int64_t k = o1; k < o1 + u; k++) {
+            v_hat_o[k] = (v[k] + v_in[k]) * ma + v_hat[k] * mb;
+            if (v_in_o) v_in_o[k] = v[k];
+        }
+        for (int j = 0; j < 2; j++) {
+            const double sh = share[2 * r + j];
+            for (int64_t k = 0; k < u; k++) {
+                const int64_t e = o2 + j * u + k;
+                const double vh = v_hat_o[o1 + k], pa = pav[o1 + k] * sh, sr = srat[o1 + k] * sh;
+                const double *et = eta + 5 * e;
+                double pp = -pa * (1.0 - ramp(vh, et[3], et[4]));
+                double q2 = sr * sr - pp * pp;
+                u_p_o[e] = pp;
+                qa[e] = q2 < 0.0 ? 0.0 : q2;
+            }
+        }
+    }
+    for (int64_t r = 0; pass == 2 && r < n; r++) {
+        const int64_t o1 = r * u, o2 = 2 * r * u;
+        if (!(active == 0 || active[r])) {
+            memcpy(v_in_o + o1, v_in + o1, u * sizeof(double));
+            memcpy(v_hat_o + o1, v_hat + o1, u * sizeof(double));
+            memcpy(u_p_o + o2, u_p + o2, 2 * u * sizeof(double));
+            memcpy(u_q_o + o2, u_q + o2, 2 * u * sizeof(double));
+            memcpy(p_o + o2, p + o2, 2 * u * sizeof(double));
+            memcpy(q_o + o2, q + o2, 2 * u * sizeof(double));
+            continue;
+        }
+        for (int j = 0; j < 2; j++) {
+            const double sh = share[2 * r + j];
+            for (int64_t k = 0; k < u; k++) {
+                const int64_t e = o2 + j * u + k;
+                const double vh = v_hat_o[o1 + k], pa = pav[o1 + k] * sh, sr = srat[o1 + k] * sh;
+                const double *et = eta + 5 * e;
+                double qq = qa[e] * (ramp(vh, et[2], et[3]) - (1.0 - ramp(vh, et[0], et[1])));
+                int sun = pa > nosun * sr;
+                double up = sun ? u_p_o[e] : 0.0, uq = sun ? qq : 0.0;
+                u_p_o[e] = up; u_q_o[e] = uq;
+                p_o[e] = (up + u_p[e]) * fa[e] + p[e] * fb[e];
+                q_o[e] = (uq + u_q[e]) * fa[e] + q[e] * fb[e];
+            }
+        }
+    }
+}
+
+/* imbalance(v_mon[:, imb]) (vmag rows ld apart), its max and first argmax, vo.amax(-1) */
+void stats(int64_t n, int64_t nvo, const double *vo, int64_t ld, const double *vmag, int64_t nb,
+           const int64_t *imb, double *vi_bus, double *vi_worst, int64_t *worst_bus,
+           double *vo_worst) {
+    for (int64_t r = 0; r < n; r++) {
+        const double *x = vmag + r * ld, *y = vo + r * nvo;
+        double m = y[0];
+        for (int64_t k = 1; k < nvo; k++) m = nmax(m, y[k]);
+        vo_worst[r] = nvo > 0 ? m : -INFINITY;
+        double best = 0.0;
+        int64_t at = 0;
+        for (int64_t b = 0; b < nb; b++) {
+            double a0 = x[imb[3 * b]], a1 = x[imb[3 * b + 1]], a2 = x[imb[3 * b + 2]];
+            double mean = row_sum((const double[]){a0, a1, a2}, 1, 3) / 3.0;
+            double dev = nmax(nmax(fabs(a0 - mean), fabs(a1 - mean)), fabs(a2 - mean));
+            double vi = dev / mean;
+            vi = vi != vi ? 0.0 : vi > DBL_MAX ? DBL_MAX : vi < -DBL_MAX ? -DBL_MAX : vi;  /* nan_to_num */
+            vi_bus[r * nb + b] = vi;
+            if (b == 0 || vi > best) { best = vi; at = b; }
+        }
+        vi_worst[r] = best;
+        worst_bus[r] = at;
+    }
+}
+
+/* the run loop's accumulators, in place: vo_max, vi_max, vo_sum (+ vo.mean(-1)), ratio_sum
+   (+ _p_ratio: |u_p| / p_max over the sunny defending parts); co: sun threshold, clamp */
+void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *vo, const double *vo_worst,
+                const double *vi_worst, const double *pav, const double *share, const double *u_p,
+                const uint8_t *active, const double *co, double *vo_max, double *vi_max,
+                double *vo_sum, double *ratio_sum, double *tmp) {
+    for (int64_t r = 0; r < n; r++) {
+        if (!(active == 0 || active[r])) continue;
+        vo_max[r] = maximum(vo_max[r], vo_worst[r]);
+        vi_max[r] = maximum(vi_max[r], vi_worst[r]);
+        vo_sum[r] = vo_sum[r] + inner_sum(vo + r * nvo, nvo, lanes) / (double)nvo;
+        const double sh = share[2 * r];
+        int64_t n_sun = 0;
+        for (int64_t k = 0; k < u; k++) {
+            double pm = pav[r * u + k] * sh;
+            int sun = pm > co[0];
+            n_sun += sun;
+            tmp[k] = fabs(u_p[2 * r * u + k]) / (pm < co[1] ? co[1] : pm) * (sun ? 1.0 : 0.0);
+        }
+        double ratio = n_sun > 0 ? inner_sum(tmp, u, lanes) / (double)n_sun : 1.0;
+        ratio_sum[r] = ratio_sum[r] + ratio;
+    }
+}
+"""
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    for name, args in (
+        ("device_vo", [i64, i64] + [p] * 15),
+        ("channel_vo", [i64, i64] + [p] * 12),
+        ("bank", [i64, i64] + [p] * 22 + [i64]),  # (the last: the pass)
+        ("stats", [i64, i64, p, i64, p, i64, p, p, p, p, p]),
+        ("accumulate", [i64, i64, i64, i64] + [p] * 13),
+    ):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, None
+
+
+_LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "the simulator's fused second (EnvConfig.fuse)", _declare)
+available = cbuild.available
+_F64 = torch.float64
+
+
+def _ptr(what: str, t: torch.Tensor, shape: tuple, dtype: torch.dtype = _F64) -> int:
+    """The data pointer of ``t`` after checking it is a contiguous CPU ``dtype`` tensor of ``shape``."""
+    if t.dtype != dtype or not t.is_cpu or t.shape != shape or not t.is_contiguous():
+        raise ValueError(
+            f"fused second: {what} must be a contiguous {dtype} CPU tensor of shape {shape}, "
+            f"got {t.dtype} {tuple(t.shape)} on {t.device}{'' if t.is_contiguous() else ' (not contiguous)'}"
+        )
+    return t.data_ptr()
+
+
+def _mask(active: torch.Tensor | None, n: int) -> int | None:
+    return None if active is None else _ptr("active", active, (n,), torch.bool)
+
+
+def _coef(*values: float) -> torch.Tensor:
+    return torch.tensor(values, dtype=_F64)
+
+
+class FusedSecond:
+    """The compiled loops of one simulated second (see the module docstring); stateless, the
+    callers hold the state tensors and rebind them to the returned ones."""
+
+    def __init__(self):
+        lib = _LIBRARY.get()
+        self._device_vo, self._channel_vo, self._bank = lib.device_vo, lib.channel_vo, lib.bank
+        self._stats, self._accumulate = lib.stats, lib.accumulate
+        # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
+        self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
+
+    @staticmethod
+    def observer_coefficients(hp_a: float, hp_b: float, c: float, lp_a: float, lp_b: float, gain: float,
+                              step_range: float = 0.0, step_corr: float = 0.0) -> torch.Tensor:
+        """The constants of an observer's chain (and step test) as the kernels take them."""
+        return _coef(hp_a, hp_b, c, lp_a, lp_b, gain, step_range, step_corr)
+
+    def device_observer(self, window, rejected, psi, s, lp, v, kernel, coef, active=None):
+        """One second of :class:`~derbench.der.observers.DeviceOscillationObserver`: returns
+        ``(window, rejected, psi, s, lp, vo)``, new tensors."""
+        n, u = psi.shape
+        ps = (n, u)
+        outs = (torch.empty_like(window), torch.empty_like(rejected), torch.empty_like(psi),
+                torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi))
+        self._device_vo(
+            n, u, _ptr("window", window, (n, u, 15)), _ptr("rejected", rejected, ps, torch.bool),
+            _ptr("psi", psi, ps), _ptr("s", s, ps), _ptr("lp", lp, ps), _ptr("v", v, ps),
+            _ptr("kernel", kernel, (15, 15)), _mask(active, n), _ptr("coef", coef, (8,)),
+            *(t.data_ptr() for t in outs),
+        )
+        return outs
+
+    def observer(self, x, psi, s, lp, v, coef, active=None):
+        """One second of :class:`~derbench.der.observers.OscillationObserver`: returns
+        ``(x, psi, s, lp, vo)``; ``x`` is ``v`` itself when every row is active (as eager)."""
+        n, u = psi.shape
+        ps = (n, u)
+        x_o = v if active is None else torch.empty_like(x)
+        outs = (torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi))
+        self._channel_vo(
+            n, u, _ptr("x", x, ps), _ptr("psi", psi, ps), _ptr("s", s, ps), _ptr("lp", lp, ps),
+            _ptr("v", v, ps), _mask(active, n), _ptr("coef", coef, (8,)),
+            None if active is None else x_o.data_ptr(), *(t.data_ptr() for t in outs),
+        )
+        return (x_o, *outs)
+
+    def bank(self, v, p_avail, s_rated, share, eta, out_a, out_b, coef, v_in, v_hat, u_p, u_q, p, q,
+             active=None):
+        """One second of :class:`~derbench.der.inverter.InverterBank`: returns ``(v_in, v_hat,
+        u_p, u_q, p, q)``; ``v_in`` is ``v`` itself when every row is active (as eager)."""
+        n, u = v_hat.shape
+        s1, s2 = (n, u), (n, 2, u)
+        v_in_o = v if active is None else torch.empty_like(v_in)
+        outs = (torch.empty_like(v_hat), torch.empty_like(u_p), torch.empty_like(u_q),
+                torch.empty_like(p), torch.empty_like(q), torch.empty_like(u_p))  # (last: scratch)
+        args = (
+            n, u, _ptr("v", v, s1), _ptr("p_avail", p_avail, s1), _ptr("s_rated", s_rated, s1),
+            _ptr("share", share, (n, 2, 1)), _ptr("eta", eta, (n, 2, u, 5)),
+            _ptr("output filter a", out_a, s2), _ptr("output filter b", out_b, s2), _ptr("coef", coef, (3,)),
+            _ptr("v_in", v_in, s1), _ptr("v_hat", v_hat, s1), _ptr("u_p", u_p, s2), _ptr("u_q", u_q, s2),
+            _ptr("p", p, s2), _ptr("q", q, s2), _mask(active, n),
+            None if active is None else v_in_o.data_ptr(), *(t.data_ptr() for t in outs),
+        )
+        self._bank(*args, 1)
+        outs[5].sqrt_()  # q_avail: torch's own square root (see the C source)
+        self._bank(*args, 2)
+        return (v_in_o, *outs[:5])
+
+    def stats(self, vmag, n_monitored: int, imb_index, vo):
+        """``imbalance(vmag[:, :n_monitored][:, imb_index])``, its ``max(-1)`` (values, first
+        index) and ``vo.amax(-1)``: returns ``(vi_bus, vi_worst, worst_bus, vo_worst)``."""
+        n, nvo = vo.shape
+        nb = imb_index.shape[0]
+        if vmag.dim() != 2 or vmag.shape[0] != n or vmag.shape[1] < n_monitored or vmag.stride(1) != 1:
+            raise ValueError(f"fused second: vmag must be [{n}, >= {n_monitored}] with unit column stride")
+        if vmag.dtype != _F64 or not vmag.is_cpu:
+            raise ValueError(f"fused second: vmag must be a float64 CPU tensor, got {vmag.dtype} on {vmag.device}")
+        if nvo < 1:
+            raise ValueError("fused second: vo needs at least one observer")
+        vi_bus, vi_worst = vo.new_empty(n, nb), vo.new_empty(n)
+        worst_bus, vo_worst = torch.empty(n, dtype=torch.long), vo.new_empty(n)
+        self._stats(n, nvo, _ptr("vo", vo, (n, nvo)), vmag.stride(0), vmag.data_ptr(), nb,
+                    _ptr("imb_index", imb_index, (nb, 3), torch.long), vi_bus.data_ptr(), vi_worst.data_ptr(),
+                    worst_bus.data_ptr(), vo_worst.data_ptr())
+        return vi_bus, vi_worst, worst_bus, vo_worst
+
+    def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,
+                   active=None) -> None:
+        """The run loop's accumulators **in place** (they are the loop's own tensors): ``vo_max``
+        and ``vi_max`` (maxima), ``vo_sum`` (+ ``vo.mean(-1)``), ``ratio_sum`` (+ the
+        simulator's ``_p_ratio``; ``coef`` its sun threshold and clamp)."""
+        n, nvo = vo.shape
+        u = p_avail.shape[-1]
+        r = (n,)
+        tmp = vo.new_empty(u)
+        self._accumulate(
+            n, nvo, u, self._lanes, _ptr("vo", vo, (n, nvo)), _ptr("vo_worst", vo_worst, r), _ptr("vi_worst", vi_worst, r),
+            _ptr("p_avail", p_avail, (n, u)), _ptr("share", share, (n, 2, 1)), _ptr("u_p", u_p, (n, 2, u)),
+            _mask(active, n), _ptr("coef", coef, (2,)), _ptr("vo_max", vo_max, r), _ptr("vi_max", vi_max, r),
+            _ptr("vo_sum", vo_sum, r), _ptr("ratio_sum", ratio_sum, r), tmp.data_ptr(),
+        )
+
+
+_KERNELS: FusedSecond | None = None
+
+
+def kernels(dtype: torch.dtype = _F64, device: torch.device | str = "cpu") -> FusedSecond:
+    """The process's :class:`FusedSecond` (its library built at the first call), for state
+    tensors of ``dtype`` on ``device``: float64 on the CPU only."""
+    if dtype != _F64 or torch.device(device).type != "cpu":
+        raise ValueError(f"fused second: float64 CPU tensors only, got {dtype} on {device}")
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = FusedSecond()
+    return _KERNELS

@@ -1,0 +1,272 @@
+"""The fused simulator second (derbench.der.fused, ``EnvConfig.fuse``) against the eager ops, bit for bit."""
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from derbench import cbuild
+from derbench.der import fused
+from derbench.der.inverter import InverterBank
+from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
+from derbench.envs.simulator import FeederSimulator, _where
+
+pytestmark = pytest.mark.skipif(not cbuild.available(), reason="needs a C compiler")
+F64 = torch.float64
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def _voltages(n, u, k, g):
+    """Noisy voltages per row, with steps of 0.01 pu every 17 s on every other unit (windows
+    that hold a step) and row 0 constant (flat windows, span 0)."""
+    base = 1.0 + 0.01 * torch.arange(n * u, dtype=F64).remainder(7).view(n, u)
+    v = base + 3e-4 * torch.randn(n, u, dtype=F64, generator=g) * (k % 3)
+    v = v + 0.01 * ((k // 17) % 2) * (torch.arange(u) % 2)
+    if n > 1:
+        v[0] = 1.0
+    return v
+
+
+def _masks(n, steps, g):
+    """None, then random active rows (the last row always on)."""
+    out = []
+    for k in range(steps):
+        m = torch.rand(n, generator=g) > 0.3
+        m[-1] = True
+        out.append(None if k % 4 == 0 else m)
+    return out
+
+
+def _run_observer(cls, n, u, steps=70, masked=True, fused_=True, seed=0, rows=None):
+    """States and VO of an observer over ``steps`` seconds; ``rows``: keep only these rows of
+    the inputs (a smaller batch of the same rows)."""
+    g = _gen(seed)
+    inputs = [(_voltages(n, u, k, g), m) for k, m in enumerate(_masks(n, steps, g))]
+    obs = cls(len(rows) if rows is not None else n, u, fused=fused_)
+    pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
+    obs.reset(torch.arange(obs.psi.shape[0]), pick(inputs[0][0]))
+    names = ("window", "rejected") if cls is DeviceOscillationObserver else ("x",)
+    seen, rejected = [], 0
+    for v, m in inputs:
+        vo = obs.step(pick(v), pick(m) if masked else None)
+        seen.append([vo, obs.psi, obs.s, obs.lp] + [getattr(obs, a) for a in names])
+        if cls is DeviceOscillationObserver:
+            rejected += int(obs.rejected.sum())
+    return seen, rejected
+
+
+def _assert_equal_runs(a, b):
+    for k, (x, y) in enumerate(zip(a, b, strict=True)):
+        for i, (p, q) in enumerate(zip(x, y, strict=True)):
+            assert torch.equal(p, q), (k, i, (p.double() - q.double()).abs().max())
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("n,u", [(16, 30), (3, 7), (1, 33)])
+def test_device_observer_is_the_eager_one(n, u, masked):
+    """Window, step mask (steps rejected, flat windows not), chain and VO, with and without
+    an active mask."""
+    eager, rejected = _run_observer(DeviceOscillationObserver, n, u, masked=masked, fused_=False)
+    fast, rejected_fast = _run_observer(DeviceOscillationObserver, n, u, masked=masked)
+    assert rejected > 0 and rejected == rejected_fast
+    _assert_equal_runs(eager, fast)
+    if n > 1:  # row 0 is flat: span 0, never a step, no energy
+        assert not fast[-1][5][0].any()
+        assert torch.equal(fast[-1][0][0], torch.zeros(u, dtype=F64))
+
+
+def test_step_mask_sees_steps_and_flat_windows():
+    """The fused step test on hand-made windows: a step, a flat window, an oscillation."""
+    t = torch.arange(15, dtype=F64)
+    windows = torch.stack([1.0 + 0.02 * (t > 7), torch.full((15,), 1.01, dtype=F64), 1.0 + 0.01 * torch.sin(2 * t)])
+    kern = DeviceOscillationObserver(1, 3).kernel
+    want = DeviceOscillationObserver.step_mask(windows, kern)
+    assert want.tolist() == [True, False, False]
+    for fused_ in (False, True):
+        obs = DeviceOscillationObserver(1, 3, fused=fused_)
+        obs.window = torch.cat([windows[:, :1], windows[:, :-1]], -1).unsqueeze(0).contiguous()
+        obs.step(windows[:, -1].unsqueeze(0))
+        assert torch.equal(obs.window[0], windows)
+        assert obs.rejected[0].tolist() == want.tolist()
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("n,u", [(16, 36), (2, 5), (1, 3)])
+def test_channel_observer_is_the_eager_one(n, u, masked):
+    eager, _ = _run_observer(OscillationObserver, n, u, masked=masked, fused_=False)
+    fast, _ = _run_observer(OscillationObserver, n, u, masked=masked)
+    _assert_equal_runs(eager, fast)
+
+
+def test_observers_rows_do_not_depend_on_the_batch():
+    """A row's bits alone and inside a batch of 5 (masked and not)."""
+    for cls in (DeviceOscillationObserver, OscillationObserver):
+        batch, _ = _run_observer(cls, 5, 30)
+        alone, _ = _run_observer(cls, 5, 30, rows=torch.tensor([2]))
+        _assert_equal_runs([[t[2:3] for t in s] for s in batch], alone)
+
+
+def _bank_case(n, u, seed=0):
+    g = _gen(seed)
+    eta = torch.tensor([0.95, 0.98, 0.98, 1.02, 1.05], dtype=F64) + 0.01 * torch.randn(n, 2, u, 1, dtype=F64, generator=g)
+    eta = eta.sort(-1).values
+    eta[:, :, ::4, 2] = eta[:, :, ::4, 1]  # eta2 == eta3 (the defaults' dead band edge)
+    s_rated = 1.0 + 10.0 * torch.rand(n, u, dtype=F64, generator=g)
+    p_avail = s_rated * torch.rand(n, u, dtype=F64, generator=g) / 1.1
+    p_avail[:, ::5] = 1e-6 * s_rated[:, ::5]  # no sun
+    w = 0.1 + 0.05 * torch.rand(n, 2, u, dtype=F64, generator=g)
+    share = 0.5 * torch.rand(n, dtype=F64, generator=g)
+    # voltages beyond every breakpoint: 0.85 .. 1.15 pu
+    vs = [1.0 + 0.15 * (2 * torch.rand(n, u, dtype=F64, generator=g) - 1) for _ in range(40)]
+    return eta, s_rated, p_avail, w, share, vs, _masks(n, 40, g)
+
+
+def _run_bank(n, u, masked, fused_, rows=None):
+    eta, s_rated, p_avail, w, share, vs, masks = _bank_case(n, u)
+    pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
+    nb = n if rows is None else len(rows)
+    bank = InverterBank(nb, u, fused=fused_)
+    bank.reset(torch.arange(nb), attacked_share=pick(share), eta=pick(eta), v=torch.ones(nb, u, dtype=F64),
+               p_avail=pick(p_avail), s_rated=pick(s_rated), w_out=pick(w))
+    seen = []
+    for k, (v, m) in enumerate(zip(vs, masks, strict=True)):
+        if k == 20:  # an attacker rewrites its response time (a new output filter)
+            bank.set_output_filter(torch.arange(nb), 1, 0.5)
+        bank.step(pick(v), pick(p_avail), pick(s_rated), pick(m) if masked else None)
+        seen.append([bank.v_in, bank.v_hat, bank.u_p, bank.u_q, bank.p, bank.q])
+    return seen
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("n,u", [(16, 30), (1, 7), (3, 33)])
+def test_inverter_bank_is_the_eager_one(n, u, masked):
+    """Measurement filter, curves (no sun, equal breakpoints, every region), output filters
+    per (row, part, inverter); q_avail's square root by torch.sqrt itself."""
+    _assert_equal_runs(_run_bank(n, u, masked, False), _run_bank(n, u, masked, True))
+
+
+def test_inverter_bank_rows_do_not_depend_on_the_batch():
+    batch = _run_bank(5, 30, True, True)
+    alone = _run_bank(5, 30, True, True, rows=torch.tensor([3]))
+    _assert_equal_runs([[t[3:4] for t in s] for s in batch], alone)
+
+
+def _stats_case(n, seed=0):
+    g = _gen(seed)
+    nb, n_mon, extra = 6, 20, 5
+    vmag = 0.95 + 0.1 * torch.rand(n, n_mon + extra, dtype=F64, generator=g)
+    imb = torch.randperm(n_mon, generator=g)[:3 * nb].view(nb, 3).contiguous()
+    vmag[0, imb.flatten()] = 1.0  # flat buses: VI ties at 0
+    vmag[1, imb[0]] = torch.tensor([1.0, -1.0, 0.0], dtype=F64)  # zero mean: inf / NaN -> nan_to_num
+    vo = torch.rand(n, 30, dtype=F64, generator=g) * 1e-3
+    return vmag, n_mon, imb, vo
+
+
+def _eager_stats(vmag, n_mon, imb, vo):
+    vi_bus = imbalance(vmag[:, :n_mon][:, imb])
+    return (vi_bus, *vi_bus.max(dim=-1), vo.amax(dim=-1))
+
+
+def test_stats_are_the_eager_ones():
+    """VI per bus (ties, a zero mean), the worst and its first index, the worst VO."""
+    vmag, n_mon, imb, vo = _stats_case(7)
+    want, got = _eager_stats(vmag, n_mon, imb, vo), fused.kernels().stats(vmag, n_mon, imb, vo)
+    for a, b in zip(want, got, strict=True):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert want[2][0] == 0 and want[1][0] == 0.0
+    # batch independence
+    alone = fused.kernels().stats(vmag[2:3], n_mon, imb, vo[2:3].contiguous())
+    for a, b in zip(got, alone, strict=True):
+        assert torch.equal(a[2:3], b)
+
+
+@pytest.mark.parametrize("u", [30, 3, 45])
+def test_accumulators_are_the_eager_ones(u):
+    """The run loop's maxima and sums (mean VO, the simulator's ``_p_ratio``) over 10 seconds,
+    some rows masked, one row without sun (ratio 1)."""
+    n, g = 6, _gen(1)
+    bank = SimpleNamespace(share=torch.rand(n, 2, 1, dtype=F64, generator=g))
+    sim = SimpleNamespace(bank=bank)
+    k = fused.kernels()
+    acc_e = [torch.zeros(n, dtype=F64) for _ in range(4)]
+    acc_f = [torch.zeros(n, dtype=F64) for _ in range(4)]
+    coef, row0 = torch.tensor([1e-6, 1e-9], dtype=F64), 0
+    for step in range(10):
+        vo = torch.rand(n, u, dtype=F64, generator=g) * 1e-2
+        vo_worst, vi_worst = vo.amax(-1), torch.rand(n, dtype=F64, generator=g)
+        p_avail = torch.rand(n, u, dtype=F64, generator=g) * 5
+        p_avail[:, ::3] = 1e-8
+        p_avail[0] = 0.0
+        bank.u_p = -torch.rand(n, 2, u, dtype=F64, generator=g) * 5
+        m = None if step % 3 == 0 else torch.rand(n, generator=g) > 0.4
+        row0 += 1 if m is None or m[0] else 0
+        ratio = FeederSimulator._p_ratio(sim, p_avail)
+        acc_e = [_where(m, torch.maximum(acc_e[0], vo_worst), acc_e[0]),
+                 _where(m, torch.maximum(acc_e[1], vi_worst), acc_e[1]),
+                 _where(m, acc_e[2] + vo.mean(dim=-1), acc_e[2]), _where(m, acc_e[3] + ratio, acc_e[3])]
+        k.accumulate(vo, vo_worst, vi_worst, p_avail, bank.share, bank.u_p, coef, *acc_f, m)
+        for a, b in zip(acc_e, acc_f, strict=True):
+            assert torch.equal(a, b)
+    assert acc_f[3][0] == row0  # no sun: ratio 1 each second
+
+
+def test_wrappers_reject_wrong_inputs():
+    obs = DeviceOscillationObserver(2, 4, fused=True)
+    with pytest.raises(ValueError, match="v must be a contiguous torch.float64"):
+        obs.step(torch.ones(2, 4, dtype=torch.float32))
+    with pytest.raises(ValueError, match=r"shape \(2, 4\)"):
+        obs.step(torch.ones(2, 5, dtype=F64))
+    with pytest.raises(ValueError, match="active"):
+        obs.step(torch.ones(2, 4, dtype=F64), torch.ones(2))
+    with pytest.raises(ValueError, match="float64 CPU tensors only"):
+        OscillationObserver(2, 4, dtype=torch.float32, fused=True)
+    bank = InverterBank(2, 4, fused=True)
+    with pytest.raises(ValueError, match="not contiguous"):
+        bank.step(torch.ones(4, 2, dtype=F64).T, torch.ones(2, 4, dtype=F64), torch.ones(2, 4, dtype=F64))
+
+
+@pytest.mark.parametrize("task", ["oscillation", "imbalance"])
+def test_env_option_fuse_runs_the_fused_second_with_the_same_episode(task):
+    """``make_env(..., fuse=True)``: the simulator's second through the kernels, observations
+    and rewards the eager ones bit for bit over the attack's launch (IEEE 37)."""
+    from derbench import make_env
+
+    out = []
+    for fuse in (False, True):
+        env = make_env("ieee37", task, batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
+        sim = env.sim
+        on = [sim._fused, sim.bank.fused, sim.vo_obs.fused]
+        assert all(x is not None for x in on) if fuse else all(x is None for x in on)
+        td, seen = env.reset(), []
+        for _ in range(12):
+            td = env.step(td.set("action", torch.full((4, 3), 0.01)))["next"]
+            seen.append(torch.cat([td["observation"].flatten(), td["reward"].flatten().double()]))
+        out.append(torch.stack(seen))
+    assert torch.equal(out[0], out[1])
+
+
+def test_simulator_run_with_masked_rows_is_the_eager_one():
+    """``FeederSimulator.run`` on two of four rows (the others keep their state), every
+    second kept: the step statistics and the per-second record bit for bit. Both runs use the
+    fused power flow (its subset solves differ from the eager backend's by rounding), one with
+    the simulator's kernels switched off by attribute."""
+    from derbench import make_env
+
+    out = []
+    for kernels_on in (False, True):
+        env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=True)
+        sim = env.sim
+        if not kernels_on:
+            sim._fused = sim.bank.fused = sim.vo_obs.fused = None
+        env.reset()
+        sim.run(torch.ones(4, dtype=torch.bool), 5)
+        st = sim.run(torch.tensor([True, False, True, False]), 7, keep_seconds=True)
+        flat = [getattr(st, f).double().flatten() for f in ("vo_max", "vo_mean", "vi_max", "vo_end", "vi_end",
+                                                           "v_bus", "p_def", "q_def", "p_att", "q_att", "p_ratio")]
+        flat += [v.double().flatten() for v in st.per_second.values(include_nested=True, leaves_only=True)]
+        flat += [sim.bank.p.flatten(), sim.bank.q.flatten(), sim.vo_obs.window.flatten(), sim.vo_obs.lp.flatten()]
+        out.append(torch.cat(flat))
+    assert torch.equal(out[0], out[1])
