@@ -28,7 +28,8 @@ ill-conditioned (condition ~1e12, errors up to 2e-6 pu). Each row then carries i
 batched matrix product, so a row's bits never depend on the settings of the other rows
 (with ``fuse=True``: one compiled product over a table of the distinct settings' matrices and
 a per-row index into it, :meth:`derbench.grid.fused.FusedStep.gather_mm`, the same property
-without streaming a matrix copy per row).
+without streaming a matrix copy per row; the whole solve, iteration loop included, is then one
+C call, :mod:`derbench.grid.fused_solve`).
 
 Large feeders (``solver="sparse"``, chosen by ``"auto"`` on the CPU from ``SPARSE_MIN_BRANCHES``
 load branches: IEEE 8500) skip the dense ``Zb`` and ``X``: every iteration solves the sparse
@@ -47,6 +48,7 @@ from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
 from derbench.grid.fused import FusedStep
+from derbench.grid.fused_solve import FusedSolve
 from derbench.grid.loadmodels import LoadModels
 from derbench.grid.sparse_solve import BatchLU
 from derbench.grid.ybus import NetworkExtractor, reduce_network, reference_admittances, tap_update
@@ -127,7 +129,9 @@ class TorchBackend(PowerFlowBackend):
             iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
             dispatch dominates (small batches), not where the matrix products do. Under tap
             control it also replaces the per-row ``bmm`` products by ``gather_mm`` (a fixed
-            summation order per row over the table of distinct settings). With
+            summation order per row over the table of distinct settings) and runs the whole
+            solve as one C call (:mod:`derbench.grid.fused_solve`: the same bits as those
+            loops driven from Python, tests/grid/test_fused_solve.py). With
             ``solver="sparse"`` it also solves the factors with a compiled batch-vectorised
             substitution (:mod:`derbench.grid.sparse_solve`) instead of SuperLU's solve; the
             same results up to rounding (tests/grid/test_sparse_solve.py).
@@ -199,6 +203,9 @@ class TorchBackend(PowerFlowBackend):
         # settings' -Zb^T and X^T (FusedStep.table, in the order the settings were first met)
         # and each row's index into them (FusedStep.gather_mm reads only those S matrices).
         self._sel = self._slots = self._zbt_table = self._xt_table = None
+        # ... and the whole iteration of a dense solve there as one C call (FusedSolve, the same
+        # bits as the per-iteration fused loop; False: that loop, for the tests' comparisons).
+        self._whole_solve, self._fused_solve = True, None
         if feeder.regulator_control is not None:
             self._nets = {ex.default_taps: self._net}
             net = self._net
@@ -208,6 +215,7 @@ class TorchBackend(PowerFlowBackend):
                 self._slots = {ex.default_taps: 0}
                 self._zbt_table, self._xt_table = FusedStep.table([net.neg_zbt]), FusedStep.table([net.xt])
                 self._sel = torch.zeros(n, dtype=torch.int64, device=dev)
+                self._fused_solve = FusedSolve(self.models)
 
         # State: the last converged solution of every row (initially OpenDSS's base case) and
         # its loads' coefficient tables, valid while the branch magnitudes stay in (lo, hi].
@@ -303,7 +311,6 @@ class TorchBackend(PowerFlowBackend):
         if not whole:
             rows = rows.to(dev)
             power = power.index_select(0, rows)
-        w = self.models.weights(power)
         state = [self._u, self._tables, self._lo, self._hi]
         taps = self._row_taps
         if taps is not None:
@@ -324,19 +331,14 @@ class TorchBackend(PowerFlowBackend):
             u0, zbt, xt, v0 = state[4:]
         else:
             u0, v0 = net.u0, net.v0_64
-        ok, u, j, changed = self._iterate(u, w, tables, lo, hi, u0, k_t, zbt, sel)
-        if net.sparse:
-            x = net.solve(j)
-            drop = torch.from_numpy(x).T.contiguous()  # (a copy only after BatchLU's row-major solve)
-            if k_t is not None:
-                drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
-        elif sel is not None:
-            drop = self._fused.gather_mm(j, self._xt_table, sel)
+        if sel is not None and k_t is None and not net.sparse and self._whole_solve:
+            # (tap control, fused: the weights, the whole iteration and V in one C call)
+            ok, u, _, v, changed, self.iterations = self._fused_solve.solve(
+                power, u, tables, lo, hi, u0, v0, sel, self._zbt_table, self._xt_table, self.tolerance**2,
+                self.max_iterations)
         else:
-            drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
-            if k_t is not None:
-                drop = drop - self._tap_term(self._qj(j), k_t, net.zs_t).to(drop.dtype)
-        v = v0 - drop.to(torch.complex128)
+            ok, u, j, changed = self._iterate(u, self.models.weights(power), tables, lo, hi, u0, k_t, zbt, sel)
+            v = v0 - self._drop(j, k_t, xt, sel).to(torch.complex128)
         converged = torch.ones(self.n, dtype=torch.bool, device=dev)
         if whole and bool(ok.all()):
             self._u, self._v = u, v  # (tables were updated in place)
@@ -476,6 +478,23 @@ class TorchBackend(PowerFlowBackend):
         if changed and st["tables"] is not tables:
             tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
         return out[0], out[1], out[2], changed
+
+    def _drop(self, j, k_t, xt, sel) -> torch.Tensor:
+        """The node-voltage drops ``X J`` (``[b, n]``) of the branch currents ``j`` (the
+        arguments as :meth:`_iterate`'s, ``xt`` the per-row ``X^T`` or None)."""
+        net = self._net
+        if net.sparse:
+            x = net.solve(j)
+            drop = torch.from_numpy(x).T.contiguous()  # (a copy only after BatchLU's row-major solve)
+            if k_t is not None:
+                drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
+            return drop
+        if sel is not None:
+            return self._fused.gather_mm(j, self._xt_table, sel)
+        drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
+        if k_t is not None:
+            drop = drop - self._tap_term(self._qj(j), k_t, net.zs_t).to(drop.dtype)
+        return drop
 
     @staticmethod
     def _scatter(out, idx, acc, rows) -> None:
