@@ -43,6 +43,7 @@ CPU only, float64, contiguous tensors.
 from __future__ import annotations
 
 import ctypes
+import weakref
 
 import torch
 
@@ -281,6 +282,23 @@ void stats(int64_t n, int64_t nvo, const double *vo, int64_t ld, const double *v
     }
 }
 
+/* derbench.rowwise.SparseRows: out[r, c] = sum_w x[r, index[c, w]] w[c, w], the sum as torch's
+   inner sum over the products; x[r, j] at x[r * rs + j * es], out[r, c] at out[r * ors + c]
+   (es = 2 reads one part of a complex tensor's storage) */
+void sparse_rows(int64_t n, const double *x, int64_t rs, int64_t es, int64_t k, int64_t width,
+                 const int64_t *index, const double *weight, int64_t lanes, double *out, int64_t ors) {
+    double prod[64];
+    for (int64_t r = 0; r < n; r++) {
+        const double *xr = x + r * rs;
+        for (int64_t c = 0; c < k; c++) {
+            const int64_t *ix = index + c * width;
+            const double *wc = weight + c * width;
+            for (int64_t w = 0; w < width; w++) prod[w] = xr[ix[w] * es] * wc[w];
+            out[r * ors + c] = inner_sum(prod, width, lanes);
+        }
+    }
+}
+
 /* the run loop's accumulators, in place: vo_max, vi_max, vo_sum (+ vo.mean(-1)), ratio_sum
    (+ _p_ratio: |u_p| / p_max over the sunny defending parts); co: sun threshold, clamp */
 void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *vo, const double *vo_worst,
@@ -316,6 +334,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         ("bank", [i64, i64] + [p] * 22 + [i64]),  # (the last: the pass)
         ("stats", [i64, i64, p, i64, p, i64, p, p, p, p, p]),
         ("accumulate", [i64, i64, i64, i64] + [p] * 13),
+        ("sparse_rows", [i64, p, i64, i64, i64, i64, p, p, i64, p, i64]),
     ):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
@@ -351,7 +370,8 @@ class FusedSecond:
     def __init__(self):
         lib = _LIBRARY.get()
         self._device_vo, self._channel_vo, self._bank = lib.device_vo, lib.channel_vo, lib.bank
-        self._stats, self._accumulate = lib.stats, lib.accumulate
+        self._stats, self._accumulate, self._sparse_rows = lib.stats, lib.accumulate, lib.sparse_rows
+        self._top = weakref.WeakKeyDictionary()  # SparseRows -> its largest index
         # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
         self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
 
@@ -429,6 +449,39 @@ class FusedSecond:
                     _ptr("imb_index", imb_index, (nb, 3), torch.long), vi_bus.data_ptr(), vi_worst.data_ptr(),
                     worst_bus.data_ptr(), vo_worst.data_ptr())
         return vi_bus, vi_worst, worst_bus, vo_worst
+
+    def channels(self, v_nodes: torch.Tensor, m) -> torch.Tensor:
+        """``m`` (a :class:`~derbench.rowwise.SparseRows` of a real matrix) applied to the real
+        and the imaginary parts of the complex node voltages ``[n, N]``: ``[n, 2, k]``, as the
+        simulator's ``m(view_as_real(v).transpose(1, 2).reshape(2 n, N)).view(n, 2, k)``."""
+        n, nn = v_nodes.shape
+        if v_nodes.dtype != torch.complex128 or not v_nodes.is_cpu or not v_nodes.is_contiguous():
+            raise ValueError(f"fused second: node voltages must be contiguous complex128 on the CPU, "
+                             f"got {v_nodes.dtype} on {v_nodes.device}")
+        out = torch.empty(n, 2, m.k, dtype=_F64)
+        base = torch.view_as_real(v_nodes)
+        for part in (0, 1):  # (the imaginary parts start one double later)
+            self._call_rows(base.data_ptr() + 8 * part, n, 2 * nn, 2, nn, m, out.data_ptr() + 8 * part * m.k, 2 * m.k)
+        return out
+
+    def rows(self, x: torch.Tensor, m) -> torch.Tensor:
+        """``m(x)`` for a :class:`~derbench.rowwise.SparseRows` ``m`` and ``x`` ``[n, >= m.n]``
+        (float64, unit column stride), as :meth:`SparseRows.__call__`."""
+        n = x.shape[0]
+        if x.dtype != _F64 or not x.is_cpu or x.dim() != 2 or x.shape[1] < m.n or x.stride(1) != 1:
+            raise ValueError(f"fused second: x must be float64 [n, >= {m.n}] with unit column stride")
+        out = torch.empty(n, m.k, dtype=_F64)
+        self._call_rows(x.data_ptr(), n, x.stride(0), 1, x.shape[1], m, out.data_ptr(), m.k)
+        return out
+
+    def _call_rows(self, x_ptr, n, rs, es, cols, m, out_ptr, ors) -> None:
+        width = m.index.shape[1]
+        if m not in self._top:  # (checked once per matrix: its largest column index)
+            self._top[m] = int(m.index.max())
+        if width > 64 or m.index.dtype != torch.long or self._top[m] >= cols:
+            raise ValueError(f"fused second: a SparseRows of width {width} (at most 64) indexing {cols} columns")
+        self._sparse_rows(n, x_ptr, rs, es, m.k, width, _ptr("index", m.index, (m.k, width), torch.long),
+                          _ptr("weight", m.weight, (m.k, width)), self._lanes, out_ptr, ors)
 
     def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,
                    active=None) -> None:

@@ -207,8 +207,11 @@ class FeederSimulator:
         load_kw, load_kvar, p_avail = self._inputs(t)
         v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
         v_nodes = v_nodes.to(self.device)
-        parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
-        re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
+        if self._fused is None:
+            parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
+            re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
+        else:
+            re_im = self._fused.channels(v_nodes, self.channels)
         vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
         self._v_sensed = None if self.tap_control is None else v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1)
         return vmag, ok.to(self.device), p_avail
@@ -389,7 +392,7 @@ class FeederSimulator:
                 all_on = False
             every = None if all_on else active  # None: no masking needed
             v_mon = vmag[:, : self.n_monitored]
-            v_inv = self.inverter_average(vmag)
+            v_inv = self.inverter_average(vmag) if self._fused is None else self._fused.rows(vmag, self.inverter_average)
             vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
             vo_local = None
             if self.local_vo is not None:  # a node's VO: its worst phase's

@@ -270,3 +270,28 @@ def test_simulator_run_with_masked_rows_is_the_eager_one():
         flat += [sim.bank.p.flatten(), sim.bank.q.flatten(), sim.vo_obs.window.flatten(), sim.vo_obs.lp.flatten()]
         out.append(torch.cat(flat))
     assert torch.equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("width", [1, 3, 5, 9])
+def test_sparse_rows_are_the_eager_ones(width):
+    """The channel magnitudes' products (both parts of the complex node voltages) and the
+    inverter averages as :class:`derbench.rowwise.SparseRows` computes them, bit for bit, for
+    widths below and above torch's vector lanes (its inner sums change order there)."""
+    from derbench.rowwise import SparseRows
+
+    g = _gen(7)
+    n, nodes, k = 6, 40, 23
+    m = torch.zeros(nodes, k, dtype=F64)
+    for c in range(k):  # ``width`` nonzeros per column (the first column has fewer)
+        rows = torch.randperm(nodes, generator=g)[: max(1, width - (c == 0))]
+        m[rows, c] = torch.randn(len(rows), dtype=F64, generator=g)
+    rows_m = SparseRows(m)
+    v = torch.complex(torch.randn(n, nodes, dtype=F64, generator=g), torch.randn(n, nodes, dtype=F64, generator=g))
+    kern = fused.kernels()
+    eager = rows_m(torch.view_as_real(v).transpose(1, 2).reshape(2 * n, -1)).view(n, 2, -1)
+    assert torch.equal(kern.channels(v, rows_m), eager)
+    wide = torch.randn(n, nodes + 5, dtype=F64, generator=g)  # (more columns than the matrix reads)
+    assert torch.equal(kern.rows(wide, rows_m), rows_m(wide[:, :nodes]))
+    assert torch.equal(kern.rows(wide[2:3], rows_m), rows_m(wide[2:3, :nodes]))  # a row alone
+    with pytest.raises(ValueError, match=r"\[n, >= 40\]"):
+        kern.rows(wide[:, : nodes // 4], rows_m)
