@@ -2,7 +2,8 @@
 
 A row whose step grows twice in a row (the map is not contracting there) or whose loads keep
 changing region (hopping across a load-model edge) is damped, ``U <- U + beta (G(U) - U)``:
-``beta`` is halved, down to 1/8, and doubled back after ``UNDAMP_AFTER`` calm steps in a row.
+``beta`` is halved, down to 1/8, and doubled back after ``UNDAMP_AFTER`` calm steps in a row
+since the row's last halving.
 Rows that were never damped take the undamped iterate bit for bit.
 
 Hops are counted per row (the dense solver: from the ``HOP_AFTER``-th iterate at which any of
@@ -40,6 +41,9 @@ class Damping:
             self.beta = torch.ones(self.b, 1, dtype=self.dtype, device=self.device)
             self.calm = torch.zeros(self.b, dtype=torch.long, device=self.device)
         self.beta = torch.where(rows.unsqueeze(1), (self.beta * 0.5).clamp_min(0.125), self.beta)
+        # A halved row counts its calm steps afresh: from its own halving, not from the first
+        # halving of any row in the batch (which would tie a row's damping to its batch).
+        self.calm = torch.where(rows, 0, self.calm)
 
     def update(self, grow, refreshed, branches=None) -> None:
         """``grow``: rows whose step grew (None: none); ``refreshed``: rows whose loads changed

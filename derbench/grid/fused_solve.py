@@ -28,7 +28,7 @@ torch ops it replaces (``-ffp-contract=off``), with the same lockstep semantics:
   restarts its growth test (``prev = inf``) and does not count as growing;
 * :class:`derbench.grid.damping.Damping` with ``per_branch=False``: per-row growth and region
   change counts, ``beta`` halved (down to 1/8) and doubled back after ``UNDAMP_AFTER`` calm
-  steps, the calm counts of every row starting at the first halving of any row;
+  steps since the row's own last halving;
 * the returned ``U`` / ``J`` of rows that did not converge as the Python loop leaves them (the
   iterate at which the first row was accepted; zero after a compaction; the last iterate when
   no row was ever accepted).
@@ -181,11 +181,13 @@ int64_t solve_##SUF(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc
             if (n_grow[r] >= DAMP_AFTER) {
                 beta[r] = fmax##SUF(beta[r] * (T)0.5, (T)0.125);
                 n_grow[r] = 0;
+                calm[r] = 0;  /* (the calm steps count from the row's own last halving) */
                 halved = 1;
                 count[0]++;
             }
             if (st && ++n_refresh[r] >= HOP_AFTER) {
                 beta[r] = fmax##SUF(beta[r] * (T)0.5, (T)0.125);
+                calm[r] = 0;
                 halved = 1;
                 count[0]++;
             }

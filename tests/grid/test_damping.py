@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from derbench.grid.damping import HOP_AFTER, Damping
+from derbench.grid.damping import HOP_AFTER, UNDAMP_AFTER, Damping
 
 
 def changes(b: int, nb: int, hits: list[tuple[int, int]]) -> torch.Tensor:
@@ -36,3 +36,22 @@ def test_one_load_hopping_is_damped_per_branch():
     assert damp.beta is None
     damp.update(None, steps[-1].any(-1), steps[-1])
     assert float(damp.beta[1]) == 0.5 and float(damp.beta[0]) == 1.0
+
+
+def test_a_rows_damping_does_not_depend_on_its_batch():
+    """Row 1 hops (a load changes region at each of its first HOP_AFTER iterates, no growth)
+    and is halved at the last; row 0 grows twice at once and is halved first. Row 1's damping
+    factor follows the same course alone and beside row 0: its calm steps count from its own
+    halving (they once counted from row 0's, and row 1 was undamped 4 iterates early)."""
+    def trace(rows: list[int]) -> list[float]:
+        damp, out = Damping(len(rows), torch.float64, "cpu"), []
+        for it in range(40):
+            grow = torch.tensor([r == 0 and it < 2 for r in rows])
+            hop = torch.tensor([r == 1 and it < HOP_AFTER for r in rows])
+            damp.update(grow if grow.any() else None, hop if hop.any() else None)
+            out.append(1.0 if damp.beta is None else float(damp.beta[rows.index(1)]))
+        return out
+
+    alone = trace([1])
+    assert alone == trace([0, 1])
+    assert alone.count(0.5) == UNDAMP_AFTER - 1 and alone[-1] == 1.0  # (its halving step counts as calm)
