@@ -293,6 +293,12 @@ void sparse_rows(int64_t n, const double *x, int64_t rs, int64_t es, int64_t k, 
         for (int64_t c = 0; c < k; c++) {
             const int64_t *ix = index + c * width;
             const double *wc = weight + c * width;
+            if (width < 4) {  /* (below a vector: row_sum's order, from 0 in sequence) */
+                double acc = 0.0;
+                for (int64_t w = 0; w < width; w++) acc += xr[ix[w] * es] * wc[w];
+                out[r * ors + c] = acc;
+                continue;
+            }
             for (int64_t w = 0; w < width; w++) prod[w] = xr[ix[w] * es] * wc[w];
             out[r * ors + c] = inner_sum(prod, width, lanes);
         }
