@@ -17,7 +17,11 @@ at first use with the system C compiler (:mod:`derbench.cbuild`, as
 * :meth:`FusedSecond.bank`: :meth:`InverterBank.step <derbench.der.inverter.InverterBank.step>`
   (measurement filter, Volt-VAR / Volt-Watt curves, output filters);
 * :meth:`FusedSecond.stats`: VI of every three-phase bus, the worst VI and its bus, the worst VO;
-* :meth:`FusedSecond.accumulate`: the run loop's step maxima and sums (mean VO, ``_p_ratio``).
+* :meth:`FusedSecond.accumulate`: the run loop's step maxima and sums (mean VO, ``_p_ratio``);
+* :meth:`FusedSecond.channels` and :meth:`FusedSecond.rows`: the channel products of the node
+  voltages and the inverter averages (:class:`~derbench.rowwise.SparseRows`);
+* :meth:`FusedSecond.inputs`: the second's loads and available PV (``FeederSimulator._inputs``);
+* :meth:`FusedSecond.tick` and :meth:`FusedSecond.advance`: the run loop's active mask and clock.
 
 Each takes an optional active-row mask (a masked row keeps its state) and computes every row
 on its own. The results are the eager ops' bit for bit (tests/der/test_fused_second.py, and the
@@ -36,13 +40,17 @@ env's observations and rewards): the loops evaluate the same expressions in the 
 
 Outputs are fresh tensors (the eager code rebinds its state each second and others keep
 references), or, where the eager code aliases its input (an observer's or the bank's last
-voltage), that input; the run loop's accumulators, its own tensors, are updated in place.
-CPU only, float64, contiguous tensors.
+voltage), that input; the run loop's accumulators and clock, its own tensors, are updated in
+place. CPU only, float64, contiguous tensors. The wrappers check every input's dtype, shape and
+layout (the loops trust them), but a tensor that persists across calls (coefficients, tables)
+or that is the state a call returned only once (``FusedSecond._fixed``, ``_returned``): ~1 us
+per check, ~40 tensors per second.
 """
 
 from __future__ import annotations
 
 import ctypes
+import operator
 import weakref
 
 import torch
@@ -328,6 +336,38 @@ void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *
         ratio_sum[r] = ratio_sum[r] + ratio;
     }
 }
+/* FeederSimulator._inputs: row r reads profile row idx = clamp(start + warm + t, 0, T - 1)
+   (t NULL: the frozen profile, offset 0; the sum wraps as torch's int64 adds) */
+void inputs(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, const int64_t *t,
+            int64_t warm, const double *load_base, const double *load_shape, const double *q_ratio,
+            const double *pv_base, const double *pv_shape, double *kw, double *kvar, double *pav) {
+    for (int64_t r = 0; r < n; r++) {
+        int64_t i = t ? (int64_t)((uint64_t)start[r] + ((uint64_t)warm + (uint64_t)t[r])) : start[r];
+        i = i < 0 ? 0 : i > T - 1 ? T - 1 : i;
+        const double *ls = load_shape + i * nl, *ps = pv_shape + i * nu;
+        for (int64_t k = 0; k < nl; k++) {
+            const double x = load_base[r * nl + k] * ls[k];
+            kw[r * nl + k] = x;
+            kvar[r * nl + k] = x * q_ratio[k];
+        }
+        for (int64_t k = 0; k < nu; k++) pav[r * nu + k] = pv_base[r * nu + k] * ps[k];
+    }
+}
+
+/* the run loop's clock: active = done_s < remaining & !failed (out); returns how many */
+int64_t tick(int64_t n, const int64_t *done_s, const int64_t *remaining, const uint8_t *failed, uint8_t *active) {
+    int64_t on = 0;
+    for (int64_t r = 0; r < n; r++) {
+        active[r] = done_s[r] < remaining[r] && !failed[r];
+        on += active[r];
+    }
+    return on;
+}
+
+/* ... and its end of a second, in place: t += active, done_s += active */
+void advance(int64_t n, const uint8_t *active, int64_t *t, int64_t *done_s) {
+    for (int64_t r = 0; r < n; r++) { t[r] += active[r]; done_s[r] += active[r]; }
+}
 """
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
 
@@ -341,9 +381,12 @@ def _declare(lib: ctypes.CDLL) -> None:
         ("stats", [i64, i64, p, i64, p, i64, p, p, p, p, p]),
         ("accumulate", [i64, i64, i64, i64] + [p] * 13),
         ("sparse_rows", [i64, p, i64, i64, i64, i64, p, p, i64, p, i64]),
+        ("inputs", [i64, i64, i64, i64, p, p, i64] + [p] * 8),
+        ("advance", [i64, p, p, p]),
     ):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
+    lib.tick.argtypes, lib.tick.restype = [i64, p, p, p, p], i64
 
 
 _LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "the simulator's fused second (EnvConfig.fuse)", _declare)
@@ -377,9 +420,34 @@ class FusedSecond:
         lib = _LIBRARY.get()
         self._device_vo, self._channel_vo, self._bank = lib.device_vo, lib.channel_vo, lib.bank
         self._stats, self._accumulate, self._sparse_rows = lib.stats, lib.accumulate, lib.sparse_rows
+        self._inputs, self._tick, self._advance = lib.inputs, lib.tick, lib.advance
+        self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
+        self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
         self._top = weakref.WeakKeyDictionary()  # SparseRows -> its largest index
+        self._rows_seen: dict[int, tuple] = {}  # id(SparseRows) -> (index, weight, columns, pointers)
         # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
         self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
+
+    def _fixed(self, site: str, key: tuple, tensors: tuple, specs) -> tuple:
+        """The data pointers of the tensors that persist across a wrapper's calls
+        (coefficients, kernels, tables, state updated in place), checked as :func:`_ptr` only
+        when ``site`` gets other tensors or sizes ``key`` than last time (``specs()``: each
+        one's ``(what, shape[, dtype])``). Why: ~1 us per check and tensor, ~20 per second.
+        Not seen: an in-place swap of a tensor's storage or shape (``set_``, ``resize_``)."""
+        hit = self._seen.get(site)
+        if hit is not None and hit[0] == key and all(map(operator.is_, hit[1], tensors)):
+            return hit[2]
+        ptrs = tuple(_ptr(spec[0], t, *spec[1:]) for t, spec in zip(tensors, specs(), strict=True))
+        self._seen[site] = (key, tensors, ptrs)  # (strong references: `is` cannot match a reused id)
+        return ptrs
+
+    def _returned(self, site: str, state: tuple) -> tuple | None:
+        """The data pointers of ``state`` when it is exactly what ``site`` returned last (the
+        common case: the caller rebinds its state to the outputs; checked then), else None."""
+        last = self._last.get(site)
+        if last is not None and all(map(operator.is_, last[0], state)):
+            return last[1]
+        return None
 
     @staticmethod
     def observer_coefficients(hp_a: float, hp_b: float, c: float, lp_a: float, lp_b: float, gain: float,
@@ -392,14 +460,17 @@ class FusedSecond:
         ``(window, rejected, psi, s, lp, vo)``, new tensors."""
         n, u = psi.shape
         ps = (n, u)
-        outs = (torch.empty_like(window), torch.empty_like(rejected), torch.empty_like(psi),
-                torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi))
-        self._device_vo(
-            n, u, _ptr("window", window, (n, u, 15)), _ptr("rejected", rejected, ps, torch.bool),
-            _ptr("psi", psi, ps), _ptr("s", s, ps), _ptr("lp", lp, ps), _ptr("v", v, ps),
-            _ptr("kernel", kernel, (15, 15)), _mask(active, n), _ptr("coef", coef, (8,)),
-            *(t.data_ptr() for t in outs),
-        )
+        # psi, s, lp, vo: contiguous views of one allocation (~3 us less than four)
+        outs = (torch.empty_like(window), torch.empty_like(rejected), *psi.new_empty((4, n, u)).unbind(0))
+        k_ptr, c_ptr = self._fixed("device_observer", (), (kernel, coef), lambda: (("kernel", (15, 15)), ("coef", (8,))))
+        state = (window, rejected, psi, s, lp)
+        ptrs = self._returned("device_observer", state)
+        if ptrs is None:
+            ptrs = (_ptr("window", window, (n, u, 15)), _ptr("rejected", rejected, ps, torch.bool),
+                    _ptr("psi", psi, ps), _ptr("s", s, ps), _ptr("lp", lp, ps))
+        out_ptrs = tuple(t.data_ptr() for t in outs)
+        self._device_vo(n, u, *ptrs, _ptr("v", v, ps), k_ptr, _mask(active, n), c_ptr, *out_ptrs)
+        self._last["device_observer"] = (outs[:5], out_ptrs[:5])
         return outs
 
     def observer(self, x, psi, s, lp, v, coef, active=None):
@@ -411,7 +482,7 @@ class FusedSecond:
         outs = (torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi), torch.empty_like(psi))
         self._channel_vo(
             n, u, _ptr("x", x, ps), _ptr("psi", psi, ps), _ptr("s", s, ps), _ptr("lp", lp, ps),
-            _ptr("v", v, ps), _mask(active, n), _ptr("coef", coef, (8,)),
+            _ptr("v", v, ps), _mask(active, n), *self._fixed("observer", (), (coef,), lambda: (("coef", (8,)),)),
             None if active is None else x_o.data_ptr(), *(t.data_ptr() for t in outs),
         )
         return (x_o, *outs)
@@ -423,19 +494,25 @@ class FusedSecond:
         n, u = v_hat.shape
         s1, s2 = (n, u), (n, 2, u)
         v_in_o = v if active is None else torch.empty_like(v_in)
-        outs = (torch.empty_like(v_hat), torch.empty_like(u_p), torch.empty_like(u_q),
-                torch.empty_like(p), torch.empty_like(q), torch.empty_like(u_p))  # (last: scratch)
+        # u_p, u_q, p, q, scratch: contiguous views of one allocation (~5 us less than five)
+        outs = (torch.empty_like(v_hat), *u_p.new_empty((5, n, 2, u)).unbind(0))
+        ptrs = self._returned("bank", (v_in, v_hat, u_p, u_q, p, q))
+        if ptrs is None:
+            ptrs = (_ptr("v_in", v_in, s1), _ptr("v_hat", v_hat, s1), _ptr("u_p", u_p, s2), _ptr("u_q", u_q, s2),
+                    _ptr("p", p, s2), _ptr("q", q, s2))
+        v_ptr = _ptr("v", v, s1)
+        out_ptrs = (v_ptr if active is None else v_in_o.data_ptr(), *(t.data_ptr() for t in outs[:5]))
         args = (
-            n, u, _ptr("v", v, s1), _ptr("p_avail", p_avail, s1), _ptr("s_rated", s_rated, s1),
-            _ptr("share", share, (n, 2, 1)), _ptr("eta", eta, (n, 2, u, 5)),
-            _ptr("output filter a", out_a, s2), _ptr("output filter b", out_b, s2), _ptr("coef", coef, (3,)),
-            _ptr("v_in", v_in, s1), _ptr("v_hat", v_hat, s1), _ptr("u_p", u_p, s2), _ptr("u_q", u_q, s2),
-            _ptr("p", p, s2), _ptr("q", q, s2), _mask(active, n),
-            None if active is None else v_in_o.data_ptr(), *(t.data_ptr() for t in outs),
+            n, u, v_ptr, _ptr("p_avail", p_avail, s1),
+            *self._fixed("bank", s1, (s_rated, share, eta, out_a, out_b, coef), lambda: (
+                ("s_rated", s1), ("share", (n, 2, 1)), ("eta", (n, 2, u, 5)), ("output filter a", s2),
+                ("output filter b", s2), ("coef", (3,)))),
+            *ptrs, _mask(active, n), None if active is None else out_ptrs[0], *out_ptrs[1:], outs[5].data_ptr(),
         )
         self._bank(*args, 1)
         outs[5].sqrt_()  # q_avail: torch's own square root (see the C source)
         self._bank(*args, 2)
+        self._last["bank"] = ((v_in_o, *outs[:5]), out_ptrs)
         return (v_in_o, *outs[:5])
 
     def stats(self, vmag, n_monitored: int, imb_index, vo):
@@ -452,7 +529,7 @@ class FusedSecond:
         vi_bus, vi_worst = vo.new_empty(n, nb), vo.new_empty(n)
         worst_bus, vo_worst = torch.empty(n, dtype=torch.long), vo.new_empty(n)
         self._stats(n, nvo, _ptr("vo", vo, (n, nvo)), vmag.stride(0), vmag.data_ptr(), nb,
-                    _ptr("imb_index", imb_index, (nb, 3), torch.long), vi_bus.data_ptr(), vi_worst.data_ptr(),
+                    *self._fixed("stats", (nb,), (imb_index,), lambda: (("imb_index", (nb, 3), torch.long),)), vi_bus.data_ptr(), vi_worst.data_ptr(),
                     worst_bus.data_ptr(), vo_worst.data_ptr())
         return vi_bus, vi_worst, worst_bus, vo_worst
 
@@ -481,13 +558,20 @@ class FusedSecond:
         return out
 
     def _call_rows(self, x_ptr, n, rs, es, cols, m, out_ptr, ors) -> None:
-        width = m.index.shape[1]
-        if m not in self._top:  # (checked once per matrix: its largest column index)
-            self._top[m] = int(m.index.max())
-        if width > 64 or m.index.dtype != torch.long or self._top[m] >= cols:
-            raise ValueError(f"fused second: a SparseRows of width {width} (at most 64) indexing {cols} columns")
-        self._sparse_rows(n, x_ptr, rs, es, m.k, width, _ptr("index", m.index, (m.k, width), torch.long),
-                          _ptr("weight", m.weight, (m.k, width)), self._lanes, out_ptr, ors)
+        index, weight = m.index, m.weight
+        width = index.shape[1]
+        hit = self._rows_seen.get(id(m))
+        if hit is None or hit[0] is not index or hit[1] is not weight or hit[2] != cols:
+            if m not in self._top:  # (checked once per matrix: its largest column index)
+                self._top[m] = int(index.max())
+            if width > 64 or index.dtype != torch.long or self._top[m] >= cols:
+                raise ValueError(f"fused second: a SparseRows of width {width} (at most 64) indexing {cols} columns")
+            hit = (index, weight, cols, _ptr("index", index, (m.k, width), torch.long),
+                   _ptr("weight", weight, (m.k, width)))
+            if len(self._rows_seen) > 64:  # (matrices of simulators gone)
+                self._rows_seen.clear()
+            self._rows_seen[id(m)] = hit  # (a reused id is checked by its tables, held here)
+        self._sparse_rows(n, x_ptr, rs, es, m.k, width, hit[3], hit[4], self._lanes, out_ptr, ors)
 
     def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,
                    active=None) -> None:
@@ -498,12 +582,44 @@ class FusedSecond:
         u = p_avail.shape[-1]
         r = (n,)
         tmp = vo.new_empty(u)
+        share_ptr, coef_ptr, *acc = self._fixed(
+            "accumulate", (n,), (share, coef, vo_max, vi_max, vo_sum, ratio_sum), lambda: (
+                ("share", (n, 2, 1)), ("coef", (2,)), ("vo_max", r), ("vi_max", r), ("vo_sum", r), ("ratio_sum", r)))
         self._accumulate(
             n, nvo, u, self._lanes, _ptr("vo", vo, (n, nvo)), _ptr("vo_worst", vo_worst, r), _ptr("vi_worst", vi_worst, r),
-            _ptr("p_avail", p_avail, (n, u)), _ptr("share", share, (n, 2, 1)), _ptr("u_p", u_p, (n, 2, u)),
-            _mask(active, n), _ptr("coef", coef, (2,)), _ptr("vo_max", vo_max, r), _ptr("vi_max", vi_max, r),
-            _ptr("vo_sum", vo_sum, r), _ptr("ratio_sum", ratio_sum, r), tmp.data_ptr(),
+            _ptr("p_avail", p_avail, (n, u)), share_ptr, _ptr("u_p", u_p, (n, 2, u)), _mask(active, n), coef_ptr, *acc, tmp.data_ptr(),
         )
+
+
+    def inputs(self, start, t, warm: int, length: int, load_base, load_shape, q_ratio, pv_base, pv_shape):
+        """:meth:`FeederSimulator._inputs <derbench.envs.simulator.FeederSimulator._inputs>`: with
+        ``idx = clamp(start + warm + t, 0, length - 1)`` (``t`` None: ``clamp(start, ...)``, the
+        frozen profile), returns ``load_kw = load_base * load_shape[idx]``, ``load_kw * q_ratio``
+        and ``pv_base * pv_shape[idx]``, new tensors."""
+        n, nl, nu = start.shape[0], q_ratio.shape[0], pv_shape.shape[-1]
+        r = (n,)
+        # (empty_like: the cheapest allocation; a non-contiguous base fails its check below)
+        kw, kvar, pav = torch.empty_like(load_base), torch.empty_like(load_base), torch.empty_like(pv_base)
+        fixed = self._fixed("inputs", (n, nl, nu, length), (start, load_base, load_shape, q_ratio, pv_base, pv_shape),
+                            lambda: (("start", r, torch.long), ("load_base", (n, nl)), ("load_shape", (length, nl)),
+                                     ("q_ratio", (nl,)), ("pv_base", (n, nu)), ("pv_shape", (length, nu))))
+        self._inputs(n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm,
+                     *fixed[1:], kw.data_ptr(), kvar.data_ptr(), pav.data_ptr())
+        return kw, kvar, pav
+
+    def tick(self, done_s, remaining, failed) -> tuple[torch.Tensor, int]:
+        """The run loop's ``active = (done_s < remaining) & ~failed`` (a new tensor) and its count."""
+        r = (done_s.shape[0],)
+        active = torch.empty_like(failed)  # (checked below)
+        on = self._tick(r[0], _ptr("done_s", done_s, r, torch.long), _ptr("remaining", remaining, r, torch.long),
+                        _ptr("failed", failed, r, torch.bool), active.data_ptr())
+        return active, on
+
+    def advance(self, active, t, done_s) -> None:
+        """The run loop's ``t += active`` and ``done_s += active``, in place."""
+        r = (active.shape[0],)
+        self._advance(r[0], _ptr("active", active, r, torch.bool), _ptr("t", t, r, torch.long),
+                      _ptr("done_s", done_s, r, torch.long))
 
 
 _KERNELS: FusedSecond | None = None

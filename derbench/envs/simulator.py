@@ -196,6 +196,10 @@ class FeederSimulator:
     # ---------------------------------------------------------------------------------
     def _inputs(self, t: torch.Tensor):
         """Loads and available PV at controlled second ``t`` ([n])."""
+        if self._fused is not None:  # one call, the same products
+            return self._fused.inputs(self.start, None if self.cfg.freeze_profile else t, self.cfg.warmup_s,
+                                      self.profile_length, self.load_base, self.load_shape, self.load_q_ratio,
+                                      self.pv_base, self.pv_shape)
         offset = 0 if self.cfg.freeze_profile else self.cfg.warmup_s + t
         idx = (self.start + offset).clamp_(0, self.profile_length - 1)
         load_kw = self.load_base * self.load_shape[idx]
@@ -372,10 +376,16 @@ class FeederSimulator:
         local_sum = None if self.local_vo is None else vo_max.new_zeros(self.n, len(self.local_nodes))
         kept: list[TensorDict] = []
         for _ in range(int(remaining.max())):
-            active = (done_s < remaining) & ~self.failed
-            all_on = bool(active.all())
-            if not all_on and not bool(active.any()):
-                break
+            if self._fused is None:
+                active = (done_s < remaining) & ~self.failed
+                all_on = bool(active.all())
+                if not all_on and not bool(active.any()):
+                    break
+            else:  # the mask and its count in one call
+                active, on = self._fused.tick(done_s, remaining, self.failed)
+                all_on = on == self.n
+                if on == 0:
+                    break
             if self._switch_seconds > 0:  # a delayed defending setting may be due
                 due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
                 self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
@@ -425,9 +435,12 @@ class FeederSimulator:
                                        self._ratio_coef, vo_max, vi_max, vo_sum, ratio_sum, every)
             if keep_seconds:
                 kept.append(self.second(solved, active).clone())  # state may change in place later
-            step = active.long()
-            self.t += step
-            done_s += step
+            if self._fused is None:
+                step = active.long()
+                self.t += step
+                done_s += step
+            else:
+                self._fused.advance(active, self.t, done_s)
         per_s = done_s.clamp_min(1).to(torch.float64)
         stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s,
                             None if local_sum is None else local_sum / per_s.view(-1, 1))

@@ -295,3 +295,81 @@ def test_sparse_rows_are_the_eager_ones(width):
     assert torch.equal(kern.rows(wide[2:3], rows_m), rows_m(wide[2:3, :nodes]))  # a row alone
     with pytest.raises(ValueError, match=r"\[n, >= 40\]"):
         kern.rows(wide[:, : nodes // 4], rows_m)
+
+
+def _inputs_case(n=7, nl=9, nu=5, length=40, seed=3):
+    g = _gen(seed)
+    return SimpleNamespace(
+        start=torch.tensor([-60, -3, 0, 5, 20, 39, 100][:n]), profile_length=length,
+        load_base=torch.rand(n, nl, dtype=F64, generator=g) * 100, load_shape=torch.rand(length, nl, dtype=F64, generator=g),
+        load_q_ratio=torch.rand(nl, dtype=F64, generator=g), pv_base=torch.rand(n, nu, dtype=F64, generator=g) * 50,
+        pv_shape=torch.rand(length, nu, dtype=F64, generator=g),
+    )
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_inputs_are_the_eager_ones(freeze):
+    """``FeederSimulator._inputs`` (loads, their kvar, available PV at each row's profile
+    second) through the kernel, rows clamped at both ends of the profile included."""
+    sim = _inputs_case()
+    sim.cfg = SimpleNamespace(freeze_profile=freeze, warmup_s=10)
+    t = torch.tensor([0, -10, 3, -5, 9, 30, 0])  # (start + 10 + t: -50, -3, 13, 10, 39, 79, 110)
+    sim._fused = None
+    want = FeederSimulator._inputs(sim, t)
+    sim._fused = fused.kernels()
+    got = FeederSimulator._inputs(sim, t)
+    for a, b in zip(want, got, strict=True):
+        assert torch.equal(a, b) and b.is_contiguous()
+    assert torch.equal(got[2][0], sim.pv_base[0] * sim.pv_shape[0])  # clamped below
+    assert torch.equal(got[2][6], sim.pv_base[6] * sim.pv_shape[-1])  # and above
+    alone = sim._fused.inputs(sim.start[3:4], None if freeze else t[3:4], 10, 40, sim.load_base[3:4],
+                              sim.load_shape, sim.load_q_ratio, sim.pv_base[3:4], sim.pv_shape)
+    for a, b in zip(got, alone, strict=True):
+        assert torch.equal(a[3:4], b)
+    with pytest.raises(ValueError, match=r"load_shape must be .* shape \(41, 9\)"):
+        sim._fused.inputs(sim.start, t, 10, 41, sim.load_base, sim.load_shape, sim.load_q_ratio,
+                          sim.pv_base, sim.pv_shape)
+
+
+def test_run_clock_is_the_eager_one():
+    """The run loop's active mask, its count and ``t`` / ``done_s`` advanced by it."""
+    g, k = _gen(4), fused.kernels()
+    for _ in range(5):
+        done_s, remaining = torch.randint(0, 4, (9,), generator=g), torch.randint(0, 4, (9,), generator=g)
+        failed = torch.rand(9, generator=g) > 0.7
+        t = torch.randint(-20, 20, (9,), generator=g)
+        active, on = k.tick(done_s, remaining, failed)
+        want = (done_s < remaining) & ~failed
+        assert torch.equal(active, want) and on == int(want.sum())
+        t_e, d_e = t + want.long(), done_s + want.long()
+        k.advance(active, t, done_s)
+        assert torch.equal(t, t_e) and torch.equal(done_s, d_e)
+    with pytest.raises(ValueError, match="failed"):
+        k.tick(done_s, remaining, failed.long())
+
+
+def test_persistent_tensors_are_checked_again_when_they_change():
+    """The wrappers check a persistent tensor (here the VI index table) once, and again as
+    soon as another tensor or size comes."""
+    vmag, n_mon, imb, vo = _stats_case(4)
+    k = fused.kernels()
+    k.stats(vmag, n_mon, imb, vo)
+    with pytest.raises(ValueError, match="imb_index must be a contiguous torch.int64"):
+        k.stats(vmag, n_mon, imb.int(), vo)
+    with pytest.raises(ValueError, match=r"imb_index .*\(not contiguous\)"):
+        k.stats(vmag, n_mon, imb.T.contiguous().T, vo)
+    want = _eager_stats(vmag, n_mon, imb[:2], vo)
+    for a, b in zip(want, k.stats(vmag, n_mon, imb[:2].contiguous(), vo), strict=True):
+        assert torch.equal(a, b)
+    # state passed back as returned skips its checks; any other tensor is checked
+    obs, bank = DeviceOscillationObserver(2, 4, fused=True), InverterBank(2, 4, fused=True)
+    v = torch.ones(2, 4, dtype=F64)
+    for _ in range(2):
+        obs.step(v)
+        bank.step(v, v, v)
+    obs.psi = obs.psi.float()
+    with pytest.raises(ValueError, match="psi must be a contiguous torch.float64"):
+        obs.step(v)
+    bank.q = bank.q[:, :, :2]
+    with pytest.raises(ValueError, match=r"q must be .* shape \(2, 2, 4\)"):
+        bank.step(v, v, v)
