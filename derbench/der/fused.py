@@ -141,25 +141,28 @@ void device_vo(int64_t n, int64_t u, const double *win, const uint8_t *rej, cons
             double hi = w[0], lo = w[0];
             for (int i = 1; i < 15; i++) { hi = nmax(hi, w[i]); lo = nmin(lo, w[i]); }
             double span = hi - lo, sc = span < 1e-300 ? 1e-300 : span, x[15], y[15];
-            for (int i = 0; i < 15; i++) x[i] = 2.0 * (w[i] - lo) / sc + -1.0;
-            /* y_j = sum_i x_i K_ij in row_sum's order for 15 terms (partials over i = k, k + 4,
-               k + 8, the tail 12..14 into the first, then the four combined), across j at once */
-            for (int j = 0; j < 15; j++) {
-                const double *c = K + j;
-                double p0 = 0.0 + x[0] * c[0], p1 = 0.0 + x[1] * c[15];
-                double p2 = 0.0 + x[2] * c[30], p3 = 0.0 + x[3] * c[45];
-                p0 += x[4] * c[60]; p1 += x[5] * c[75]; p2 += x[6] * c[90]; p3 += x[7] * c[105];
-                p0 += x[8] * c[120]; p1 += x[9] * c[135]; p2 += x[10] * c[150]; p3 += x[11] * c[165];
-                p0 += x[12] * c[180]; p0 += x[13] * c[195]; p0 += x[14] * c[210];
-                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;  /* the empty upper levels */
-                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
-                p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
-                p0 += p1; p0 += p2; p0 += p3;
-                y[j] = p0;
+            int reject = 0;
+            if (big && span > 0.0) {  /* (otherwise no step whatever the correlation: skip it) */
+                for (int i = 0; i < 15; i++) x[i] = 2.0 * (w[i] - lo) / sc + -1.0;
+                /* y_j = sum_i x_i K_ij in row_sum's order for 15 terms (partials over i = k, k + 4,
+                   k + 8, the tail 12..14 into the first, then the four combined), across j at once */
+                for (int j = 0; j < 15; j++) {
+                    const double *c = K + j;
+                    double p0 = 0.0 + x[0] * c[0], p1 = 0.0 + x[1] * c[15];
+                    double p2 = 0.0 + x[2] * c[30], p3 = 0.0 + x[3] * c[45];
+                    p0 += x[4] * c[60]; p1 += x[5] * c[75]; p2 += x[6] * c[90]; p3 += x[7] * c[105];
+                    p0 += x[8] * c[120]; p1 += x[9] * c[135]; p2 += x[10] * c[150]; p3 += x[11] * c[165];
+                    p0 += x[12] * c[180]; p0 += x[13] * c[195]; p0 += x[14] * c[210];
+                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;  /* the empty upper levels */
+                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
+                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
+                    p0 += p1; p0 += p2; p0 += p3;
+                    y[j] = p0;
+                }
+                double corr = fabs(y[0]);
+                for (int j = 1; j < 15; j++) corr = nmax(corr, fabs(y[j]));
+                reject = corr > co[7];
             }
-            double corr = fabs(y[0]);
-            for (int j = 1; j < 15; j++) corr = nmax(corr, fabs(y[j]));
-            int reject = big && corr > co[7] && span > 0.0;
             double d = reject ? 0.0 : w[10] - w[9];
             double ps = fma(psi[e], hb, (d - 0.0) * ha);   /* add_(y, alpha=b): one rounding */
             double sq = ps * ps * c;
