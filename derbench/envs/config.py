@@ -216,12 +216,12 @@ class EnvConfig:
     max_iterations: int = 100
     """Power-flow iteration limit; beyond it the scenario is reported non-converged."""
     fuse: bool = False
-    """Torch backend on the CPU: each power-flow iteration's elementwise work and (sparse
-    solver) its solve of the network's factors as compiled C kernels, built with the system C
-    compiler at first use; the same results up to rounding, 1.2-1.5x per solve on IEEE 37 /
-    123, 3.7x OpenDSS on IEEE 8500 at B = 32 (docs/performance.md). Also the simulator's
-    second outside the power flow (observers, inverters, VI, the step's accumulators;
-    derbench.der.fused), bit for bit the eager ops."""
+    """Torch backend on the CPU: compiled C kernels (built with the system C compiler at first
+    use) for the power flow (under tap control the whole solve, otherwise each iteration's
+    elementwise work and the sparse solver's substitution) and for the simulated second
+    outside it (observers, inverters, tap control, attacks, VI, the step's accumulators), each
+    the eager computation bit for bit except the power flow's products (rounding only); an
+    Adam-ARS epoch ~4x, the IEEE 37 env at B = 128 ~5x the eager backend (docs/performance.md)."""
 
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     """Backend-specific options passed through unchanged."""
