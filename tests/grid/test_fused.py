@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -15,32 +14,12 @@ from derbench.grid import damping, fused
 from derbench.grid.feeder import load_feeder
 from derbench.grid.torch_backend import TorchBackend
 
+from ._workloads import control_taps, points, tap_settings
+
 pytestmark = pytest.mark.skipif(not fused.available(), reason="no C compiler to build the fused step")
 
 FEEDERS = ("ieee13", "ieee37", "ieee123")
 REL = 1e-12  # largest relative node-voltage difference accepted (float64)
-
-
-def points(feeder, n: int, seed: int, lo: float = 0.05, hi: float = 3.0):
-    """``n`` random injections, loads scaled ``lo..hi`` (each load +-10 %; up to 3x makes the
-    iteration cross load-model edges and damp), PV at 0..100 % of its peak, reactive power
-    anywhere within the 1.1 x peak rating."""
-    rng = np.random.default_rng(seed)
-    n_loads, n_inv = len(feeder.load_names), feeder.n_inverters
-    scale = rng.uniform(lo, hi, (n, 1)) * rng.uniform(0.9, 1.1, (n, n_loads))
-    peak = feeder.load_kw[feeder.inverter_load_index]
-    p = peak * rng.uniform(0.0, 1.0, (n, 1)) * rng.uniform(0.7, 1.0, (n, n_inv))
-    q = np.sqrt((1.1 * peak) ** 2 - p**2) * rng.uniform(-1.0, 1.0, (n, n_inv))
-    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    return t(feeder.load_kw * scale), t(feeder.load_kvar * scale), t(-p), t(q)
-
-
-def tap_settings(feeder, n: int, seed: int):
-    """Per-row regulator taps drawn from three settings (the default among them)."""
-    default = torch.tensor([r.tap for r in feeder.regulators])
-    gen = torch.Generator().manual_seed(seed)
-    choices = torch.stack([default, default + 2, default - 3])
-    return choices[torch.randint(0, 3, (n,), generator=gen)]
 
 
 def max_rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -98,15 +77,6 @@ def test_fused_equals_eager_dense(name, halvings):
     worst = compare(f, n, solves, taps=taps, solver="dense", tolerance=1e-9)
     print(f"\n{name}: fused vs eager, max relative |dV| {worst:.1e}")
     assert halvings[0] > 0
-
-
-def control_taps(feeder, n: int, seed: int):
-    """Per-row taps of IEEE 37's ganged regulator under tap control: five settings (the
-    default among them), the same tap on every phase of a row."""
-    default = torch.tensor([r.tap for r in feeder.regulators])
-    gen = torch.Generator().manual_seed(seed)
-    offsets = torch.tensor([0, 3, -4, 7, -9])[torch.randint(0, 5, (n,), generator=gen)]
-    return default + offsets[:, None]
 
 
 def test_fused_equals_eager_tap_control(halvings):

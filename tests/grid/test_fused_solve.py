@@ -9,13 +9,14 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 import torch
 
 from derbench.grid import damping, fused_solve
 from derbench.grid.feeder import load_feeder
 from derbench.grid.torch_backend import TorchBackend
+
+from ._workloads import control_taps, points
 
 pytestmark = pytest.mark.skipif(not fused_solve.available(), reason="no C compiler to build the fused solve")
 
@@ -27,26 +28,6 @@ def ieee37():
     f = load_feeder("ieee37")
     assert f.regulator_control is not None
     return f
-
-
-def points(feeder, n: int, seed: int, lo: float = 0.05, hi: float = 3.0):
-    """``n`` random injections as tests/grid/test_fused.py draws them: loads scaled ``lo..hi``
-    (each +-10 %; up to 3x crosses load-model edges and damps), PV at 0..100 % of its peak,
-    reactive power within 1.1 x peak."""
-    rng = np.random.default_rng(seed)
-    scale = rng.uniform(lo, hi, (n, 1)) * rng.uniform(0.9, 1.1, (n, len(feeder.load_names)))
-    peak = feeder.load_kw[feeder.inverter_load_index]
-    p = peak * rng.uniform(0.0, 1.0, (n, 1)) * rng.uniform(0.7, 1.0, (n, feeder.n_inverters))
-    q = np.sqrt((1.1 * peak) ** 2 - p**2) * rng.uniform(-1.0, 1.0, (n, feeder.n_inverters))
-    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    return t(feeder.load_kw * scale), t(feeder.load_kvar * scale), t(-p), t(q)
-
-
-def control_taps(feeder, n: int, seed: int):
-    """Per-row taps of the ganged regulator: five settings (the default among them)."""
-    default = torch.tensor([r.tap for r in feeder.regulators])
-    offsets = torch.tensor([0, 3, -4, 7, -9])[torch.randint(0, 5, (n,), generator=torch.Generator().manual_seed(seed))]
-    return default + offsets[:, None]
 
 
 def unsolvable(inputs, rows, scale: float = 100.0, nan_row: int | None = None):

@@ -14,26 +14,9 @@ from derbench.grid.feeder import load_feeder
 from derbench.grid.sparse_solve import BatchLU
 from derbench.grid.torch_backend import TorchBackend
 
+from ._workloads import points, tap_settings
+
 pytestmark = pytest.mark.skipif(not sparse_solve.available(), reason="no C compiler to build the sparse solve")
-
-
-def points(feeder, n: int, seed: int, lo: float = 0.05, hi: float = 3.0):
-    """``n`` random injections (as tests/grid/test_fused.py draws them): loads scaled
-    ``lo..hi`` (each +-10 %), PV at 0..100 % of its peak, reactive power within 1.1 x peak."""
-    rng = np.random.default_rng(seed)
-    scale = rng.uniform(lo, hi, (n, 1)) * rng.uniform(0.9, 1.1, (n, len(feeder.load_names)))
-    peak = feeder.load_kw[feeder.inverter_load_index]
-    p = peak * rng.uniform(0.0, 1.0, (n, 1)) * rng.uniform(0.7, 1.0, (n, feeder.n_inverters))
-    q = np.sqrt((1.1 * peak) ** 2 - p**2) * rng.uniform(-1.0, 1.0, (n, feeder.n_inverters))
-    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    return t(feeder.load_kw * scale), t(feeder.load_kvar * scale), t(-p), t(q)
-
-
-def tap_settings(feeder, n: int, seed: int):
-    """Per-row regulator taps drawn from three settings (the default among them)."""
-    default = torch.tensor([r.tap for r in feeder.regulators])
-    choices = torch.stack([default, default + 2, default - 3])
-    return choices[torch.randint(0, 3, (n,), generator=torch.Generator().manual_seed(seed))]
 
 
 def compare(ref: TorchBackend, fast: TorchBackend, solves, rel: float = 1e-12) -> float:
