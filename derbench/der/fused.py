@@ -42,9 +42,9 @@ Outputs are fresh tensors (the eager code rebinds its state each second and othe
 references), or, where the eager code aliases its input (an observer's or the bank's last
 voltage), that input; the run loop's accumulators and clock, its own tensors, are updated in
 place. CPU only, float64, contiguous tensors. The wrappers check every input's dtype, shape and
-layout (the loops trust them), but a tensor that persists across calls (coefficients, tables)
-or that is the state a call returned only once (``FusedSecond._fixed``, ``_returned``): ~1 us
-per check, ~40 tensors per second.
+layout (the loops trust them); a tensor that persists across calls (coefficients, tables), or
+that is the state a call returned, they check only once (``FusedSecond._fixed``,
+``_returned``): ~1 us per check, ~40 tensors per second.
 """
 
 from __future__ import annotations
