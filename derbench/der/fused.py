@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import ctypes
 import operator
-import weakref
 
 import torch
 
@@ -426,7 +425,6 @@ class FusedSecond:
         self._inputs, self._tick, self._advance = lib.inputs, lib.tick, lib.advance
         self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
         self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
-        self._top = weakref.WeakKeyDictionary()  # SparseRows -> its largest index
         self._rows_seen: dict[int, tuple] = {}  # id(SparseRows) -> (index, weight, columns, pointers)
         # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
         self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
@@ -565,9 +563,7 @@ class FusedSecond:
         width = index.shape[1]
         hit = self._rows_seen.get(id(m))
         if hit is None or hit[0] is not index or hit[1] is not weight or hit[2] != cols:
-            if m not in self._top:  # (checked once per matrix: its largest column index)
-                self._top[m] = int(index.max())
-            if width > 64 or index.dtype != torch.long or self._top[m] >= cols:
+            if width > 64 or index.dtype != torch.long or int(index.max()) >= cols:
                 raise ValueError(f"fused second: a SparseRows of width {width} (at most 64) indexing {cols} columns")
             hit = (index, weight, cols, _ptr("index", index, (m.k, width), torch.long),
                    _ptr("weight", weight, (m.k, width)))
@@ -592,7 +588,6 @@ class FusedSecond:
             n, nvo, u, self._lanes, _ptr("vo", vo, (n, nvo)), _ptr("vo_worst", vo_worst, r), _ptr("vi_worst", vi_worst, r),
             _ptr("p_avail", p_avail, (n, u)), share_ptr, _ptr("u_p", u_p, (n, 2, u)), _mask(active, n), coef_ptr, *acc, tmp.data_ptr(),
         )
-
 
     def inputs(self, start, t, warm: int, length: int, load_base, load_shape, q_ratio, pv_base, pv_shape):
         """:meth:`FeederSimulator._inputs <derbench.envs.simulator.FeederSimulator._inputs>`: with

@@ -148,9 +148,9 @@ class FeederSimulator:
         # fuse: the per-second work outside the power flow as compiled C calls (derbench.der.fused)
         self._fused = fused.kernels(torch.float64, device) if config.fuse else None
         self._ratio_coef = torch.tensor([SUN_KW, P_MAX_FLOOR], dtype=torch.float64)
-        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fused=config.fuse)
+        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fuse=config.fuse)
         vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device,
-                       fused=config.fuse)
+                       fuse=config.fuse)
         self.per_device_vo = config.vo_observer == "device"
         if self.per_device_vo:
             self.vo_obs = DeviceOscillationObserver(n, n_inv, **vo_args)

@@ -45,7 +45,7 @@ def _run_observer(cls, n, u, steps=70, masked=True, fused_=True, seed=0, rows=No
     the inputs (a smaller batch of the same rows)."""
     g = _gen(seed)
     inputs = [(_voltages(n, u, k, g), m) for k, m in enumerate(_masks(n, steps, g))]
-    obs = cls(len(rows) if rows is not None else n, u, fused=fused_)
+    obs = cls(len(rows) if rows is not None else n, u, fuse=fused_)
     pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
     obs.reset(torch.arange(obs.psi.shape[0]), pick(inputs[0][0]))
     names = ("window", "rejected") if cls is DeviceOscillationObserver else ("x",)
@@ -86,7 +86,7 @@ def test_step_mask_sees_steps_and_flat_windows():
     want = DeviceOscillationObserver.step_mask(windows, kern)
     assert want.tolist() == [True, False, False]
     for fused_ in (False, True):
-        obs = DeviceOscillationObserver(1, 3, fused=fused_)
+        obs = DeviceOscillationObserver(1, 3, fuse=fused_)
         obs.window = torch.cat([windows[:, :1], windows[:, :-1]], -1).unsqueeze(0).contiguous()
         obs.step(windows[:, -1].unsqueeze(0))
         assert torch.equal(obs.window[0], windows)
@@ -128,7 +128,7 @@ def _run_bank(n, u, masked, fused_, rows=None):
     eta, s_rated, p_avail, w, share, vs, masks = _bank_case(n, u)
     pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
     nb = n if rows is None else len(rows)
-    bank = InverterBank(nb, u, fused=fused_)
+    bank = InverterBank(nb, u, fuse=fused_)
     bank.reset(torch.arange(nb), attacked_share=pick(share), eta=pick(eta), v=torch.ones(nb, u, dtype=F64),
                p_avail=pick(p_avail), s_rated=pick(s_rated), w_out=pick(w))
     seen = []
@@ -214,7 +214,7 @@ def test_accumulators_are_the_eager_ones(u):
 
 
 def test_wrappers_reject_wrong_inputs():
-    obs = DeviceOscillationObserver(2, 4, fused=True)
+    obs = DeviceOscillationObserver(2, 4, fuse=True)
     with pytest.raises(ValueError, match="v must be a contiguous torch.float64"):
         obs.step(torch.ones(2, 4, dtype=torch.float32))
     with pytest.raises(ValueError, match=r"shape \(2, 4\)"):
@@ -222,8 +222,8 @@ def test_wrappers_reject_wrong_inputs():
     with pytest.raises(ValueError, match="active"):
         obs.step(torch.ones(2, 4, dtype=F64), torch.ones(2))
     with pytest.raises(ValueError, match="float64 CPU tensors only"):
-        OscillationObserver(2, 4, dtype=torch.float32, fused=True)
-    bank = InverterBank(2, 4, fused=True)
+        OscillationObserver(2, 4, dtype=torch.float32, fuse=True)
+    bank = InverterBank(2, 4, fuse=True)
     with pytest.raises(ValueError, match="not contiguous"):
         bank.step(torch.ones(4, 2, dtype=F64).T, torch.ones(2, 4, dtype=F64), torch.ones(2, 4, dtype=F64))
 
@@ -362,7 +362,7 @@ def test_persistent_tensors_are_checked_again_when_they_change():
     for a, b in zip(want, k.stats(vmag, n_mon, imb[:2].contiguous(), vo), strict=True):
         assert torch.equal(a, b)
     # state passed back as returned skips its checks; any other tensor is checked
-    obs, bank = DeviceOscillationObserver(2, 4, fused=True), InverterBank(2, 4, fused=True)
+    obs, bank = DeviceOscillationObserver(2, 4, fuse=True), InverterBank(2, 4, fuse=True)
     v = torch.ones(2, 4, dtype=F64)
     for _ in range(2):
         obs.step(v)
