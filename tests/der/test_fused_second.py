@@ -230,15 +230,16 @@ def test_wrappers_reject_wrong_inputs():
 
 @pytest.mark.parametrize("task", ["oscillation", "imbalance"])
 def test_env_option_fuse_runs_the_fused_second_with_the_same_episode(task):
-    """``make_env(..., fuse=True)``: the simulator's second through the kernels, observations
-    and rewards the eager ones bit for bit over the attack's launch (IEEE 37)."""
+    """``make_env(..., fuse=True)``: the power flow's and the simulator's kernels on (IEEE 37,
+    its regulator under tap control), observations and rewards the eager ones bit for bit over
+    the attack's launch (tests/grid/test_fused.py checks the option's plumbing)."""
     from derbench import make_env
 
     out = []
     for fuse in (False, True):
         env = make_env("ieee37", task, batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
         sim = env.sim
-        on = [sim._fused, sim.bank.fused, sim.vo_obs.fused]
+        on = [sim.backend._fused, sim._fused, sim.bank.fused, sim.vo_obs.fused]
         assert all(x is not None for x in on) if fuse else all(x is None for x in on)
         td, seen = env.reset(), []
         for _ in range(12):

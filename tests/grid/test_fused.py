@@ -216,23 +216,16 @@ def test_fuse_is_cpu_only():
         TorchBackend(load_feeder("ieee13"), 1, device="cuda", fuse=True)
 
 
-def test_env_option_fuse_gives_the_same_episode():
-    """``make_env(..., fuse=True)`` (a training config's ``env.fuse``): on IEEE 37 with its
-    regulator under tap control the env's observations and rewards are the eager ones bit for
-    bit over the attack's launch; the OpenDSS backend refuses the option."""
+def test_env_option_fuse_reaches_the_backend():
+    """``make_env(..., fuse=True)`` (a training config's ``env.fuse``) turns the torch
+    backend's kernels on; the OpenDSS backend refuses the option. (The episode it gives, bit
+    for bit the eager one on both tasks: tests/der/test_fused_second.py.)"""
     from derbench import make_env
     from derbench.algos.config import paper_config
 
-    out = []
     for fuse in (False, True):
         env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
         assert env.sim.backend._fused is not None if fuse else env.sim.backend._fused is None
-        td, seen = env.reset(), []
-        for _ in range(12):
-            td = env.step(td.set("action", torch.full((4, 3), 0.01)))["next"]
-            seen.append(torch.cat([td["observation"].flatten(), td["reward"].flatten().double()]))
-        out.append(torch.stack(seen))
-    assert torch.equal(out[0], out[1])
     with pytest.raises(ValueError, match="torch backend"):
         make_env("ieee13", batch_size=1, backend="opendss", fuse=True)
     assert paper_config("adam-ars", "oscillation", env={"fuse": True}).env_overrides()["fuse"] is True
