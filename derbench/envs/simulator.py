@@ -224,10 +224,10 @@ class FeederSimulator:
         """Tap control after this second's solve of the ``active`` rows: sample, run the due
         actions, solve the rows whose tap moved again at the same second and sample them once
         more (OpenDSS's control iteration). Returns the channel magnitudes and converged flags."""
-        ctl, on = self.tap_control, active & ok
-        ctl.sample(self.t, self._v_sensed, on)
-        moved = ctl.act(self.t, on)
-        if not bool(moved.any()):
+        ctl = self.tap_control
+        ctl.sample(self.t, self._v_sensed, active, ok)
+        moved, any_moved = ctl.act_any(self.t, active, ok)
+        if not any_moved:
             return vmag, ok
         rows = moved.nonzero().flatten()
         self.backend.set_taps(rows.cpu(), ctl.tap[rows].view(-1, 1).cpu())

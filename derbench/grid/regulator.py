@@ -19,6 +19,7 @@ the same expressions in the same order, so the same bits (tests/grid/test_regula
 from __future__ import annotations
 
 import ctypes
+import operator
 
 import torch
 
@@ -30,26 +31,28 @@ TAP_STEPS = 16  # +-16 steps of 0.625 %: OpenDSS's default MinTap 0.9 / MaxTap 1
 _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
-void tap_sample(int64_t n, const int64_t *t, const double *vs, const uint8_t *rows, double vreg, double half_band,
-                double ptratio, double base_v, int64_t delay, int64_t steps, const int64_t *tap, int64_t *pending,
-                uint8_t *armed, int64_t *due) {
+/* rows2: NULL, or a second mask the rows must also be in */
+void tap_sample(int64_t n, const int64_t *t, const double *vs, const uint8_t *rows1, const uint8_t *rows2,
+                double vreg, double half_band, double ptratio, double base_v, int64_t delay, int64_t steps,
+                const int64_t *tap, int64_t *pending, uint8_t *armed, int64_t *due) {
     for (int64_t r = 0; r < n; r++) {
+        const int on = rows1[r] && (rows2 == 0 || rows2[r]);
         double v = vs[r] / ptratio;
         int out = fabs(vreg - v) > half_band;
         double x = nearbyint((vreg - v) * ptratio / base_v / 0.00625);  /* half to even, as torch.round */
         int64_t p = out && x == x ? (int64_t)x : 0;  /* (a NaN voltage is never out of band) */
         int can = p > 0 ? tap[r] < steps : tap[r] > -steps;
-        int arm = rows[r] && out && p != 0 && !armed[r] && can;
+        int arm = on && out && p != 0 && !armed[r] && can;
         if (arm) due[r] = t[r] + delay;
-        if (rows[r]) { pending[r] = p; armed[r] = (armed[r] && out) || arm; }
+        if (on) { pending[r] = p; armed[r] = (armed[r] && out) || arm; }
     }
 }
-int tap_act(int64_t n, const int64_t *t, const uint8_t *rows, int64_t tap_delay, int64_t steps, int64_t *tap,
-            int64_t *pending, uint8_t *armed, int64_t *due, uint8_t *moved) {
+int tap_act(int64_t n, const int64_t *t, const uint8_t *rows1, const uint8_t *rows2, int64_t tap_delay,
+            int64_t steps, int64_t *tap, int64_t *pending, uint8_t *armed, int64_t *due, uint8_t *moved) {
     int any = 0;
     for (int64_t r = 0; r < n; r++) {
         moved[r] = 0;
-        if (!(rows[r] && armed[r] && due[r] <= t[r])) continue;
+        if (!(rows1[r] && (rows2 == 0 || rows2[r]) && armed[r] && due[r] <= t[r])) continue;
         int64_t step = (pending[r] > 0) - (pending[r] < 0);
         if (step != 0) {
             int64_t nt = tap[r] + step;
@@ -70,8 +73,8 @@ int tap_act(int64_t n, const int64_t *t, const uint8_t *rows, int64_t tap_delay,
 
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-    lib.tap_sample.argtypes, lib.tap_sample.restype = [i64, p, p, p, f64, f64, f64, f64, i64, i64, p, p, p, p], None
-    lib.tap_act.argtypes, lib.tap_act.restype = [i64, p, p, i64, i64, p, p, p, p, p], ctypes.c_int
+    lib.tap_sample.argtypes, lib.tap_sample.restype = [i64, p, p, p, p, f64, f64, f64, f64, i64, i64, p, p, p, p], None
+    lib.tap_act.argtypes, lib.tap_act.restype = [i64, p, p, p, i64, i64, p, p, p, p, p], ctypes.c_int
 
 
 _LIBRARY = cbuild.LazyLibrary(_SOURCE, ["-O2", "-ffp-contract=off", "-shared", "-fPIC"], "the fused tap control", _declare)
@@ -92,6 +95,7 @@ class TapControl:
         self.pending = torch.zeros(n, dtype=torch.long, device=dev)  # taps still wanted
         self.armed = torch.zeros(n, dtype=torch.bool, device=dev)
         self.due = torch.zeros(n, dtype=torch.long, device=dev)  # second the armed action runs
+        self._seen = None  # fuse=True: the state tensors last checked
 
     def reset(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
         self.tap[rows] = taps.to(self.tap.device)
@@ -99,15 +103,19 @@ class TapControl:
         self.armed[rows] = False
         self.due[rows] = 0
 
-    def sample(self, t: torch.Tensor, v_sensed: torch.Tensor, rows: torch.Tensor) -> None:
-        """Sample the control of the rows in the bool mask ``rows`` at their seconds ``t``;
-        ``v_sensed``: the sensed node-to-ground magnitude in volts, ``[n]``."""
+    def sample(self, t: torch.Tensor, v_sensed: torch.Tensor, rows: torch.Tensor,
+               also: torch.Tensor | None = None) -> None:
+        """Sample the control of the rows in the bool mask ``rows`` (and in ``also``, when
+        given) at their seconds ``t``; ``v_sensed``: the sensed node-to-ground magnitude in
+        volts, ``[n]``."""
         s = self.spec
+        if self._lib is not None and s.max_tap_change != 0:
+            self._fused_sample(t, v_sensed, rows, also)
+            return
+        if also is not None:
+            rows = rows & also
         if s.max_tap_change == 0:  # OpenDSS: MaxTapChange 0 fixes the tap
             self.pending = torch.where(rows, 0, self.pending)
-            return
-        if self._lib is not None:
-            self._fused_sample(t, v_sensed, rows)
             return
         v = v_sensed / s.ptratio
         out = (s.vreg - v).abs() > s.band / 2.0
@@ -123,11 +131,19 @@ class TapControl:
     def act(self, t: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Run the actions due at ``t`` on the rows in ``rows``; returns the bool mask of the
         rows whose tap moved (their new positions are in ``tap``)."""
+        return self.act_any(t, rows)[0]
+
+    def act_any(self, t: torch.Tensor, rows: torch.Tensor,
+                also: torch.Tensor | None = None) -> tuple[torch.Tensor, bool]:
+        """:meth:`act` on the rows in ``rows`` (and in ``also``, when given), and whether any
+        tap moved."""
         if self._lib is not None:
-            return self._fused_act(t, rows)
+            return self._fused_act(t, rows, also)
+        if also is not None:
+            rows = rows & also
         due = rows & self.armed & (self.due <= t)
         if not bool(due.any()):
-            return due
+            return due, False
         step = torch.sign(self.pending)
         fire = due & (step != 0)
         new_tap = (self.tap + step).clamp(-TAP_STEPS, TAP_STEPS)
@@ -138,25 +154,38 @@ class TapControl:
         more = fire & (left != 0)
         self.due = torch.where(more, t + int(round(self.spec.tap_delay_s)), self.due)
         self.armed = torch.where(due, more, self.armed)
-        return moved
+        return moved, bool(moved.any())
 
-    # -- fuse=True: the same updates as one C loop each, on fresh copies of the state ------
-    def _fresh_state(self):
-        """New state tensors (the eager updates rebind, so callers holding the old ones keep them)."""
-        self.pending, self.armed, self.due = self.pending.clone(), self.armed.clone(), self.due.clone()
-        return self.pending.data_ptr(), self.armed.data_ptr(), self.due.data_ptr()
+    # -- fuse=True: the same updates as one C loop each, in place -------------------------
+    # (The eager updates rebind the state tensors; nothing holds the old ones, and the C loops
+    # read each row's old values before writing them.)
+    def _checked(self, t, v, *masks) -> None:
+        """Check the clock ``t``, the voltages ``v`` (None: none) and the masks as the C loops
+        read them; the state and ``t`` only when they are not the tensors checked last time."""
+        state = (self.tap, self.pending, self.armed, self.due, t)
+        seen = self._seen is not None and all(map(operator.is_, self._seen, state))
+        todo = () if seen else zip(state, (torch.long, torch.long, torch.bool, torch.long, torch.long))
+        for x, dtype in (*todo, *(() if v is None else ((v, torch.float64),)),
+                         *((m, torch.bool) for m in masks if m is not None)):
+            if x.dtype != dtype or x.shape != self.tap.shape or not x.is_contiguous() or not x.is_cpu:
+                raise ValueError(f"fused tap control: a state, clock, voltage or mask tensor {x.dtype} "
+                                 f"{tuple(x.shape)} on {x.device}, wanted contiguous {dtype} {tuple(self.tap.shape)} "
+                                 "on the CPU")
+        self._seen = state
 
-    def _fused_sample(self, t, v_sensed, rows) -> None:
+    def _fused_sample(self, t, v_sensed, rows, also) -> None:
         s = self.spec
-        t, v, rows = t.contiguous(), v_sensed.to(torch.float64).contiguous(), rows.contiguous()
-        tap = self.tap.contiguous()
-        self._lib.tap_sample(len(t), t.data_ptr(), v.data_ptr(), rows.data_ptr(), s.vreg, s.band / 2.0, s.ptratio,
-                             self.base_v, int(round(s.delay_s)), TAP_STEPS, tap.data_ptr(), *self._fresh_state())
+        self._checked(t, v_sensed, rows, also)
+        self._lib.tap_sample(len(t), t.data_ptr(), v_sensed.data_ptr(), rows.data_ptr(),
+                             None if also is None else also.data_ptr(), s.vreg, s.band / 2.0, s.ptratio, self.base_v,
+                             int(round(s.delay_s)), TAP_STEPS, self.tap.data_ptr(), self.pending.data_ptr(),
+                             self.armed.data_ptr(), self.due.data_ptr())
 
-    def _fused_act(self, t, rows) -> torch.Tensor:
-        t, rows = t.contiguous(), rows.contiguous()
-        self.tap = self.tap.clone()
+    def _fused_act(self, t, rows, also) -> tuple[torch.Tensor, bool]:
+        self._checked(t, None, rows, also)
         moved = torch.empty_like(rows)
-        self._lib.tap_act(len(t), t.data_ptr(), rows.data_ptr(), int(round(self.spec.tap_delay_s)), TAP_STEPS,
-                          self.tap.data_ptr(), *self._fresh_state(), moved.data_ptr())
-        return moved
+        any_moved = self._lib.tap_act(len(t), t.data_ptr(), rows.data_ptr(), None if also is None else also.data_ptr(),
+                                      int(round(self.spec.tap_delay_s)),
+                                      TAP_STEPS, self.tap.data_ptr(), self.pending.data_ptr(), self.armed.data_ptr(),
+                                      self.due.data_ptr(), moved.data_ptr())
+        return moved, bool(any_moved)

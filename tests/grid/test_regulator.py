@@ -117,13 +117,19 @@ def test_fused_tap_control_equals_eager():
         v = 2760.0 + 160.0 * torch.randn(n, generator=g, dtype=torch.float64) * (torch.arange(n) % 4 != 0)
         v[torch.rand(n, generator=g) < 0.02] = torch.nan
         rows = torch.rand(n, generator=g) < 0.9
+        also = None if second % 2 else torch.rand(n, generator=g) < 0.9  # (the simulator's converged rows)
         for ctl in (eager, fused):
-            ctl.sample(t, v, rows)
-        moved = [ctl.act(t, rows) for ctl in (eager, fused)]
-        assert torch.equal(moved[0], moved[1])
+            ctl.sample(t, v, rows, also)
+        moved = [ctl.act_any(t, rows, also) for ctl in (eager, fused)]
+        assert torch.equal(moved[0][0], moved[1][0]) and moved[0][1] == moved[1][1] == bool(moved[0][0].any())
+        moved = [m for m, _ in moved]
         moves += int(moved[0].sum())
         for name in ("tap", "pending", "armed", "due"):
             assert torch.equal(getattr(eager, name), getattr(fused, name)), (second, name)
     assert moves > 100 and bool((eager.tap.abs() == 16).any())
     with pytest.raises(ValueError, match="CPU"):
         TapControl(rc, 1, base_v=1600.0, device="meta", fuse=True)
+    with pytest.raises(ValueError, match="mask"):  # (the C loops read one byte per row)
+        fused.sample(t, v, rows.long())
+    with pytest.raises(ValueError, match="voltage"):
+        fused.sample(t, v.float(), rows)
