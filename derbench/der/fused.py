@@ -20,7 +20,10 @@ at first use with the system C compiler (:mod:`derbench.cbuild`, as
 * :meth:`FusedSecond.accumulate`: the run loop's step maxima and sums (mean VO, ``_p_ratio``);
 * :meth:`FusedSecond.channels` and :meth:`FusedSecond.rows`: the channel products of the node
   voltages and the inverter averages (:class:`~derbench.rowwise.SparseRows`);
-* :meth:`FusedSecond.inputs`: the second's loads and available PV (``FeederSimulator._inputs``);
+* :meth:`FusedSecond.inputs`: the second's loads and available PV (``FeederSimulator._inputs``),
+  and :meth:`FusedSecond.power`: the same as the torch backend's power rows, with the
+  inverters' totals;
+* :meth:`FusedSecond.pick`: the regulator's sensed node of each row (a complex gather);
 * :meth:`FusedSecond.tick` and :meth:`FusedSecond.advance`: the run loop's active mask and clock.
 
 Each takes an optional active-row mask (a masked row keeps its state) and computes every row
@@ -356,6 +359,44 @@ void inputs(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, 
     }
 }
 
+/* inputs as TorchBackend.solve's power rows: [kW of the loads | of the inverters | kvar of the
+   loads | of the inverters] (row stride 2 (nl + nu)), the inverters' from their parts [n, 2, nu]
+   as torch's sum over the parts ((0 + a) + b: its cascade sum's start and levels add zeros) */
+void power(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, const int64_t *t,
+           int64_t warm, const double *load_base, const double *load_shape, const double *q_ratio,
+           const double *pv_base, const double *pv_shape, const double *bp, const double *bq,
+           double *pw, double *pav) {
+    const int64_t w = 2 * (nl + nu);
+    for (int64_t r = 0; r < n; r++) {
+        int64_t i = t ? (int64_t)((uint64_t)start[r] + ((uint64_t)warm + (uint64_t)t[r])) : start[r];
+        i = i < 0 ? 0 : i > T - 1 ? T - 1 : i;
+        const double *ls = load_shape + i * nl, *ps = pv_shape + i * nu;
+        double *kw = pw + r * w, *ip = kw + nl, *kvar = ip + nu, *iq = kvar + nl;
+        for (int64_t k = 0; k < nl; k++) {
+            const double x = load_base[r * nl + k] * ls[k];
+            kw[k] = x;
+            kvar[k] = x * q_ratio[k];
+        }
+        for (int64_t k = 0; k < nu; k++) {
+            ip[k] = (0.0 + bp[2 * r * nu + k]) + bp[(2 * r + 1) * nu + k];
+            iq[k] = (0.0 + bq[2 * r * nu + k]) + bq[(2 * r + 1) * nu + k];
+            pav[r * nu + k] = pv_base[r * nu + k] * ps[k];
+        }
+    }
+}
+
+/* out[r] = v[r, index[r]] of a complex [n, m] (doubles in pairs); returns -1 for an index
+   outside [0, m) (nothing written), else 0 */
+int64_t pick(int64_t n, int64_t m, const double *v, const int64_t *index, double *out) {
+    for (int64_t r = 0; r < n; r++)
+        if (index[r] < 0 || index[r] >= m) return -1;
+    for (int64_t r = 0; r < n; r++) {
+        out[2 * r] = v[2 * (r * m + index[r])];
+        out[2 * r + 1] = v[2 * (r * m + index[r]) + 1];
+    }
+    return 0;
+}
+
 /* the run loop's clock: active = done_s < remaining & !failed (out); returns how many */
 int64_t tick(int64_t n, const int64_t *done_s, const int64_t *remaining, const uint8_t *failed, uint8_t *active) {
     int64_t on = 0;
@@ -384,11 +425,13 @@ def _declare(lib: ctypes.CDLL) -> None:
         ("accumulate", [i64, i64, i64, i64] + [p] * 13),
         ("sparse_rows", [i64, p, i64, i64, i64, i64, p, p, i64, p, i64]),
         ("inputs", [i64, i64, i64, i64, p, p, i64] + [p] * 8),
+        ("power", [i64, i64, i64, i64, p, p, i64] + [p] * 9),
         ("advance", [i64, p, p, p]),
     ):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
     lib.tick.argtypes, lib.tick.restype = [i64, p, p, p, p], i64
+    lib.pick.argtypes, lib.pick.restype = [i64, i64, p, p, p], i64
 
 
 _LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "the simulator's fused second (EnvConfig.fuse)", _declare)
@@ -422,7 +465,8 @@ class FusedSecond:
         lib = _LIBRARY.get()
         self._device_vo, self._channel_vo, self._bank = lib.device_vo, lib.channel_vo, lib.bank
         self._stats, self._accumulate, self._sparse_rows = lib.stats, lib.accumulate, lib.sparse_rows
-        self._inputs, self._tick, self._advance = lib.inputs, lib.tick, lib.advance
+        self._inputs, self._power, self._tick, self._advance = lib.inputs, lib.power, lib.tick, lib.advance
+        self._pick = lib.pick
         self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
         self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
         self._rows_seen: dict[int, tuple] = {}  # id(SparseRows) -> (index, weight, columns, pointers)
@@ -548,6 +592,17 @@ class FusedSecond:
             self._call_rows(base.data_ptr() + 8 * part, n, 2 * nn, 2, nn, m, out.data_ptr() + 8 * part * m.k, 2 * m.k)
         return out
 
+    def pick(self, v: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``v.gather(1, index.view(-1, 1)).squeeze(1)``: each row's entry ``index[r]`` of the
+        complex128 ``v`` (``[n, m]``), a new ``[n]`` tensor."""
+        n, m = v.shape
+        if v.dtype != torch.complex128 or not v.is_cpu or not v.is_contiguous():
+            raise ValueError(f"fused second: v must be contiguous complex128 on the CPU, got {v.dtype} on {v.device}")
+        out = torch.empty(n, dtype=torch.complex128)
+        if self._pick(n, m, v.data_ptr(), _ptr("index", index, (n,), torch.long), out.data_ptr()) < 0:
+            raise IndexError(f"fused second: an index outside [0, {m})")
+        return out
+
     def rows(self, x: torch.Tensor, m) -> torch.Tensor:
         """``m(x)`` for a :class:`~derbench.rowwise.SparseRows` ``m`` and ``x`` ``[n, >= m.n]``
         (float64, unit column stride), as :meth:`SparseRows.__call__`."""
@@ -604,6 +659,22 @@ class FusedSecond:
         self._inputs(n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm,
                      *fixed[1:], kw.data_ptr(), kvar.data_ptr(), pav.data_ptr())
         return kw, kvar, pav
+
+    def power(self, start, t, warm: int, length: int, load_base, load_shape, q_ratio, pv_base, pv_shape, p, q):
+        """:meth:`inputs` as :meth:`TorchBackend.solve_power
+        <derbench.grid.torch_backend.TorchBackend.solve_power>` takes them, with the inverters'
+        ``p.sum(1)`` and ``q.sum(1)`` (their parts, ``[n, 2, N]``): returns ``(power, p_avail)``,
+        ``power = cat([load_kw, p.sum(1), load_kvar, q.sum(1)], -1)``, new tensors."""
+        n, nl, nu = start.shape[0], q_ratio.shape[0], pv_shape.shape[-1]
+        r = (n,)
+        pw, pav = load_base.new_empty(n, 2 * (nl + nu)), torch.empty_like(pv_base)
+        fixed = self._fixed("power", (n, nl, nu, length), (start, load_base, load_shape, q_ratio, pv_base, pv_shape),
+                            lambda: (("start", r, torch.long), ("load_base", (n, nl)), ("load_shape", (length, nl)),
+                                     ("q_ratio", (nl,)), ("pv_base", (n, nu)), ("pv_shape", (length, nu))))
+        parts, p, q = (n, 2, nu), p.contiguous(), q.contiguous()  # (bound: alive through the call)
+        self._power(n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm, *fixed[1:],
+                    _ptr("p", p, parts), _ptr("q", q, parts), pw.data_ptr(), pav.data_ptr())
+        return pw, pav
 
     def tick(self, done_s, remaining, failed) -> tuple[torch.Tensor, int]:
         """The run loop's ``active = (done_s < remaining) & ~failed`` (a new tensor) and its count."""

@@ -208,16 +208,23 @@ class FeederSimulator:
     def _solve(self, t: torch.Tensor, rows: torch.Tensor | None):
         """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail;
         with tap control, also the controlled regulator's sensed voltage (volts, [n])."""
-        load_kw, load_kvar, p_avail = self._inputs(t)
-        v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
-        v_nodes = v_nodes.to(self.device)
+        sensed = self.tap_control is not None
         if self._fused is None:
+            load_kw, load_kvar, p_avail = self._inputs(t)
+            v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
+            v_nodes = v_nodes.to(self.device)
             parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
             re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
-        else:
-            re_im = self._fused.channels(v_nodes, self.channels)
-        vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
-        self._v_sensed = None if self.tap_control is None else v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1)
+            vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
+            self._v_sensed = v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1) if sensed else None
+        else:  # the torch backend's power rows in one call; the same views and gathered entries
+            # as above, with torch's own hypot and abs (their bits)
+            power, p_avail = self._fused.power(
+                self.start, None if self.cfg.freeze_profile else t, self.cfg.warmup_s, self.profile_length,
+                self.load_base, self.load_shape, self.load_q_ratio, self.pv_base, self.pv_shape, self.bank.p, self.bank.q)
+            v_nodes, ok = self.backend.solve_power(power, rows)
+            vmag = torch.hypot(*self._fused.channels(v_nodes, self.channels).unbind(1))
+            self._v_sensed = self._fused.pick(v_nodes, self.sense_node).abs() if sensed else None
         return vmag, ok.to(self.device), p_avail
 
     def _regulate(self, active: torch.Tensor, vmag: torch.Tensor, ok: torch.Tensor):

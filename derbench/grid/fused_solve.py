@@ -40,6 +40,7 @@ rounds otherwise than its vectorised one). CPU only, float64 and float32.
 from __future__ import annotations
 
 import ctypes
+import operator
 
 import torch
 
@@ -92,9 +93,9 @@ static void refresh_##SUF(int64_t nb, int64_t ns, int64_t k, T q, const T *mtab,
 }
 /* The solve (see the module docstring): the slot weights w = power[owner2] scale2
    (LoadModels.weights), the iteration from u_in (uu = u_in * conj(u_in), its real parts the
-   start's |U|^2), then V = v0 - J @ X[sel] (xt: the settings' X^T, [S, nb, 2, nc]; v0, V
-   complex128). Returns 2 * iterations + (any table refreshed), or -1 for a setting index
-   outside the tables. Real scratch rs: u, vm2, abc, lo2, hi2, new, j, w, drop per row, err2,
+   start's |U|^2; NULL: computed here), then V = v0 - J @ X[sel] (xt: the settings' X^T,
+   [S, nb, 2, nc]; v0, V complex128). Returns 4 * iterations + 2 * (every row converged) +
+   (any table refreshed), or -1 for a setting index outside the tables. Real scratch rs: u, vm2, abc, lo2, hi2, new, j, w, drop per row, err2,
    prev, beta per row, check's nxt and vm2n for one row, gather_mm's accumulators; integer
    scratch is: 4 counters, act, n_grow, n_refresh, calm, done, grow per row, check's stale flags
    for one row (bytes). */
@@ -130,7 +131,8 @@ int64_t solve_##SUF(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc
                 ar[c * nb + k] = a;
             }
         for (int64_t k = 0; k < nb; k++) {
-            T l = lo[r * nb + k], h = hi[r * nb + k], q = uu[2 * (r * nb + k)];
+            const T *ui = u_in + 2 * (r * nb + k);  /* (uu NULL: torch's vectorised product, a^2 + b^2) */
+            T l = lo[r * nb + k], h = hi[r * nb + k], q = uu ? uu[2 * (r * nb + k)] : ui[0] * ui[0] + ui[1] * ui[1];
             vm2[r * nb + k] = q;
             lo2[r * nb + k] = l * fabs##SUF(l);
             hi2[r * nb + k] = h * h;
@@ -254,7 +256,9 @@ int64_t solve_##SUF(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc
     }
     gather_mm_##SUF(b, nb, nc, 0, j_out, xt, sel, drop, are, aim);
     for (int64_t e = 0; e < b * 2 * nc; e++) v_out[e] = v0[e] - (double)drop[e];
-    return 2 * it + changed;
+    int all = 1;
+    for (int64_t r = 0; r < b; r++) all &= conv[r] != 0;
+    return 4 * it + 2 * all + changed;
 }
 """
 
@@ -306,6 +310,9 @@ class FusedSolve:
         self._ptrs = [x.data_ptr() for x in self._models]
         # The kernel's scratch, grown to the largest solve so far (its layout follows b).
         self._real, self._ints = torch.empty(0, dtype=dtype), torch.zeros(4, dtype=torch.int64)
+        self._checked = None  # (b, the persistent arguments) last checked
+        # complex entries per step of torch's vectorised loop (two vectors): its doubles per vector
+        self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
 
     @property
     def counts(self) -> torch.Tensor:
@@ -321,7 +328,44 @@ class FusedSolve:
         and ``v0`` (complex128 ``[b, n]``), ``sel`` (int64 ``[b]``) each row's index into the
         settings' tables :meth:`FusedStep.table` of ``-Zb^T`` (``zbt``, ``[S, Nb, 2, Nb]``) and
         ``X^T`` (``xt``, ``[S, Nb, 2, n]``). Returns ``(converged, U, J, V, changed,
-        iterations)``, ``V = v0 - J X`` complex128."""
+        iterations, every row converged)``, ``V = v0 - J X`` complex128. The arguments that
+        persist across calls are checked when they are not the tensors of the last call."""
+        if u.dim() != 2:
+            raise ValueError(f"fused solve: u of shape {tuple(u.shape)}")
+        power, u, u0, v0, sel = power.contiguous(), u.contiguous(), u0.contiguous(), v0.contiguous(), sel.contiguous()
+        b, nb = u.shape
+        key = (b, tables, lo, hi, u0, v0, sel, zbt, xt)
+        if self._checked is None or self._checked[0] != b or not all(map(operator.is_, self._checked[1:], key[1:])):
+            self._check(power, u, tables, lo, hi, u0, v0, sel, zbt, xt)
+            self._checked = key  # (strong references: `is` cannot match a reused id)
+        elif (u.dtype != self.cdtype or power.dtype != self.dtype or power.shape != (b, 2 * self.n_power)
+              or not u.is_cpu or not power.is_cpu):
+            self._check(power, u, tables, lo, hi, u0, v0, sel, zbt, xt)  # (raises)
+        ns, real, nc = self.slots, self.dtype, xt.shape[-1]
+        size = b * (15 * nb + 2 * ns * nb + 2 * nc + 3) + 3 * nb + 2 * max(nb, nc)
+        if self._real.numel() < size:
+            self._real = torch.empty(size, dtype=real)
+        if self._ints.numel() < 4 + 6 * b + (nb + 7) // 8:
+            self._ints = torch.empty(4 + 6 * b + (nb + 7) // 8, dtype=torch.int64)
+        # The start's |U|^2 as the Python loop computes it: torch's vectorised complex product
+        # gives a^2 + b^2, which the kernel computes itself (uu None) when every entry is in a
+        # full vector step; its scalar tail loop rounds otherwise, so then torch's product.
+        uu = None if real == torch.float64 and (b * nb) % self._lanes == 0 else u * u.conj()
+        conv, out = torch.empty(b, dtype=torch.bool), torch.empty(2, b, nb, dtype=self.cdtype)
+        v = torch.empty(b, nc, dtype=torch.complex128)
+        ptr = out.data_ptr()
+        ret = self._solve(b, nb, ns, zbt.shape[0], nc, power.shape[1], max_iterations, tol2, power.data_ptr(),
+                          *self._ptrs[:2], u.data_ptr(), None if uu is None else uu.data_ptr(), u0.data_ptr(),
+                          v0.data_ptr(), zbt.data_ptr(), xt.data_ptr(), sel.data_ptr(), *self._ptrs[2:],
+                          tables.data_ptr(), lo.data_ptr(), hi.data_ptr(), conv.data_ptr(), ptr,
+                          ptr + b * nb * out.element_size(), v.data_ptr(), self._real.data_ptr(), self._ints.data_ptr())
+        if ret < 0:
+            raise IndexError(f"fused solve: a setting index in sel is outside the tables' {zbt.shape[0]}")
+        u_out, j_out = out.unbind(0)
+        return conv, u_out, j_out, v, bool(ret & 1), ret >> 2, bool(ret & 2)
+
+    def _check(self, power, u, tables, lo, hi, u0, v0, sel, zbt, xt) -> None:
+        """Raise unless the arguments have :meth:`solve`'s dtypes, shapes and layouts."""
         if u.dim() != 2 or xt.dim() != 4:
             raise ValueError(f"fused solve: u of shape {tuple(u.shape)}, xt of shape {tuple(xt.shape)}")
         b, nb = u.shape
@@ -340,27 +384,7 @@ class FusedSolve:
                              f"{tuple(tables.shape)}, lo {tuple(lo.shape)}, hi {tuple(hi.shape)}, u0 {tuple(u0.shape)}, "
                              f"v0 {tuple(v0.shape)}, sel {tuple(sel.shape)}, zbt {tuple(zbt.shape)}, xt {tuple(xt.shape)}"
                              f" ({ns} slots, {self.n_branches} branches, {self.n_power} powers)")
-        if not (tables.is_contiguous() and lo.is_contiguous() and hi.is_contiguous() and zbt.is_contiguous()
-                and xt.is_contiguous()):
-            raise ValueError("fused solve: tables, lo, hi (updated in place), zbt and xt must be contiguous")
-        power, u, u0, v0, sel = power.contiguous(), u.contiguous(), u0.contiguous(), v0.contiguous(), sel.contiguous()
-        size = b * (15 * nb + 2 * ns * nb + 2 * nc + 3) + 3 * nb + 2 * max(nb, nc)
-        if self._real.numel() < size:
-            self._real = torch.empty(size, dtype=real)
-        if self._ints.numel() < 4 + 6 * b + (nb + 7) // 8:
-            self._ints = torch.empty(4 + 6 * b + (nb + 7) // 8, dtype=torch.int64)
-        # The start's |U|^2 as the Python loop computes it (torch's scalar tail loop rounds
-        # otherwise than its vectorised one): the kernel reads the product's real parts.
-        uu = u * u.conj()
-        conv, out = torch.empty(b, dtype=torch.bool), torch.empty(2, b, nb, dtype=cplx)
-        v = torch.empty(b, nc, dtype=torch.complex128)
-        ptr = out.data_ptr()
-        ret = self._solve(b, nb, ns, n_set, nc, power.shape[1], max_iterations, tol2, power.data_ptr(), *self._ptrs[:2],
-                          u.data_ptr(), uu.data_ptr(), u0.data_ptr(), v0.data_ptr(), zbt.data_ptr(), xt.data_ptr(),
-                          sel.data_ptr(), *self._ptrs[2:], tables.data_ptr(), lo.data_ptr(), hi.data_ptr(),
-                          conv.data_ptr(), ptr, ptr + b * nb * out.element_size(), v.data_ptr(),
-                          self._real.data_ptr(), self._ints.data_ptr())
-        if ret < 0:
-            raise IndexError(f"fused solve: a setting index in sel is outside the tables' {n_set}")
-        u_out, j_out = out.unbind(0)
-        return conv, u_out, j_out, v, bool(ret & 1), ret >> 1
+        every = (power, u, tables, lo, hi, u0, v0, sel, zbt, xt)
+        if not all(x.is_contiguous() and x.is_cpu for x in every):
+            raise ValueError("fused solve: power, u, tables, lo, hi (updated in place), u0, v0, sel, zbt and xt must be "
+                             "contiguous CPU tensors")

@@ -303,7 +303,12 @@ class TorchBackend(PowerFlowBackend):
 
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
-        power = torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1).to(self.device, self.dtype)
+        return self.solve_power(torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1), rows)
+
+    def solve_power(self, power, rows=None):
+        """:meth:`solve` from the loads' and the inverters' powers in one matrix: ``[n, 2 (L +
+        N)]``, the loads' kW, the inverters' kW, the loads' kvar, the inverters' kvar."""
+        power = power.to(self.device, self.dtype)
         if rows is not None and len(rows) == self.n and bool((rows.cpu() == self._arange_cpu).all()):
             rows = None  # every row, in order: no gathers and scatters
         dev, net = self.device, self._net
@@ -331,24 +336,25 @@ class TorchBackend(PowerFlowBackend):
             u0, zbt, xt, v0 = state[4:]
         else:
             u0, v0 = net.u0, net.v0_64
-        if sel is not None and k_t is None and not net.sparse and self._whole_solve:
-            # (tap control, fused: the weights, the whole iteration and V in one C call)
-            ok, u, _, v, changed, self.iterations = self._fused_solve.solve(
+        kernel = sel is not None and k_t is None and not net.sparse and self._whole_solve
+        if kernel:  # (tap control, fused: the weights, the whole iteration and V in one C call)
+            ok, u, _, v, changed, self.iterations, all_ok = self._fused_solve.solve(
                 power, u, tables, lo, hi, u0, v0, sel, self._zbt_table, self._xt_table, self.tolerance**2,
                 self.max_iterations)
         else:
             ok, u, j, changed = self._iterate(u, self.models.weights(power), tables, lo, hi, u0, k_t, zbt, sel)
             v = v0 - self._drop(j, k_t, xt, sel).to(torch.complex128)
-        converged = torch.ones(self.n, dtype=torch.bool, device=dev)
-        if whole and bool(ok.all()):
+            all_ok = bool(ok.all())
+        if whole and all_ok:
             self._u, self._v = u, v  # (tables were updated in place)
-        else:
-            good = self._arange[ok] if whole else rows[ok]
-            self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
-            self._u[good], self._v[good] = u[ok], v[ok]
-            if changed and not whole:
-                self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
-            converged[self._arange[~ok] if whole else rows[~ok]] = False
+            return v, ok if kernel else torch.ones_like(ok)  # (the kernel's flags: a new tensor, all True)
+        converged = torch.ones(self.n, dtype=torch.bool, device=dev)
+        good = self._arange[ok] if whole else rows[ok]
+        self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
+        self._u[good], self._v[good] = u[ok], v[ok]
+        if changed and not whole:
+            self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
+        converged[self._arange[~ok] if whole else rows[~ok]] = False
         return self._v, converged  # (never written in place afterwards)
 
     def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None, sel=None):

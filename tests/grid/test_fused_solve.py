@@ -195,8 +195,8 @@ def test_fused_solve_checks_its_arguments(ieee37):
     power = torch.zeros(3, 2 * m.n_power, dtype=torch.float64)
     args = [power, tb._u, tb._tables.clone(), tb._lo.clone(), tb._hi.clone(), tb._row_net["u0"],
             tb._row_net["v0_64"], tb._sel, tb._zbt_table, tb._xt_table]
-    ok, u, j, v, changed, iterations = kern.solve(*args, 1e-18, 50)
-    assert bool(ok.all()) and iterations >= 1 and isinstance(changed, bool)
+    ok, u, j, v, changed, iterations, all_ok = kern.solve(*args, 1e-18, 50)
+    assert bool(ok.all()) and all_ok is True and iterations >= 1 and isinstance(changed, bool)
     assert torch.equal(v, tb._row_net["v0_64"] - tb._fused.gather_mm(j, tb._xt_table, tb._sel).to(torch.complex128))
     with pytest.raises(ValueError, match="float64 or float32"):
         fused_solve.FusedSolve(SimpleNamespace(table=torch.zeros(8, 8, dtype=torch.float16), slots=1, n_branches=2))
@@ -223,3 +223,20 @@ def test_fused_solve_checks_its_arguments(ieee37):
         call(tables=tb._tables.transpose(0, 1).contiguous().transpose(0, 1))
     with pytest.raises(IndexError):
         call(sel=torch.tensor([0, 5, 0]))
+
+
+def test_start_magnitudes_computed_in_the_kernel(ieee37):
+    """The kernel's own ``|U|^2`` of the start (every entry in a full step of torch's
+    vectorised complex product) has the bits of ``u * u.conj()`` that it is given otherwise
+    (here forced by a lane count that does not divide the entries)."""
+    n = 12
+    inputs = points(ieee37, n, seed=11, lo=0.1, hi=2.8)
+    taps = control_taps(ieee37, n, seed=5)
+    results = []
+    for lanes in (4, 5):  # (12 x 32 entries: 4 divides them, the kernel computes; 5 does not)
+        tb = TorchBackend(ieee37, n, solver="dense", fuse=True)
+        tb._fused_solve._lanes = lanes
+        tb.set_taps(torch.arange(n), taps)
+        results.append([tb.solve(*inputs) for _ in range(3)])  # (later solves start from the last)
+    for (va, oka), (vb, okb) in zip(*results, strict=True):
+        assert bool(oka.all()) and torch.equal(oka, okb) and same(va, vb)
