@@ -332,6 +332,46 @@ def test_inputs_are_the_eager_ones(freeze):
                           sim.pv_base, sim.pv_shape)
 
 
+@pytest.mark.parametrize("freeze", [False, True])
+def test_power_rows_are_the_eager_ones(freeze):
+    """``FusedSecond.power``: the torch backend's ``cat([load_kw, p.sum(1), load_kvar,
+    q.sum(1)], -1)`` and the available PV, with signed zeros and cancelling parts."""
+    sim, k = _inputs_case(), fused.kernels()
+    sim.cfg = SimpleNamespace(freeze_profile=freeze, warmup_s=10)
+    t = torch.tensor([0, -10, 3, -5, 9, 30, 0])
+    g = _gen(8)
+    p, q = torch.randn(7, 2, 5, dtype=F64, generator=g), torch.randn(7, 2, 5, dtype=F64, generator=g)
+    p[0, :, :2], q[1, 0, 0], q[1, 1, 0] = -0.0, 0.0, -0.0
+    p[2, 0, 1], p[2, 1, 1] = 1e300, -1e300
+    sim._fused = None
+    kw, kvar, pav = FeederSimulator._inputs(sim, t)
+    want = torch.cat([kw, p.sum(1), kvar, q.sum(1)], dim=-1)
+    got, got_pav = k.power(sim.start, None if freeze else t, 10, 40, sim.load_base, sim.load_shape, sim.load_q_ratio,
+                           sim.pv_base, sim.pv_shape, p, q)
+    assert torch.equal(got.view(torch.int64), want.view(torch.int64)) and torch.equal(got_pav, pav)
+    assert got[0, 9:11].tolist() == [0.0, 0.0] and not got[0, 9:11].signbit().any()  # (-0 + -0 as torch: +0)
+    # a non-contiguous bank output is read as its contiguous copy
+    got2, _ = k.power(sim.start, None if freeze else t, 10, 40, sim.load_base, sim.load_shape, sim.load_q_ratio,
+                      sim.pv_base, sim.pv_shape, p.transpose(0, 1).contiguous().transpose(0, 1), q)
+    assert torch.equal(got2, got)
+    with pytest.raises(ValueError, match=r"p must be .* shape \(7, 2, 5\)"):
+        k.power(sim.start, t, 10, 40, sim.load_base, sim.load_shape, sim.load_q_ratio, sim.pv_base, sim.pv_shape,
+                p[:, :, :4], q)
+
+
+def test_pick_is_the_gather():
+    """``FusedSecond.pick``: each row's entry of a complex matrix, as ``gather``; an index
+    outside the columns is refused before anything is read."""
+    g, k = _gen(9), fused.kernels()
+    v = torch.randn(6, 11, dtype=torch.complex128, generator=g)
+    index = torch.tensor([0, 10, 3, 3, 7, 1])
+    assert torch.equal(k.pick(v, index), v.gather(1, index.view(-1, 1)).squeeze(1))
+    with pytest.raises(IndexError, match="outside"):
+        k.pick(v, torch.tensor([0, 11, 3, 3, 7, 1]))
+    with pytest.raises(ValueError, match="index"):
+        k.pick(v, index.int())
+
+
 def test_run_clock_is_the_eager_one():
     """The run loop's active mask, its count and ``t`` / ``done_s`` advanced by it."""
     g, k = _gen(4), fused.kernels()
