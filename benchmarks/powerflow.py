@@ -211,7 +211,9 @@ def part_ars(args) -> None:
         device = args.device if backend_name == "torch" else "cpu"
         algo = make_trainer(run_cfg, feeder_env_factory(run_cfg, device))
         backend = algo.env.sim.backend
-        solve, spent = backend.solve, [0.0, 0]
+        # (the torch backend's solve goes through solve_power, which the fused simulator calls)
+        entry = "solve_power" if hasattr(backend, "solve_power") else "solve"
+        solve, spent = getattr(backend, entry), [0.0, 0]
 
         def timed(*a, _solve=solve, _spent=spent, **kw):
             t = time.perf_counter()
@@ -220,7 +222,7 @@ def part_ars(args) -> None:
             _spent[1] += 1
             return out
 
-        backend.solve = timed
+        setattr(backend, entry, timed)
         algo.step()  # warm-up epoch
         runs[backend_name] = (algo, spent, [], [])
     for _ in range(args.reps):  # round-robin

@@ -96,6 +96,7 @@ class AttackState:
         self.countdown, self.rotation = li(countdown_s), li(0)
         self.v_hist = torch.zeros(n, window_s, self.n_inv, dtype=dtype, device=device)
         self._rows = torch.arange(n, device=device)
+        self._none = self._rows[:0]  # (fuse: the rows changed when none are, made once)
 
     def reset(self, rows, kind, start_s, end_s, v: torch.Tensor) -> None:
         self.kind[rows], self.start[rows], self.end[rows] = kind, start_s, end_s
@@ -127,7 +128,7 @@ class AttackState:
         """
         if self._lib is not None:  # (the record written, and nothing launches or stops: done)
             if not self._fused_record(t, v_inv, active):
-                return self._rows[:0], None
+                return self._none, None
         else:
             slot = t.remainder(self.window_s)
             self.v_hist[self._rows, slot] = torch.where(active.view(-1, 1), v_inv, self.v_hist[self._rows, slot])

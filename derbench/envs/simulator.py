@@ -192,6 +192,7 @@ class FeederSimulator:
             self.sense_node = self._sense_nodes[0].expand(n).clone()
         self.scenarios: list[Scenario | None] = [None] * n
         self.snap: dict = {}  # latest per-second quantities, [n, ...] each
+        self._all_ok: bool | None = None  # whether the last solve converged on every row (None: unknown)
 
     # ---------------------------------------------------------------------------------
     def _inputs(self, t: torch.Tensor):
@@ -212,6 +213,7 @@ class FeederSimulator:
         if self._fused is None:
             load_kw, load_kvar, p_avail = self._inputs(t)
             v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
+            self._all_ok = None  # (not known without a look)
             v_nodes = v_nodes.to(self.device)
             parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
             re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
@@ -222,7 +224,7 @@ class FeederSimulator:
             power, p_avail = self._fused.power(
                 self.start, None if self.cfg.freeze_profile else t, self.cfg.warmup_s, self.profile_length,
                 self.load_base, self.load_shape, self.load_q_ratio, self.pv_base, self.pv_shape, self.bank.p, self.bank.q)
-            v_nodes, ok = self.backend.solve_power(power, rows)
+            v_nodes, ok, self._all_ok = self.backend.solve_power(power, rows)
             vmag = torch.hypot(*self._fused.channels(v_nodes, self.channels).unbind(1))
             self._v_sensed = self._fused.pick(v_nodes, self.sense_node).abs() if sensed else None
         return vmag, ok.to(self.device), p_avail
@@ -238,8 +240,10 @@ class FeederSimulator:
             return vmag, ok
         rows = moved.nonzero().flatten()
         self.backend.set_taps(rows.cpu(), ctl.tap[rows].view(-1, 1).cpu())
+        first = self._all_ok  # (the first solve's; a row that did not converge was not sampled, so did not move)
         vmag2, ok2, _ = self._solve(self.t, rows.cpu())
-        ctl.sample(self.t, self._v_sensed, moved & ok2)
+        self._all_ok = None if first is None else first and self._all_ok
+        ctl.sample(self.t, self._v_sensed, moved, ok2)
         return _where(moved, vmag2, vmag), torch.where(moved, ok2, ok)
 
     def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
@@ -401,7 +405,7 @@ class FeederSimulator:
             solved = active
             if self.tap_control is not None:
                 vmag, ok = self._regulate(active, vmag, ok)
-            if not bool(ok.all()):
+            if not (self._all_ok if self._all_ok is not None else bool(ok.all())):
                 newly_failed = active & ~ok
                 converged &= ~newly_failed
                 self.failed |= newly_failed

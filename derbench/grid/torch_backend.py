@@ -303,11 +303,12 @@ class TorchBackend(PowerFlowBackend):
 
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
-        return self.solve_power(torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1), rows)
+        return self.solve_power(torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1), rows)[:2]
 
     def solve_power(self, power, rows=None):
         """:meth:`solve` from the loads' and the inverters' powers in one matrix: ``[n, 2 (L +
-        N)]``, the loads' kW, the inverters' kW, the loads' kvar, the inverters' kvar."""
+        N)]``, the loads' kW, the inverters' kW, the loads' kvar, the inverters' kvar; returns
+        ``(V, converged, bool(converged.all()))``."""
         power = power.to(self.device, self.dtype)
         if rows is not None and len(rows) == self.n and bool((rows.cpu() == self._arange_cpu).all()):
             rows = None  # every row, in order: no gathers and scatters
@@ -347,7 +348,7 @@ class TorchBackend(PowerFlowBackend):
             all_ok = bool(ok.all())
         if whole and all_ok:
             self._u, self._v = u, v  # (tables were updated in place)
-            return v, ok if kernel else torch.ones_like(ok)  # (the kernel's flags: a new tensor, all True)
+            return v, ok if kernel else torch.ones_like(ok), True  # (the kernel's flags: a new tensor, all True)
         converged = torch.ones(self.n, dtype=torch.bool, device=dev)
         good = self._arange[ok] if whole else rows[ok]
         self._v = self._v.clone()  # (the caller may hold the tensor returned last time)
@@ -355,7 +356,7 @@ class TorchBackend(PowerFlowBackend):
         if changed and not whole:
             self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
         converged[self._arange[~ok] if whole else rows[~ok]] = False
-        return self._v, converged  # (never written in place afterwards)
+        return self._v, converged, all_ok  # (never written in place afterwards)
 
     def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None, sel=None):
         """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights

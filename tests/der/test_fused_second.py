@@ -249,6 +249,27 @@ def test_env_option_fuse_runs_the_fused_second_with_the_same_episode(task):
     assert torch.equal(out[0], out[1])
 
 
+def test_rows_whose_power_flow_fails_are_the_eager_ones():
+    """Two of four rows overloaded mid-episode until their power flow fails: the same rows
+    fail at the same second (the fused solve's all-converged flag, the tap control's masks)
+    and every observation, reward and flag is the eager one."""
+    from derbench import make_env
+
+    out = []
+    for fuse in (False, True):
+        env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
+        td, seen = env.reset(), []
+        for k in range(6):
+            if k == 2:
+                env.sim.load_base[1::2] *= 40.0
+            td = env.step(td.set("action", torch.full((4, 3), 0.01)))["next"]
+            seen.append(torch.cat([td["observation"].flatten(), td["reward"].flatten().double(),
+                                   td["done"].flatten().double(), env.sim.failed.double()]))
+        out.append(torch.stack(seen))
+        assert env.sim.failed.tolist() == [False, True, False, True]
+    assert torch.equal(out[0].view(torch.int64), out[1].view(torch.int64))
+
+
 def test_simulator_run_with_masked_rows_is_the_eager_one():
     """``FeederSimulator.run`` on two of four rows (the others keep their state), every
     second kept: the step statistics and the per-second record bit for bit. Both runs use the
