@@ -12,8 +12,9 @@ again and samples once more; :meth:`TapControl.sample` is called again for those
 Rows are independent: each has its own clock (the simulator's second), tap and action.
 
 ``fuse=True`` (the env's ``fuse`` option, CPU) runs :meth:`TapControl.sample` and
-:meth:`TapControl.act` as one C loop each (:mod:`derbench.cbuild`) instead of ~25 eager ops:
-the same expressions in the same order, so the same bits (tests/grid/test_regulator.py).
+:meth:`TapControl.act` as one C loop each (:mod:`derbench.cbuild`) instead of ~25 eager ops,
+updating the state tensors in place: the same expressions in the same order, so the same bits
+(tests/grid/test_regulator.py).
 """
 
 from __future__ import annotations
