@@ -52,6 +52,12 @@ _COMPLEX = {torch.float64: torch.complex128, torch.float32: torch.complex64}
 _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
+/* 0 when every sel[r] indexes one of the n_set matrices, else -1 (gather_mm reads sel blind) */
+int64_t sel_in_range(int64_t b, const int64_t *sel, int64_t n_set) {
+    for (int64_t r = 0; r < b; r++)
+        if (sel[r] < 0 || sel[r] >= n_set) return -1;
+    return 0;
+}
 #define DEF(T, SUF)                                                                          \
 void current_##SUF(int64_t b, int64_t nb, const T *u, const T *vm2, const T *abc, T *j) {     \
     for (int64_t r = 0; r < b; r++) {                                                        \
@@ -179,6 +185,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         chk.argtypes, chk.restype = [i64, i64, p, p, p, p, p, p, real, p, p, p, p, p, p, p], ctypes.c_int
         gmm = getattr(lib, f"gather_mm_{suffix}")
         gmm.argtypes, gmm.restype = [i64, i64, i64, p, p, p, p, p, p, p], None
+    lib.sel_in_range.argtypes, lib.sel_in_range.restype = [i64, p, i64], i64
 
 
 _LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
@@ -194,7 +201,7 @@ class FusedStep:
             raise ValueError(f"fused step: dtype must be float64 or float32, got {dtype}")
         lib, suffix = _LIBRARY.get(), "" if dtype == torch.float64 else "f"
         self._current, self._check = getattr(lib, f"current_{suffix}"), getattr(lib, f"check_{suffix}")
-        self._gather_mm = getattr(lib, f"gather_mm_{suffix}")
+        self._gather_mm, self._sel_in_range = getattr(lib, f"gather_mm_{suffix}"), lib.sel_in_range
         self.dtype = dtype
 
     @staticmethod
@@ -207,8 +214,8 @@ class FusedStep:
     def gather_mm(self, j: torch.Tensor, table: torch.Tensor, sel: torch.Tensor,
                   base: torch.Tensor | None = None) -> torch.Tensor:
         """``base[r] + j[r] @ M[sel[r]]`` for every row ``r``: ``j`` complex ``[b, nb]``, ``table``
-        the real ``[S, nb, 2, nc]`` of :meth:`table`, ``sel`` int64 ``[b]`` (indices into it, not
-        checked), ``base`` complex ``[b, nc]`` or None (zero); complex ``[b, nc]``. Each output
+        the real ``[S, nb, 2, nc]`` of :meth:`table`, ``sel`` int64 ``[b]`` (indices into it),
+        ``base`` complex ``[b, nc]`` or None (zero); complex ``[b, nc]``. Each output
         element is one sum over ``k = 0..nb-1`` in order (fused multiply-adds), so a row's bits
         depend only on its own ``j``, matrix and ``base``: not on the other rows nor on ``b``; it
         reads only the ``S`` matrices, not one copy per row (cf. ``torch.bmm``)."""
@@ -219,6 +226,9 @@ class FusedStep:
             raise TypeError(f"gather_mm: table {table.dtype}, j {j.dtype}, sel {sel.dtype} for a {self.dtype} step")
         if table.shape[1:3] != (nb, 2) or not table.is_contiguous():
             raise ValueError(f"gather_mm: table of shape {tuple(table.shape)} for j of shape {tuple(j.shape)}")
+        if sel.shape != (b,) or self._sel_in_range(b, sel.data_ptr(), table.shape[0]) < 0:
+            raise IndexError(f"gather_mm: sel of shape {tuple(sel.shape)} for {b} rows, its indices in [0, "
+                             f"{table.shape[0]}) (the table's matrices)")
         out = torch.empty(b, nc, dtype=j.dtype, device="cpu")
         scratch = torch.empty(2, nc, dtype=self.dtype, device="cpu")
         if base is not None:

@@ -137,7 +137,8 @@ def test_fused_tap_control_row_is_batch_independent(dtype):
 
 def test_gather_mm_matches_bmm():
     """``gather_mm`` on random data against ``base + bmm(j, M[sel])``; a row alone gives the
-    same bits as in the batch; contraction sizes that are not multiples of 4 (the unrolling)."""
+    same bits as in the batch; contraction sizes that are not multiples of 4 (the unrolling);
+    setting indices outside the table, or not one per row, refused."""
     gen = torch.Generator().manual_seed(1)
     for dtype, cdtype, rel in ((torch.float64, torch.complex128, 1e-12), (torch.float32, torch.complex64, 1e-3)):
         step_ = fused.FusedStep(dtype)
@@ -155,6 +156,9 @@ def test_gather_mm_matches_bmm():
                 assert torch.equal(step_.gather_mm(j[r:r + 1], table, sel[r:r + 1], base[r:r + 1])[0], out[r])
     with pytest.raises(TypeError):
         fused.FusedStep(torch.float64).gather_mm(j, table, sel)  # (a float32 table)
+    for bad in (torch.tensor([0, 4] * 9 + [0]), torch.full((19,), -1), sel[:5]):  # (4 matrices; 5 of 19 rows)
+        with pytest.raises(IndexError, match="sel"):
+            step_.gather_mm(j, table, bad)
 
 
 @pytest.mark.parametrize("name", ["ieee13", "ieee37"])
