@@ -28,7 +28,9 @@ class SparseRows:
         width = max(int(nz.sum(0).max()), 1)
         # column j: its nonzero rows (padded with row 0 at weight 0), in increasing row order
         order = torch.sort((~nz).to(torch.int8), dim=0, stable=True).indices[:width]  # [width, k]
-        self.index = order.T.contiguous()  # [k, width]
+        # (a copy: a view, even a contiguous one such as [k, 1], keeps the whole [n, k] sort alive,
+        # 555 MiB on IEEE 8500)
+        self.index = order.T.clone(memory_format=torch.contiguous_format)  # [k, width]
         self.weight = m.gather(0, order).T.contiguous() * nz.gather(0, order).T  # [k, width]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
