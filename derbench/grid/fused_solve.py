@@ -95,10 +95,10 @@ static void refresh_##SUF(int64_t nb, int64_t ns, int64_t k, T q, const T *mtab,
    (LoadModels.weights), the iteration from u_in (uu = u_in * conj(u_in), its real parts the
    start's |U|^2; NULL: computed here), then V = v0 - J @ X[sel] (xt: the settings' X^T,
    [S, nb, 2, nc]; v0, V complex128). Returns 4 * iterations + 2 * (every row converged) +
-   (any table refreshed), or -1 for a setting index outside the tables. Real scratch rs: u, vm2, abc, lo2, hi2, new, j, w, drop per row, err2,
-   prev, beta per row, check's nxt and vm2n for one row, gather_mm's accumulators; integer
-   scratch is: 4 counters, act, n_grow, n_refresh, calm, done, grow per row, check's stale flags
-   for one row (bytes). */
+   (any table refreshed), or -1 for a setting index outside the tables. Real scratch rs: u,
+   vm2, abc, lo2, hi2, new, j, w, drop per row, err2, prev, beta per row, check's nxt and
+   vm2n for one row, gather_mm's accumulators; integer scratch is: 4 counters, act, n_grow,
+   n_refresh, calm, done, grow per row, check's stale flags for one row (bytes). */
 int64_t solve_##SUF(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc, int64_t np2,
                     int64_t max_it, T tol2, const T *power, const int64_t *owner2, const T *scale2,
                     const T *u_in, const T *uu, const T *u0, const double *v0, const T *zbt,
@@ -338,8 +338,8 @@ class FusedSolve:
         if self._checked is None or self._checked[0] != b or not all(map(operator.is_, self._checked[1:], key[1:])):
             self._check(power, u, tables, lo, hi, u0, v0, sel, zbt, xt)
             self._checked = key  # (strong references: `is` cannot match a reused id)
-        elif (u.dtype != self.cdtype or power.dtype != self.dtype or power.shape != (b, 2 * self.n_power)
-              or not u.is_cpu or not power.is_cpu):
+        elif (nb != self.n_branches or u.dtype != self.cdtype or power.dtype != self.dtype
+              or power.shape != (b, 2 * self.n_power) or not u.is_cpu or not power.is_cpu):
             self._check(power, u, tables, lo, hi, u0, v0, sel, zbt, xt)  # (raises)
         ns, real, nc = self.slots, self.dtype, xt.shape[-1]
         size = b * (15 * nb + 2 * ns * nb + 2 * nc + 3) + 3 * nb + 2 * max(nb, nc)

@@ -209,8 +209,10 @@ def test_fused_solve_checks_its_arguments(ieee37):
 
     with pytest.raises(TypeError):
         call(zbt=tb._zbt_table.float())
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError):  # (the persistent arguments are those checked at the first call)
         call(u=tb._u.to(torch.complex64))
+    with pytest.raises(ValueError, match="shapes"):
+        call(u=tb._u[:, :31].contiguous())
     with pytest.raises(TypeError):
         call(v0=tb._row_net["v0_64"].to(torch.complex64))
     with pytest.raises(ValueError, match="shapes"):
