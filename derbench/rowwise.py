@@ -32,6 +32,7 @@ class SparseRows:
         # 555 MiB on IEEE 8500)
         self.index = order.T.clone(memory_format=torch.contiguous_format)  # [k, width]
         self.weight = m.gather(0, order).T.contiguous() * nz.gather(0, order).T  # [k, width]
+        self.fused_check: tuple | None = None  # derbench.der.fused's check of these tables, once made
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return (x[..., self.index] * self.weight).sum(-1)

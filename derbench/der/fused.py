@@ -469,7 +469,6 @@ class FusedSecond:
         self._pick = lib.pick
         self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
         self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
-        self._rows_seen: dict[int, tuple] = {}  # id(SparseRows) -> (index, weight, columns, pointers)
         # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
         self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
 
@@ -616,15 +615,13 @@ class FusedSecond:
     def _call_rows(self, x_ptr, n, rs, es, cols, m, out_ptr, ors) -> None:
         index, weight = m.index, m.weight
         width = index.shape[1]
-        hit = self._rows_seen.get(id(m))
+        hit = m.fused_check  # (kept on the matrix: a cache here would keep dead simulators' tables)
         if hit is None or hit[0] is not index or hit[1] is not weight or hit[2] != cols:
             if width > 64 or index.dtype != torch.long or int(index.max()) >= cols:
                 raise ValueError(f"fused second: a SparseRows of width {width} (at most 64) indexing {cols} columns")
             hit = (index, weight, cols, _ptr("index", index, (m.k, width), torch.long),
                    _ptr("weight", weight, (m.k, width)))
-            if len(self._rows_seen) > 64:  # (matrices of simulators gone)
-                self._rows_seen.clear()
-            self._rows_seen[id(m)] = hit  # (a reused id is checked by its tables, held here)
+            m.fused_check = hit
         self._sparse_rows(n, x_ptr, rs, es, m.k, width, hit[3], hit[4], self._lanes, out_ptr, ors)
 
     def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,

@@ -319,6 +319,25 @@ def test_sparse_rows_are_the_eager_ones(width):
         kern.rows(wide[:, : nodes // 4], rows_m)
 
 
+def test_kernels_keep_no_tables_of_matrices_gone():
+    """The kernels' check of a SparseRows' tables lives on the matrix, so a simulator's tables
+    go with it (a process-wide cache kept them: with IEEE 8500's 555 MiB index view, every env
+    an evaluation made and dropped stayed in memory)."""
+    import gc
+    import weakref
+
+    from derbench.rowwise import SparseRows
+
+    g, kern = _gen(5), fused.kernels()
+    m = SparseRows(torch.randn(12, 4, dtype=F64, generator=g) * (torch.rand(12, 4, generator=g) < 0.3))
+    x = torch.randn(3, 12, dtype=F64, generator=g)
+    assert torch.equal(kern.rows(x, m), m(x)) and torch.equal(kern.rows(x, m), m(x))  # (checked, then cached)
+    tables = weakref.ref(m.index), weakref.ref(m.weight)
+    del m
+    gc.collect()
+    assert tables[0]() is None and tables[1]() is None
+
+
 def _inputs_case(n=7, nl=9, nu=5, length=40, seed=3):
     g = _gen(seed)
     return SimpleNamespace(
