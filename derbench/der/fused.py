@@ -341,22 +341,29 @@ void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *
         ratio_sum[r] = ratio_sum[r] + ratio;
     }
 }
-/* FeederSimulator._inputs: row r reads profile row idx = clamp(start + warm + t, 0, T - 1)
-   (t NULL: the frozen profile, offset 0; the sum wraps as torch's int64 adds) */
+/* FeederSimulator._inputs of row r: profile row idx = clamp(start + warm + t, 0, T - 1) (t
+   NULL: the frozen profile, offset 0; the sum wraps as torch's int64 adds), the row's kW and
+   kvar of the loads and available PV written at kw, kvar, pav */
+static void inputs_row(int64_t r, int64_t nl, int64_t nu, int64_t T, const int64_t *start, const int64_t *t,
+                       int64_t warm, const double *load_base, const double *load_shape, const double *q_ratio,
+                       const double *pv_base, const double *pv_shape, double *kw, double *kvar, double *pav) {
+    int64_t i = t ? (int64_t)((uint64_t)start[r] + ((uint64_t)warm + (uint64_t)t[r])) : start[r];
+    i = i < 0 ? 0 : i > T - 1 ? T - 1 : i;
+    const double *ls = load_shape + i * nl, *ps = pv_shape + i * nu;
+    for (int64_t k = 0; k < nl; k++) {
+        const double x = load_base[r * nl + k] * ls[k];
+        kw[k] = x;
+        kvar[k] = x * q_ratio[k];
+    }
+    for (int64_t k = 0; k < nu; k++) pav[k] = pv_base[r * nu + k] * ps[k];
+}
+
 void inputs(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, const int64_t *t,
             int64_t warm, const double *load_base, const double *load_shape, const double *q_ratio,
             const double *pv_base, const double *pv_shape, double *kw, double *kvar, double *pav) {
-    for (int64_t r = 0; r < n; r++) {
-        int64_t i = t ? (int64_t)((uint64_t)start[r] + ((uint64_t)warm + (uint64_t)t[r])) : start[r];
-        i = i < 0 ? 0 : i > T - 1 ? T - 1 : i;
-        const double *ls = load_shape + i * nl, *ps = pv_shape + i * nu;
-        for (int64_t k = 0; k < nl; k++) {
-            const double x = load_base[r * nl + k] * ls[k];
-            kw[r * nl + k] = x;
-            kvar[r * nl + k] = x * q_ratio[k];
-        }
-        for (int64_t k = 0; k < nu; k++) pav[r * nu + k] = pv_base[r * nu + k] * ps[k];
-    }
+    for (int64_t r = 0; r < n; r++)
+        inputs_row(r, nl, nu, T, start, t, warm, load_base, load_shape, q_ratio, pv_base, pv_shape,
+                   kw + r * nl, kvar + r * nl, pav + r * nu);
 }
 
 /* inputs as TorchBackend.solve's power rows: [kW of the loads | of the inverters | kvar of the
@@ -368,19 +375,12 @@ void power(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, c
            double *pw, double *pav) {
     const int64_t w = 2 * (nl + nu);
     for (int64_t r = 0; r < n; r++) {
-        int64_t i = t ? (int64_t)((uint64_t)start[r] + ((uint64_t)warm + (uint64_t)t[r])) : start[r];
-        i = i < 0 ? 0 : i > T - 1 ? T - 1 : i;
-        const double *ls = load_shape + i * nl, *ps = pv_shape + i * nu;
         double *kw = pw + r * w, *ip = kw + nl, *kvar = ip + nu, *iq = kvar + nl;
-        for (int64_t k = 0; k < nl; k++) {
-            const double x = load_base[r * nl + k] * ls[k];
-            kw[k] = x;
-            kvar[k] = x * q_ratio[k];
-        }
+        inputs_row(r, nl, nu, T, start, t, warm, load_base, load_shape, q_ratio, pv_base, pv_shape,
+                   kw, kvar, pav + r * nu);
         for (int64_t k = 0; k < nu; k++) {
             ip[k] = (0.0 + bp[2 * r * nu + k]) + bp[(2 * r + 1) * nu + k];
             iq[k] = (0.0 + bq[2 * r * nu + k]) + bq[(2 * r + 1) * nu + k];
-            pav[r * nu + k] = pv_base[r * nu + k] * ps[k];
         }
     }
 }
@@ -646,16 +646,21 @@ class FusedSecond:
         ``idx = clamp(start + warm + t, 0, length - 1)`` (``t`` None: ``clamp(start, ...)``, the
         frozen profile), returns ``load_kw = load_base * load_shape[idx]``, ``load_kw * q_ratio``
         and ``pv_base * pv_shape[idx]``, new tensors."""
+        # (empty_like: the cheapest allocation; a non-contiguous base fails its check)
+        kw, kvar, pav = torch.empty_like(load_base), torch.empty_like(load_base), torch.empty_like(pv_base)
+        self._inputs(*self._profile_args("inputs", start, t, warm, length, load_base, load_shape, q_ratio, pv_base,
+                                         pv_shape), kw.data_ptr(), kvar.data_ptr(), pav.data_ptr())
+        return kw, kvar, pav
+
+    def _profile_args(self, site, start, t, warm, length, load_base, load_shape, q_ratio, pv_base, pv_shape):
+        """The leading arguments of the C ``inputs`` and ``power``: sizes, then the checked
+        pointers (the profiles and bases checked once per site, ``t`` each call)."""
         n, nl, nu = start.shape[0], q_ratio.shape[0], pv_shape.shape[-1]
         r = (n,)
-        # (empty_like: the cheapest allocation; a non-contiguous base fails its check below)
-        kw, kvar, pav = torch.empty_like(load_base), torch.empty_like(load_base), torch.empty_like(pv_base)
-        fixed = self._fixed("inputs", (n, nl, nu, length), (start, load_base, load_shape, q_ratio, pv_base, pv_shape),
+        fixed = self._fixed(site, (n, nl, nu, length), (start, load_base, load_shape, q_ratio, pv_base, pv_shape),
                             lambda: (("start", r, torch.long), ("load_base", (n, nl)), ("load_shape", (length, nl)),
                                      ("q_ratio", (nl,)), ("pv_base", (n, nu)), ("pv_shape", (length, nu))))
-        self._inputs(n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm,
-                     *fixed[1:], kw.data_ptr(), kvar.data_ptr(), pav.data_ptr())
-        return kw, kvar, pav
+        return (n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm, *fixed[1:])
 
     def power(self, start, t, warm: int, length: int, load_base, load_shape, q_ratio, pv_base, pv_shape, p, q):
         """:meth:`inputs` as :meth:`TorchBackend.solve_power
@@ -663,14 +668,10 @@ class FusedSecond:
         ``p.sum(1)`` and ``q.sum(1)`` (their parts, ``[n, 2, N]``): returns ``(power, p_avail)``,
         ``power = cat([load_kw, p.sum(1), load_kvar, q.sum(1)], -1)``, new tensors."""
         n, nl, nu = start.shape[0], q_ratio.shape[0], pv_shape.shape[-1]
-        r = (n,)
         pw, pav = load_base.new_empty(n, 2 * (nl + nu)), torch.empty_like(pv_base)
-        fixed = self._fixed("power", (n, nl, nu, length), (start, load_base, load_shape, q_ratio, pv_base, pv_shape),
-                            lambda: (("start", r, torch.long), ("load_base", (n, nl)), ("load_shape", (length, nl)),
-                                     ("q_ratio", (nl,)), ("pv_base", (n, nu)), ("pv_shape", (length, nu))))
         parts, p, q = (n, 2, nu), p.contiguous(), q.contiguous()  # (bound: alive through the call)
-        self._power(n, nl, nu, length, fixed[0], None if t is None else _ptr("t", t, r, torch.long), warm, *fixed[1:],
-                    _ptr("p", p, parts), _ptr("q", q, parts), pw.data_ptr(), pav.data_ptr())
+        self._power(*self._profile_args("power", start, t, warm, length, load_base, load_shape, q_ratio, pv_base,
+                                        pv_shape), _ptr("p", p, parts), _ptr("q", q, parts), pw.data_ptr(), pav.data_ptr())
         return pw, pav
 
     def tick(self, done_s, remaining, failed) -> tuple[torch.Tensor, int]:

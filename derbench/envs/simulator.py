@@ -192,7 +192,6 @@ class FeederSimulator:
             self.sense_node = self._sense_nodes[0].expand(n).clone()
         self.scenarios: list[Scenario | None] = [None] * n
         self.snap: dict = {}  # latest per-second quantities, [n, ...] each
-        self._all_ok: bool | None = None  # whether the last solve converged on every row (None: unknown)
 
     # ---------------------------------------------------------------------------------
     def _inputs(self, t: torch.Tensor):
@@ -207,13 +206,14 @@ class FeederSimulator:
         return load_kw, load_kw * self.load_q_ratio, self.pv_base * self.pv_shape[idx]
 
     def _solve(self, t: torch.Tensor, rows: torch.Tensor | None):
-        """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail;
-        with tap control, also the controlled regulator's sensed voltage (volts, [n])."""
+        """Power flow at second ``t``: channel magnitudes [n, C_all] (pu), converged, P_avail
+        and whether every row converged; with tap control, also the controlled regulator's
+        sensed voltage (volts, [n])."""
         sensed = self.tap_control is not None
         if self._fused is None:
             load_kw, load_kvar, p_avail = self._inputs(t)
             v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
-            self._all_ok = None  # (not known without a look)
+            all_ok = bool(ok.all())
             v_nodes = v_nodes.to(self.device)
             parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
             re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts
@@ -224,27 +224,27 @@ class FeederSimulator:
             power, p_avail = self._fused.power(
                 self.start, None if self.cfg.freeze_profile else t, self.cfg.warmup_s, self.profile_length,
                 self.load_base, self.load_shape, self.load_q_ratio, self.pv_base, self.pv_shape, self.bank.p, self.bank.q)
-            v_nodes, ok, self._all_ok = self.backend.solve_power(power, rows)
+            v_nodes, ok, all_ok = self.backend.solve_power(power, rows)
             vmag = torch.hypot(*self._fused.channels(v_nodes, self.channels).unbind(1))
             self._v_sensed = self._fused.pick(v_nodes, self.sense_node).abs() if sensed else None
-        return vmag, ok.to(self.device), p_avail
+        return vmag, ok.to(self.device), p_avail, all_ok
 
-    def _regulate(self, active: torch.Tensor, vmag: torch.Tensor, ok: torch.Tensor):
+    def _regulate(self, active: torch.Tensor, vmag: torch.Tensor, ok: torch.Tensor, all_ok: bool):
         """Tap control after this second's solve of the ``active`` rows: sample, run the due
         actions, solve the rows whose tap moved again at the same second and sample them once
-        more (OpenDSS's control iteration). Returns the channel magnitudes and converged flags."""
+        more (OpenDSS's control iteration). Returns the channel magnitudes, converged flags and
+        whether every row converged."""
         ctl = self.tap_control
         ctl.sample(self.t, self._v_sensed, active, ok)
         moved, any_moved = ctl.act_any(self.t, active, ok)
         if not any_moved:
-            return vmag, ok
+            return vmag, ok, all_ok
         rows = moved.nonzero().flatten()
         self.backend.set_taps(rows.cpu(), ctl.tap[rows].view(-1, 1).cpu())
-        first = self._all_ok  # (the first solve's; a row that did not converge was not sampled, so did not move)
-        vmag2, ok2, _ = self._solve(self.t, rows.cpu())
-        self._all_ok = None if first is None else first and self._all_ok
+        vmag2, ok2, _, all_ok2 = self._solve(self.t, rows.cpu())
         ctl.sample(self.t, self._v_sensed, moved, ok2)
-        return _where(moved, vmag2, vmag), torch.where(moved, ok2, ok)
+        # (a row that did not converge at first was not sampled, so it did not move)
+        return _where(moved, vmag2, vmag), torch.where(moved, ok2, ok), all_ok and all_ok2
 
     def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
         """Start ``rows`` on ``scenarios``: static operating point, then the warm-up."""
@@ -301,11 +301,11 @@ class FeederSimulator:
         every = torch.ones(len(rows), dtype=torch.bool, device=dev)
         bank_reset(every, ones)
         self.bank.set_unity_power_factor(rows, p_avail[rows])
-        vmag, ok, _ = self._solve(self.t, rows.cpu())
+        vmag, ok, _, _ = self._solve(self.t, rows.cpu())
         v_start = v_inv = self.inverter_average(vmag)[rows]
         for _ in range(INIT_ITERATIONS):
             bank_reset(every, v_inv)
-            vmag, ok, _ = self._solve(self.t, rows.cpu())
+            vmag, ok, _, _ = self._solve(self.t, rows.cpu())
             v_new = 0.5 * v_inv + 0.5 * self.inverter_average(vmag)[rows]
             step, v_inv = (v_new - v_inv).abs().amax(dim=-1), v_new
         bank_reset(every, v_inv)
@@ -318,7 +318,7 @@ class FeederSimulator:
             # whether another row of its batch settled (the OpenDSS backend warm-starts)
             again = torch.zeros(self.n, dtype=torch.bool, device=dev)
             again[moved] = True
-            vmag2, ok2, _ = self._solve(self.t, moved.cpu())
+            vmag2, ok2, _, _ = self._solve(self.t, moved.cpu())
             vmag, ok = _where(again, vmag2, vmag), torch.where(again, ok2, ok)
             v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
         self.failed[rows] = ~ok[rows]
@@ -401,11 +401,11 @@ class FeederSimulator:
                 due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
                 self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
                 self._switch_seconds -= 1
-            vmag, ok, p_avail = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
+            vmag, ok, p_avail, all_ok = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
             solved = active
             if self.tap_control is not None:
-                vmag, ok = self._regulate(active, vmag, ok)
-            if not (self._all_ok if self._all_ok is not None else bool(ok.all())):
+                vmag, ok, all_ok = self._regulate(active, vmag, ok, all_ok)
+            if not all_ok:
                 newly_failed = active & ~ok
                 converged &= ~newly_failed
                 self.failed |= newly_failed
