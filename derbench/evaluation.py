@@ -114,7 +114,7 @@ def evaluate(
     episodes: int = 8,
     seed: int = 0,
     scenarios: str = "eval",
-    backend: str = "opendss",
+    backend: str = "auto",
     env: FeederEnv | None = None,
     on_step: Callable[[TensorDict], None] | None = None,
     device: torch.device | str = "cpu",

@@ -42,6 +42,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from derbench.envs.config import EnvConfig
+from derbench.envs.engine import resolve
 from derbench.errors import DerbenchError
 from derbench.evaluation import evaluate, format_table, summarise
 
@@ -150,7 +151,7 @@ def run_suite(
     feeder: str = "ieee37",
     task: str = "oscillation",
     seed: int = 0,
-    backend: str = "opendss",
+    backend: str = "auto",
     env: dict | None = None,
     log: Callable[[str], None] | None = None,
     members: Sequence[str] | None = None,
@@ -161,6 +162,7 @@ def run_suite(
     :func:`derbench.evaluation.summarise` over all the member's episodes (strict JSON).
     ``members``: run only these (default: all)."""
     t0 = time.perf_counter()
+    backend = resolve(backend)  # (the record names the concrete engine)
     chosen = suite_members(name, feeder=feeder, task=task, env=env)
     if members is not None:
         unknown = sorted(set(members) - {m.name for m in chosen})

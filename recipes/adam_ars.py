@@ -62,8 +62,8 @@ class Args:
     """seeds the directions, the scenarios, the torch RNG and the envs"""
     epochs: int | None = None
     """ARS iterations (None: the paper's, 100)"""
-    backend: Literal["opendss", "torch"] = "opendss"
-    """power-flow backend of the training and evaluation envs"""
+    backend: Literal["auto", "opendss", "torch", "compiled"] = "auto"
+    """simulation engine of the training and evaluation envs ('auto': the fastest present)"""
     device: str = "cpu"
     """torch device of the envs, the policy and the optimiser: 'cpu' or 'cuda[:i]'"""
     out: str | None = None
@@ -91,6 +91,7 @@ def train(args: Args) -> int:
     cfg = paper_config("adam-ars", args.task, feeder=args.feeder, seed=args.seed, backend=args.backend,
                        eval_every=args.eval_every, eval_episodes=args.eval_episodes, **epochs)
     cfg = apply_overrides(cfg, list(args.set))
+    cfg = cfg.resolved(args.device)  # the engine by its concrete name, as derbench train stores it
     ray = ray_settings(args)  # None without --ray; bad --ray / --workers fail here
     ray = ray and resolve_workers(cfg, ray)  # K checked against the 2N members
     device = check_device(args.device, ray)  # the envs', the policy's and Adam's

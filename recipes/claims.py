@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seeds", default="100-109", help="e.g. 100-109 or 100,103")
     r.add_argument("--epochs", type=int, required=True)
     r.add_argument("--eval-every", type=int, default=5)
-    r.add_argument("--backend", choices=("opendss", "torch"), default="torch")
+    r.add_argument("--backend", choices=("auto", "opendss", "torch", "compiled"), default="auto")
     r.add_argument("--regulator", choices=("control", "fixed"), default=None,
                    help="the env's regulator (default: the feeder's, 'control' on IEEE 37)")
     r.add_argument("--set", action="append", metavar="FIELD=VALUE",

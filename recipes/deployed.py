@@ -66,8 +66,8 @@ def main() -> int:
     p.add_argument("--runs", nargs="+", required=True, type=Path, help="run folders (policy.pt, config.toml)")
     p.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help=f"evaluation seed (default {EVAL_SEED})")
-    p.add_argument("--backend", default=None, choices=("opendss", "torch"),
-                   help="power-flow backend (default: each run's)")
+    p.add_argument("--backend", default=None, choices=("auto", "opendss", "torch", "compiled"),
+                   help="simulation engine (default: each run's)")
     args = p.parse_args()
     baselines: dict = {}
     rows = []

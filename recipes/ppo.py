@@ -56,8 +56,8 @@ class Args:
     """seeds the torch RNG (initialisation, actions, minibatches) and the envs"""
     epochs: int | None = None
     """collector batches of episodes_per_epoch episodes (None: the paper's, 300)"""
-    backend: Literal["opendss", "torch"] = "opendss"
-    """power-flow backend of the training and evaluation envs"""
+    backend: Literal["auto", "opendss", "torch", "compiled"] = "auto"
+    """simulation engine of the training and evaluation envs ('auto': the fastest present)"""
     device: str = "cpu"
     """torch device of the envs, the policy and the optimiser: 'cpu' or 'cuda[:i]'"""
     out: str | None = None
@@ -78,6 +78,7 @@ def train(args: Args) -> int:
     cfg = paper_config("ppo", args.task, feeder=args.feeder, seed=args.seed, backend=args.backend,
                        eval_every=args.eval_every, eval_episodes=args.eval_episodes, **epochs)
     cfg = apply_overrides(cfg, list(args.set))
+    cfg = cfg.resolved(args.device)  # the engine by its concrete name, as derbench train stores it
     device = check_device(args.device)  # the envs', the networks' and Adam's
     out = run_folder(args.out or f"runs/ppo_{cfg.task}_s{cfg.seed}", force=args.force)
     torch.manual_seed(cfg.seed)  # network initialisation, action sampling, minibatch order

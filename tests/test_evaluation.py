@@ -14,6 +14,7 @@ from derbench.evaluation import evaluate, format_table
 from derbench.rollout import zero_policy
 
 SHORT = dict(episode_s=150, attack_start_s=60, warmup_s=20, scenarios="eval")
+DSS = dict(backend="opendss")  # the tests that break a row's OpenDSS solver
 
 
 def _break(env, row):
@@ -29,7 +30,7 @@ def _strict(result, path):
 
 
 def test_a_mid_episode_failure_keeps_its_scenario_and_its_valid_seconds(tmp_path):
-    env = make_env(feeder="ieee37", task="imbalance", batch_size=(3,), seed=0, record_seconds=True, **SHORT)
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(3,), seed=0, record_seconds=True, **DSS, **SHORT)
     calls = []
 
     def policy(td):  # the power flow of row 1 fails from the third decision (second 60) on
@@ -57,7 +58,7 @@ def test_a_mid_episode_failure_keeps_its_scenario_and_its_valid_seconds(tmp_path
 
 
 def test_a_failed_reset_costs_the_failure_penalty_and_writes_no_nan(tmp_path):
-    env = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0, record_seconds=True, **SHORT)
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0, record_seconds=True, **DSS, **SHORT)
     _break(env, 0)
     result = evaluate(None, env=env, episodes=2)
     bad = result.episodes[0]
@@ -71,7 +72,7 @@ def test_a_failed_reset_costs_the_failure_penalty_and_writes_no_nan(tmp_path):
 
 
 def test_every_row_failing_at_reset_still_gives_strict_json(tmp_path):
-    env = make_env(feeder="ieee37", task="imbalance", batch_size=(1,), seed=0, record_seconds=True, **SHORT)
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(1,), seed=0, record_seconds=True, **DSS, **SHORT)
     _break(env, 0)
     result = evaluate(None, env=env, episodes=1)
     assert result.summary["vo_pre_max"] is None and result.summary["reward"] == -env.cfg.failure_penalty

@@ -327,6 +327,7 @@ def train(
     Returns the last epoch's metrics (empty when there was nothing left to do).
     """
     device = check_device(device, ray)
+    cfg = cfg.resolved(device)  # the engine the run uses, by its concrete name
     if ray is None:
         return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
                       logger=logger, progress=progress, device=device)
@@ -393,6 +394,7 @@ def build_run(
     owns the folder (:class:`~derbench.rundir.RunFolderLock`).
     """
     out_dir = prepare_folder(out_dir)
+    cfg = cfg.resolved(check_device(device, ray))  # (config.toml names the concrete engine)
     # Seeding: the torch RNG (PPO's initialisation and sampling); ARS seeds its own generators.
     torch.manual_seed(cfg.seed)
     env_factory = env_factory or feeder_env_factory(cfg, check_device(device, ray))

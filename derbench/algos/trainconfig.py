@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 from derbench.envs.config import EnvConfig
+from derbench.envs.engine import from_fuse, resolve
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
 from derbench.typed import check_ranges, coerce_value, did_you_mean
@@ -54,8 +55,10 @@ class TrainConfig:
     """training epochs (ARS: one iteration of 2N rollouts; PPO: one collector batch)"""
     seed: int = 0
     """seeds the algorithm's generators, the torch RNG and the training env"""
-    backend: Literal["opendss", "torch"] = "opendss"
-    """power-flow backend of the training and evaluation envs"""
+    backend: Literal["auto", "opendss", "torch", "compiled"] = "auto"
+    """simulation engine of the training and evaluation envs (derbench.envs.engine): 'auto'
+    (the fastest present, resolved when the run starts and stored so), 'compiled', 'torch' or
+    'opendss' (the reference)"""
     env: dict[str, Any] = field(default_factory=dict, hash=False)
     """EnvConfig overrides of the training and evaluation envs, e.g. ``{"attack_share": 0.3,
     "regulator": "fixed"}`` (a fixed compromised share; fixed regulator taps); fields left
@@ -68,6 +71,13 @@ class TrainConfig:
     """write checkpoint.pt and policy.pt every this many epochs (and after the last one)"""
 
     def __post_init__(self) -> None:
+        if isinstance(self.env, dict) and "fuse" in self.env:  # written before the engines had names
+            env = dict(self.env)
+            try:
+                object.__setattr__(self, "backend", from_fuse(self.backend, env.pop("fuse")))
+            except ValueError as err:
+                raise DerbenchError(f"env.fuse: {err}") from None
+            object.__setattr__(self, "env", env)
         _check_types(self)
         object.__setattr__(self, "env", _checked_env(self.env))
         if self.task not in TASKS:
@@ -78,6 +88,14 @@ class TrainConfig:
     def episode_steps(self) -> int:
         """Env steps per episode, the rollout horizon: the run's ``EnvConfig.n_steps``."""
         return EnvConfig.from_overrides(**self.env).n_steps
+
+    def resolved(self, device="cpu") -> TrainConfig:
+        """This config with its engine resolved (``"auto"``: the fastest present on ``device``)."""
+        try:
+            engine = resolve(self.backend, device)
+        except ValueError as err:
+            raise DerbenchError(str(err)) from None
+        return self if engine == self.backend else dataclasses.replace(self, backend=engine)
 
     def env_overrides(self) -> dict[str, Any]:
         """The EnvConfig fields this config sets (keyword arguments of ``make_env``)."""

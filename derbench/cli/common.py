@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from derbench.algos.config import SEED_MAX, TASKS
+from derbench.envs.engine import CHOICES
 from derbench.errors import DerbenchError
 
 #: Most episodes one command runs as a batch (memory runs out long before; it also keeps
@@ -94,7 +95,9 @@ def add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="none",
                    help="'none' (default curves) or a trained policy file / run directory")
     p.add_argument("--seed", type=seed_arg, default=0, help=f"seed, 0..{SEED_MAX} (default 0)")
-    p.add_argument("--backend", default="opendss", choices=("opendss", "torch"))
+    p.add_argument("--backend", default="auto", choices=CHOICES, metavar="ENGINE",
+                   help="simulation engine: 'auto' (default: the fastest present, 'compiled' on the "
+                        "CPU, else 'torch'), 'compiled', 'torch' or 'opendss' (the reference)")
     p.add_argument("--scenarios", default="eval", choices=("eval", "heldout", "generalisation", "train"),
                    help="fixed evaluation set at PyCIGAR's windows (default), the same at held-out "
                         "windows, fresh training-like scenarios at 25/35/45 %% (generalisation), "
@@ -125,7 +128,7 @@ def add_device_argument(p: argparse.ArgumentParser, *, what: str) -> None:
     p.add_argument(
         "--device", default="cpu", metavar="D",
         help=f"torch device of {what}: 'cpu' (default) or 'cuda[:i]'; with --backend torch the "
-             "power flow runs there too (the OpenDSS backend always runs on the CPU)",
+             "power flow runs there too ('compiled' and the OpenDSS power flow run on the CPU)",
     )
 
 

@@ -56,9 +56,9 @@ def run(args) -> int:
     cfg = apply_overrides(
         paper_config("adam-ars", args.task),
         {"feeder": args.feeder, "epochs": epochs, "seed": args.seed, "eval_every": epochs},
-    )
+    ).resolved()  # the fastest engine present, by name
     print(f"[1/3] training Adam-ARS on {args.feeder} / {args.task} for {epochs} epochs "
-          f"({cfg.directions} directions, {2 * cfg.directions} episodes per epoch)")
+          f"({cfg.directions} directions, {2 * cfg.directions} episodes per epoch, {cfg.backend} engine)")
     run_dir = out / "run"
     # this run's checkpoint continues; another run is refused, or retrained over with --force
     resume = run_status(run_dir, cfg, force=args.force).kind != "new"
@@ -68,7 +68,7 @@ def run(args) -> int:
     t_train = time.perf_counter() - t0
 
     print("[2/3] evaluating on the 8-scenario evaluation set (shares 10-40 %, 2 profile windows)")
-    common = dict(feeder=args.feeder, task=args.task, episodes=8, seed=args.eval_seed)
+    common = dict(feeder=args.feeder, task=args.task, episodes=8, seed=args.eval_seed, backend=cfg.backend)
     none = evaluate(None, **common)
     trained = evaluate(policy, **common)
     print(format_table([("no defence", none.summary), ("Adam-ARS", trained.summary)]))
@@ -77,16 +77,17 @@ def run(args) -> int:
     print(f"{key}: {none.summary[key]:.4f} (no defence) -> {trained.summary[key]:.4f} (Adam-ARS), "
           f"{100 * cut:.0f} % lower" if cut > 0 else f"{key}: Adam-ARS did not lower it ({100 * cut:.0f} %)")
 
-    print(f"[3/3] recording one {args.task} episode at a {args.attack:.0%} attack, both policies")
-    res = view_episodes([("no defence", None), ("Adam-ARS", policy)], feeder=args.feeder, task=args.task,
-                        attack_share=args.attack, seed=args.eval_seed, save=out / "episode.rrd")
-    png = plot_episode(res.traces, out / "episode.png",
-                       title=f"{args.feeder.upper()}, {args.task} attack at {args.attack:.0%}")
-    write_json_atomic(out / "results.json", {
+    write_json_atomic(out / "results.json", {  # before the figures: nothing computed is lost
         "task": args.task, "feeder": args.feeder, "epochs": epochs, "train_seed": args.seed,
-        "eval_seed": args.eval_seed, "train_wall_s": t_train,
+        "eval_seed": args.eval_seed, "train_wall_s": t_train, "engine": cfg.backend,
         "no_defence": none.summary, "adam_ars": trained.summary,
     })
+    print(f"[3/3] recording one {args.task} episode at a {args.attack:.0%} attack, both policies")
+    res = view_episodes([("no defence", None), ("Adam-ARS", policy)], feeder=args.feeder, task=args.task,
+                        attack_share=args.attack, seed=args.eval_seed, save=out / "episode.rrd",
+                        backend=cfg.backend)
+    png = plot_episode(res.traces, out / "episode.png",
+                       title=f"{args.feeder.upper()}, {args.task} attack at {args.attack:.0%}")
     print(f"\nwrote {out / 'results.json'}, {png} and {res.file}")
     print(f"open the recording with:  rerun {res.file}")
     print(f"total {time.perf_counter() - t0:.0f} s (training {t_train:.0f} s)")

@@ -28,6 +28,7 @@ import argparse
 from pathlib import Path
 
 from derbench.cli.common import add_ray_arguments, ray_settings, seed_arg
+from derbench.envs.engine import CHOICES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,7 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of every run (repeatable)")
-    p.add_argument("--backend", choices=("opendss", "torch"), default="opendss", help="power-flow backend")
+    p.add_argument("--backend", choices=CHOICES, default="auto", metavar="ENGINE",
+                   help="engine of the training runs: 'auto' (default: the fastest present), 'compiled', "
+                        "'torch' or 'opendss'; every score is computed on the reference engine, 'opendss'")
     p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="named configuration: the paper's hyperparameters, or derbench's "
                         "(derbench/configs/derbench.toml on top of them); one --out per configuration")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from derbench.cli.common import load_policy_arg
+from derbench.envs.engine import resolve
 from derbench.errors import DerbenchError
 from derbench.files import check_writable, write_json_atomic
 from derbench.suites import SUITE_NAMES, compare, format_suite, run_suite, summaries
@@ -24,6 +25,7 @@ def run_suite_command(args) -> int:
     env = {} if args.regulator is None else {"regulator": args.regulator}
     if getattr(args, "deploy", "central") != "central":  # every member runs the deployed mode
         env["deploy"] = args.deploy
+    args.backend = resolve(args.backend)  # (printed and stored by its concrete name)
     common = dict(feeder=args.feeder, task=args.task, seed=args.seed, backend=args.backend, env=env)
     ran = run_suite(policy, args.suite, **common)
     base = run_suite(None, args.suite, **common) if policy is not None else ran

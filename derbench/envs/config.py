@@ -215,14 +215,6 @@ class EnvConfig:
     """Power-flow convergence tolerance (relative voltage change)."""
     max_iterations: int = 100
     """Power-flow iteration limit; beyond it the scenario is reported non-converged."""
-    fuse: bool = False
-    """Torch backend on the CPU: compiled C kernels (built with the system C compiler at first
-    use) for the power flow (under tap control the whole solve, otherwise each iteration's
-    elementwise work and the sparse solver's substitution) and for the simulated second
-    outside it (observers, inverters, tap control, attacks, VI, the step's accumulators), each
-    the eager computation bit for bit except the power flow's products (rounding only); an
-    Adam-ARS epoch ~4x, the IEEE 37 env at B = 128 ~5x the eager backend (docs/performance.md)."""
-
     extra: dict = field(default_factory=dict, compare=False, repr=False)
     """Backend-specific options passed through unchanged."""
 

@@ -49,35 +49,35 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from derbench.envs.config import EnvConfig
+from derbench.envs.engine import ENGINES, from_fuse, resolve
 from derbench.envs.scenario import TASKS, ScenarioSampler
 from derbench.envs.simulator import FeederSimulator, StepStats
 from derbench.grid.feeder import load_feeder
 
 OBS_DIM = 9
 ACT_DIM = 3
-BACKENDS = ("opendss", "torch")
+BACKENDS = ENGINES
 
 
 def make_backend(name: str, feeder, n: int, config: EnvConfig, device):
-    """The power-flow backend called ``name`` for ``n`` scenarios."""
+    """The power flow of the concrete engine ``name`` (:mod:`derbench.envs.engine`) for ``n``
+    scenarios."""
     if name == "opendss":
         from derbench.grid.opendss import OpenDSSBackend
 
-        if config.fuse:
-            raise ValueError("fuse=True is an option of the torch backend (backend='torch')")
         return OpenDSSBackend(
             feeder, n, tolerance=config.tolerance, max_iterations=config.max_iterations
         )
-    if name == "torch":
+    if name in ("torch", "compiled"):
         try:
             from derbench.grid.torch_backend import TorchBackend
         except ModuleNotFoundError as err:
             raise ValueError("the torch power-flow backend is not available in this build") from err
         return TorchBackend(
             feeder, n, device=device, tolerance=config.tolerance,
-            max_iterations=config.max_iterations, **{"fuse": config.fuse, **config.extra},
+            max_iterations=config.max_iterations, **{"fuse": name == "compiled", **config.extra},
         )
-    raise ValueError(f"unknown backend {name!r}; choose from {BACKENDS}")
+    raise ValueError(f"unknown engine {name!r}; choose from {ENGINES}")
 
 
 class FeederEnv(EnvBase):
@@ -89,8 +89,10 @@ class FeederEnv(EnvBase):
         batch_size: number of scenarios stepped together, ``()`` for one.
         seed: seed of the scenario draws.
         config: an :class:`EnvConfig`; keyword ``overrides`` update it.
-        backend: power-flow backend, ``"opendss"`` or ``"torch"``.
-        device: device of the tensors (the OpenDSS backend itself runs on the CPU).
+        backend: the simulation engine (:mod:`derbench.envs.engine`): ``"auto"`` (default: the
+            fastest present, ``"compiled"`` on the CPU, else ``"torch"``), ``"compiled"``,
+            ``"torch"`` or ``"opendss"`` (the reference); ``backend_name`` is the resolved one.
+        device: device of the tensors (the OpenDSS power flow itself runs on the CPU).
         record_seconds: add the per-second ``"seconds"`` entry (see the module docstring).
 
     Reset accepts ``TensorDict({"scenario_seed": int64 [*B]})`` to choose each row's
@@ -111,11 +113,13 @@ class FeederEnv(EnvBase):
         batch_size: tuple | torch.Size | None = None,
         seed: int | None = None,
         config: EnvConfig | None = None,
-        backend: str = "opendss",
+        backend: str = "auto",
         device: torch.device | str = "cpu",
         record_seconds: bool = False,
         **overrides,
     ):
+        if "fuse" in overrides:  # configs from before the engines had names
+            backend = from_fuse(backend, overrides.pop("fuse"))
         batch_size = torch.Size(batch_size or ())
         # A scenario whose first power flow fails is reported done (truncated, not converged)
         # straight after reset, so that outcome must be allowed.
@@ -123,11 +127,13 @@ class FeederEnv(EnvBase):
         if task not in TASKS + ("none",):
             raise ValueError(f"unknown task {task!r}; choose from {TASKS + ('none',)}")
         self.cfg = EnvConfig.from_overrides(config, **overrides)
-        self.task, self.backend_name, self.record_seconds = task, backend, bool(record_seconds)
+        engine = resolve(backend, self.device)
+        self.task, self.backend_name, self.record_seconds = task, engine, bool(record_seconds)
         self.feeder = load_feeder(feeder, self.cfg.regulator)
         self.n = math.prod(batch_size) if len(batch_size) else 1
-        backend_obj = make_backend(backend, self.feeder, self.n, self.cfg, self.device)
-        self.sim = FeederSimulator(self.feeder, backend_obj, self.cfg, device=self.device)
+        backend_obj = make_backend(engine, self.feeder, self.n, self.cfg, self.device)
+        self.sim = FeederSimulator(self.feeder, backend_obj, self.cfg, device=self.device,
+                                   compiled=engine == "compiled")
         self.sampler = ScenarioSampler(
             task=task, config=self.cfg, profile_length=self.sim.profile_length,
             default_taps=tuple(r.tap for r in self.feeder.regulators),
@@ -344,7 +350,7 @@ def make_env(
     **overrides,
 ) -> FeederEnv:
     """Build a :class:`FeederEnv`; ``overrides`` set :class:`EnvConfig` fields or
-    ``backend`` / ``device`` / ``record_seconds``."""
+    ``backend`` (the engine, default ``"auto"``) / ``device`` / ``record_seconds``."""
     if isinstance(batch_size, int):
         batch_size = (batch_size,)
     return FeederEnv(feeder=feeder, task=task, batch_size=batch_size, seed=seed, **overrides)

@@ -104,8 +104,10 @@ class FeederSimulator:
         config: EnvConfig,
         *,
         device: torch.device | str = "cpu",
+        compiled: bool = False,
     ):
         self.feeder, self.backend, self.cfg = feeder, backend, config
+        fuse = self.compiled = bool(compiled)  # the compiled engine's device dynamics
         self.n = n = backend.n
         self.device = device = torch.device(device)
         f64 = dict(dtype=torch.float64, device=device)
@@ -145,12 +147,12 @@ class FeederSimulator:
         self.eta_default = torch.tensor(config.eta_default, **f64).expand(n_inv, 5)
         self.single_phase_onehot = onehot[:, :3] * self.single_phase.view(-1, 1)  # [N, 3]
 
-        # fuse: the per-second work outside the power flow as compiled C calls (derbench.der.fused)
-        self._fused = fused.kernels(torch.float64, device) if config.fuse else None
+        # the compiled engine: the per-second work outside the power flow as C calls (derbench.der.fused)
+        self._fused = fused.kernels(torch.float64, device) if fuse else None
         self._ratio_coef = torch.tensor([SUN_KW, P_MAX_FLOOR], dtype=torch.float64)
-        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fuse=config.fuse)
+        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fuse=fuse)
         vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device,
-                       fuse=config.fuse)
+                       fuse=fuse)
         self.per_device_vo = config.vo_observer == "device"
         if self.per_device_vo:
             self.vo_obs = DeviceOscillationObserver(n, n_inv, **vo_args)
@@ -171,7 +173,7 @@ class FeederSimulator:
             self.local_vo = observer(n, 3 * len(self.local_nodes), **vo_args)  # one per phase
         self.attack = AttackState(
             n, self.phase, self.eta_default,
-            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm, fuse=config.fuse,
+            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm, fuse=fuse,
         )
         li = lambda v=0: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
         self.t, self.start, self.seed, self.decision = li(), li(), li(), li()
@@ -186,7 +188,7 @@ class FeederSimulator:
         self.failed = torch.zeros(n, dtype=torch.bool, device=device)
         rc = feeder.regulator_control
         self.tap_control = None if rc is None else TapControl(
-            rc, n, base_v=feeder.regulator_base_v, device=device, fuse=config.fuse)
+            rc, n, base_v=feeder.regulator_base_v, device=device, fuse=fuse)
         if rc is not None:  # the node each row's control senses (its scenario's phase)
             self._sense_nodes = torch.as_tensor(feeder.regulator_sense_nodes, device=device)
             self.sense_node = self._sense_nodes[0].expand(n).clone()

@@ -46,7 +46,7 @@ def budget_config(
     *,
     seed: int = 0,
     feeder: str = "ieee37",
-    backend: str = "opendss",
+    backend: str = "auto",
     overrides: dict[str, Any] | Sequence[str] | None = None,
     preset: str = "paper",
 ) -> TrainConfig:
@@ -69,4 +69,4 @@ def budget_config(
     )
     if overrides:
         cfg = apply_overrides(cfg, overrides if isinstance(overrides, dict) else list(overrides))
-    return cfg
+    return cfg.resolved()  # the training engine by its concrete name

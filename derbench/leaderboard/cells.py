@@ -16,6 +16,7 @@ import torch
 from derbench.algos.config import TrainConfig, to_dict
 from derbench.algos.resume import run_status
 from derbench.algos.run import build_run, restore
+from derbench.envs.engine import REFERENCE
 from derbench.errors import DerbenchError
 from derbench.files import write_json_atomic
 from derbench.leaderboard.records import RunRecord, read_json, reusable_record
@@ -45,6 +46,7 @@ def train_and_evaluate(
     (which clears them, and takes over a stale lock).
     """
     out_dir = prepare_folder(out_dir)
+    cfg = cfg.resolved()  # trained on the concrete engine its record names
     with RunFolderLock(folder=out_dir, force=force):
         return _train_and_evaluate(cfg, out_dir, eval_seed=eval_seed, progress=progress,
                                    logger=logger, force=force)
@@ -118,7 +120,7 @@ def _train_and_evaluate(
         initial=initial["final"],
         eval_seed=eval_seed,
         out_dir=str(out_dir),
-        extra={"torch_threads": torch.get_num_threads(), "backend": cfg.backend,
+        extra={"torch_threads": torch.get_num_threads(), "backend": cfg.backend, "score_backend": REFERENCE,
                "loadavg_end": list(os.getloadavg())},
         suites=suites,
         initial_suites=initial.get("suites", {}),

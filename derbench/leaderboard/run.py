@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from derbench.algos.config import ALGOS, TASKS, TrainConfig
+from derbench.envs.engine import REFERENCE
 from derbench.files import write_json_atomic, write_text_atomic
 from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
 from derbench.leaderboard.cells import train_and_evaluate
@@ -42,7 +43,7 @@ def run_leaderboard(
     algos: Sequence[str] = ALGOS,
     tasks: Sequence[str] = TASKS,
     eval_seed: int = EVAL_SEED,
-    backend: str = "opendss",
+    backend: str = "auto",
     overrides: Sequence[str] | None = None,
     progress: bool = False,
     log: Callable[[str], None] | None = print,
@@ -150,7 +151,8 @@ def _run_leaderboard(
         **({} if cluster is None else {"cells on Ray": (
             f"{cluster.settings.workers} task(s) at a time of {cluster.settings.worker_cpus:g} CPU, "
             f"{len(cluster.nodes)} node(s); the machine above ran the driver and baselines")}),
-        "torch": f"{torch.__version__}, {torch.get_num_threads()} thread(s), backend {backend}",
+        "torch": f"{torch.__version__}, {torch.get_num_threads()} thread(s)",
+        "engines": f"trained on {', '.join(sorted({cfg.backend for cfg, _ in cells}))}, scored on {REFERENCE}",
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "load average (1/5/15 min) at start / end": f"{_fmt_load(load_start)} / {_fmt_load(os.getloadavg())}",
         "leaderboard wall time": f"{time.perf_counter() - t0:.0f} s (reused runs count 0)",
@@ -166,7 +168,7 @@ def _run_leaderboard(
 
 def _baseline(path: Path, cfg: TrainConfig, eval_seed: int) -> dict:
     """:func:`no_defense` of ``cfg``, cached in ``path`` for its evaluation seed, env and model."""
-    key = {"feeder": cfg.feeder, "eval_seed": eval_seed, "backend": cfg.backend,
+    key = {"feeder": cfg.feeder, "eval_seed": eval_seed, "backend": REFERENCE,
            "env": cfg.env_overrides(), "version": RECORD_VERSION}
     cached = read_json(path)  # torn or foreign: recomputed
     if isinstance(cached, dict) and "summary" in cached and all(cached.get(k) == v for k, v in key.items()):

@@ -1,12 +1,15 @@
 """What the leaderboard measures of a policy: the fixed evaluation set and the suites beside it.
 
-Every evaluation takes the feeder, task, backend and env fields (regulator, attack share) from
-the run's config, so a policy and the no-defence baseline of that config see the same episodes.
+Every evaluation takes the feeder, task and env fields (regulator, attack share) from the run's
+config, so a policy and the no-defence baseline of that config see the same episodes; all of
+them run on the reference engine (``opendss``), whatever engine trained the policy, so rows stay
+comparable.
 """
 
 from __future__ import annotations
 
 from derbench.algos.config import TrainConfig
+from derbench.envs.engine import REFERENCE
 from derbench.evaluation import evaluate
 from derbench.suites import run_suite
 
@@ -42,28 +45,28 @@ FLAT_SUITES = ("share30", "fresh")
 """The suites stored as one summary (the others: one summary per member)."""
 
 
-def scores(policy, cfg: TrainConfig, *, eval_seed: int = EVAL_SEED) -> dict:
+def scores(policy, cfg: TrainConfig, *, eval_seed: int = EVAL_SEED, backend: str = REFERENCE) -> dict:
     """``policy`` (None: no defence) on the 8 evaluation episodes of ``eval_seed``: its summary,
-    with the :data:`SUITES` summaries under ``"suites"``."""
+    with the :data:`SUITES` summaries under ``"suites"``; simulated on the engine ``backend``."""
     out = _summary(evaluate(
         policy, feeder=cfg.feeder, task=cfg.task, episodes=8, seed=eval_seed,
-        backend=cfg.backend, **cfg.env_overrides(),
+        backend=backend, **cfg.env_overrides(),
     ))
-    out["suites"] = suite_summaries(policy, cfg, eval_seed=eval_seed)
+    out["suites"] = suite_summaries(policy, cfg, eval_seed=eval_seed, backend=backend)
     return out
 
 
-def no_defense(cfg: TrainConfig, *, eval_seed: int = EVAL_SEED) -> dict:
+def no_defense(cfg: TrainConfig, *, eval_seed: int = EVAL_SEED, backend: str = REFERENCE) -> dict:
     """The no-defence baseline of ``cfg``'s runs: :func:`scores` of no policy."""
-    return scores(None, cfg, eval_seed=eval_seed)
+    return scores(None, cfg, eval_seed=eval_seed, backend=backend)
 
 
-def suite_summaries(policy, cfg: TrainConfig, *, eval_seed: int) -> dict:
+def suite_summaries(policy, cfg: TrainConfig, *, eval_seed: int, backend: str = REFERENCE) -> dict:
     """``policy`` (None: no defence) on every suite of :data:`SUITES`; 'share30' and 'fresh'
     set their own attack shares, so of the config's env fields only the regulator and the
     deployment apply;
     'generalisation' keeps the config's env fields but those its members set."""
-    common = dict(feeder=cfg.feeder, task=cfg.task, backend=cfg.backend)
+    common = dict(feeder=cfg.feeder, task=cfg.task, backend=backend)
     for key in ("regulator", "deploy"):  # a deployed policy is evaluated deployed everywhere
         if key in cfg.env:
             common[key] = cfg.env[key]
@@ -75,7 +78,7 @@ def suite_summaries(policy, cfg: TrainConfig, *, eval_seed: int) -> dict:
         "generalisation": {"members": {
             name: _trim(member["summary"]) for name, member in run_suite(
                 policy, "generalisation", feeder=cfg.feeder, task=cfg.task, seed=eval_seed,
-                backend=cfg.backend, env=cfg.env_overrides(),
+                backend=backend, env=cfg.env_overrides(),
             )["members"].items()
         }},
     }

@@ -105,7 +105,7 @@ def record_episodes(
     attack_share: float | None = None,
     seed: int = 0,
     scenarios: str = "eval",
-    backend: str = "opendss",
+    backend: str = "auto",
     flush_every: int | None = None,
     with_map: bool = True,
     env=None,

@@ -41,7 +41,7 @@ def view_episodes(
     attack_share: float | None = None,
     seed: int = 0,
     scenarios: str = "eval",
-    backend: str = "opendss",
+    backend: str = "auto",
     save: str | os.PathLike | None = None,
     spawn: bool = False,
     connect: str | None = None,

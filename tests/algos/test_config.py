@@ -163,10 +163,10 @@ class TestToml:
 
     def test_a_config_file_from_before_the_env_table_is_the_same_run(self, tmp_path):
         path = tmp_path / "config.toml"
-        old = to_toml(paper_config("ars", "imbalance")).replace("backend", "episode_steps = 24\nbackend")
+        old = to_toml(paper_config("ars", "imbalance", backend="opendss")).replace("backend", "episode_steps = 24\nbackend")
         path.write_text(old.replace("seed = 0", 'seed = 0\nattack_share = 0.3\nregulator = "fixed"'))
         cfg = load_toml(path)
-        assert cfg == paper_config("ars", "imbalance", env={"attack_share": 0.3, "regulator": "fixed"})
+        assert cfg == paper_config("ars", "imbalance", backend="opendss", env={"attack_share": 0.3, "regulator": "fixed"})
         assert run_identity(cfg)["config_sha256"].startswith("f83d60922086f1c0")  # its old digest
         path.write_text(old.replace("episode_steps = 24", "episode_steps = 3"))
         with pytest.raises(ValueError, match="episode_steps = 3 is no longer a field.*env.episode_s"):
@@ -246,10 +246,10 @@ class TestEnvFields:
             from_dict(ARSConfig, {"env": {"step_s": 2.5}})
 
     def test_digest_covers_env_and_keeps_the_old_one_without_it(self):
-        base = paper_config("ars", "imbalance")
+        base = paper_config("ars", "imbalance", backend="opendss")  # (the default engine then)
         assert run_identity(base)["config_sha256"] != run_identity(
-            paper_config("ars", "imbalance", env={"s_u": 1.0}))["config_sha256"]
+            paper_config("ars", "imbalance", backend="opendss", env={"s_u": 1.0}))["config_sha256"]
         # the digest of the paper's ARS imbalance config before the env table existed
         assert run_identity(base)["config_sha256"].startswith("63bd53e118bd1867")
-        fixed = paper_config("ars", "imbalance", env={"attack_share": 0.3, "regulator": "fixed"})
+        fixed = paper_config("ars", "imbalance", backend="opendss", env={"attack_share": 0.3, "regulator": "fixed"})
         assert run_identity(fixed)["config_sha256"].startswith("f83d60922086f1c0")

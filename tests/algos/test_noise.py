@@ -101,7 +101,7 @@ def _cfg(**kw):
 
 class TestConfig:
     def test_defaults_leave_old_configs_alone(self):
-        cfg = paper_config("adam-ars", "oscillation", seed=100)
+        cfg = paper_config("adam-ars", "oscillation", seed=100, backend="opendss")  # (the default engine then)
         assert cfg.noise_adapt == "none" and "noise_adapt" not in to_dict(cfg)
         assert "noise" in to_toml(cfg) and "noise_adapt" not in to_toml(cfg)
         # the digest of this config before the noise_adapt fields existed
@@ -209,7 +209,8 @@ _OLD_RUNS = {
 def test_none_is_bitwise_the_run_before_noise_adapt(tmp_path, algo):
     import hashlib
 
-    cfg = paper_config(algo, "imbalance", epochs=4, env={"episode_s": 120}, eval_every=0)
+    cfg = paper_config(algo, "imbalance", epochs=4, env={"episode_s": 120}, eval_every=0,
+                       backend="opendss")  # (the default engine then: policy.pt names it)
     train(cfg, out_dir=tmp_path, env_factory=FACTORY, progress=False)
     rows = [",".join(_no_time(line)) for line in (tmp_path / "metrics.csv").read_text().splitlines()]
     assert (load_file(tmp_path / "policy.pt")["sha256"],

@@ -131,7 +131,7 @@ def test_nan_action_is_refused():
         (dict(step_sz=30), ValueError, "unknown environment option 'step_sz'; did you mean 'step_s'"),
         (dict(step_s="30"), ValueError, "field 'step_s' expects int"),
         (dict(load_scale=(0.9, 1.0, 1.1)), ValueError, "field 'load_scale' expects"),
-        (dict(backend="matlab"), ValueError, "unknown backend 'matlab'"),
+        (dict(backend="matlab"), ValueError, "unknown engine 'matlab'; choose from auto, opendss, torch, compiled"),
     ],
 )
 def test_bad_input_names_the_problem(kwargs, error, match):
@@ -140,7 +140,7 @@ def test_bad_input_names_the_problem(kwargs, error, match):
 
 
 def test_non_convergence_truncates_with_the_flag_set():
-    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, **SHORT)
+    env = make_env(feeder="ieee37", task="none", batch_size=(2,), seed=0, backend="opendss", **SHORT)
     td = env.reset()
     # Row 0's solver gets an iteration budget it cannot meet: a real OpenDSS non-convergence.
     sol = env.sim.backend._contexts[0].solution

@@ -220,16 +220,18 @@ def test_fuse_is_cpu_only():
         TorchBackend(load_feeder("ieee13"), 1, device="cuda", fuse=True)
 
 
-def test_env_option_fuse_reaches_the_backend():
-    """``make_env(..., fuse=True)`` (a training config's ``env.fuse``) turns the torch
-    backend's kernels on; the OpenDSS backend refuses the option. (The episode it gives, bit
-    for bit the eager one on both tasks: tests/der/test_fused_second.py.)"""
+def test_the_compiled_engine_turns_the_backend_kernels_on():
+    """``make_env(backend="compiled")`` turns the torch backend's kernels on, ``"torch"`` keeps
+    them off; an old ``fuse=True`` maps to "compiled" and is refused beside OpenDSS. (The
+    episode it gives, bit for bit the eager one on both tasks: tests/der/test_fused_second.py.)"""
     from derbench import make_env
     from derbench.algos.config import paper_config
 
-    for fuse in (False, True):
-        env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
-        assert env.sim.backend._fused is not None if fuse else env.sim.backend._fused is None
+    for engine in ("torch", "compiled"):
+        env = make_env("ieee37", batch_size=4, seed=0, backend=engine, scenarios="train")
+        assert env.backend_name == engine
+        assert env.sim.backend._fused is not None if engine == "compiled" else env.sim.backend._fused is None
+    assert make_env("ieee37", batch_size=1, backend="torch", fuse=True).backend_name == "compiled"
     with pytest.raises(ValueError, match="torch backend"):
         make_env("ieee13", batch_size=1, backend="opendss", fuse=True)
-    assert paper_config("adam-ars", "oscillation", env={"fuse": True}).env_overrides()["fuse"] is True
+    assert paper_config("adam-ars", "oscillation", backend="torch", env={"fuse": True}).backend == "compiled"
