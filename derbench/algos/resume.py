@@ -8,6 +8,7 @@ is a verified checkpoint of that run (its identity, :func:`~derbench.algos.confi
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,8 @@ def _this_run(folder: Path, cfg: TrainConfig, keep_epochs: bool) -> tuple[TrainC
             f"{folder} holds a run whose config cannot be read ({err}); "
             "use another folder or start afresh with --force"
         ) from None
+    if cfg.backend == "auto":  # "the fastest engine": whichever the run resolved it to
+        cfg = dataclasses.replace(cfg, backend=saved.backend)
     changes = config_changes(to_dict(saved), to_dict(cfg), ignore=() if keep_epochs else ("epochs",))
     if changes:
         only = "" if keep_epochs else " (only epochs may change)"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -340,6 +341,15 @@ def train(
 def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=None, device="cpu"):
     out_dir = prepare_folder(out_dir)
     with RunFolderLock(folder=out_dir, force=force):
+        status = run_status(out_dir, cfg) if resume else None
+        if status is not None and status.kind == "new":
+            if status.saved is None:
+                raise FileNotFoundError(f"cannot resume: {out_dir / 'checkpoint.pt'} does not exist")
+            # this run, stopped before its first checkpoint: nothing is lost by starting it again
+            print(f"derbench: {out_dir} stopped before its first checkpoint; training it from the start",
+                  file=sys.stderr)
+            clear_results(out_dir)
+            resume = False
         if not resume:
             guard_results(out_dir, force=force)
             trainer = None
@@ -351,9 +361,6 @@ def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=No
                 if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
                     clear_results(out_dir)
                 raise
-        status = run_status(out_dir, cfg)
-        if status.kind == "new":
-            raise FileNotFoundError(f"cannot resume: {out_dir / 'checkpoint.pt'} does not exist")
         if status.kind == "done":
             return {}
         trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,

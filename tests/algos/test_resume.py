@@ -29,12 +29,12 @@ def trained(tmp_path_factory):
 def test_new_resume_done(trained, tmp_path):
     assert run_status(tmp_path, _cfg()).kind == "new"
     done = run_status(trained, _cfg())
-    assert done.kind == "done" and done.saved == _cfg() and done.checkpoint["epoch"] == 2
+    assert done.kind == "done" and done.saved == _cfg().resolved() and done.checkpoint["epoch"] == 2
     more = run_status(trained, _cfg(epochs=5))
     assert more.kind == "resume" and more.saved.epochs == 2
     # stopped before its first checkpoint: nothing to continue, but the config is this run's
     shutil.copy(trained / "config.toml", tmp_path / "config.toml")
-    assert run_status(tmp_path, _cfg()) == RunStatus("new", _cfg())
+    assert run_status(tmp_path, _cfg()) == RunStatus("new", _cfg().resolved())  # ("auto": the saved engine)
 
 
 def test_another_run_lists_the_changed_fields(trained):
@@ -58,3 +58,19 @@ def test_unreadable_config_or_foreign_checkpoint(trained, tmp_path):
     shutil.copy(trained / "config.toml", tmp_path / "a" / "config.toml")
     with pytest.raises(DerbenchError, match="belongs to another run"):
         run_status(tmp_path / "a", _cfg())
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_the_start(trained, tmp_path, capsys):
+    """The race of a kill between an epoch's metrics row and its checkpoint, made
+    deterministic: the folder holds this run's config.toml and a metrics row, no checkpoint.
+    ``--resume`` trains it from the start (no --force) to the uninterrupted run's files."""
+    run = tmp_path / "killed"
+    shutil.copytree(trained, run)
+    (run / "checkpoint.pt").unlink()
+    (run / "policy.pt").unlink()
+    assert run_status(run, _cfg()).kind == "new"
+    train(_cfg(), out_dir=run, resume=True, env_factory=FACTORY, progress=False)
+    assert "stopped before its first checkpoint" in capsys.readouterr().err
+    assert (run / "policy.pt").read_bytes() == (trained / "policy.pt").read_bytes()
+    strip = lambda p: [line.split(",")[:3] for line in p.read_text().splitlines()]  # noqa: E731
+    assert strip(run / "metrics.csv") == strip(trained / "metrics.csv")
