@@ -21,17 +21,17 @@ keeps the per-second tensor work small next to the power flow.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDict
 
 from derbench.der import fused
-from derbench.der.attacks import KINDS, OSCILLATION, AttackState
+from derbench.der.attacks import OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
 from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
 from derbench.envs.config import EnvConfig
+from derbench.envs.readout import LocalStats, Readout, StepStats, _where  # noqa: F401 (re-exported)
 from derbench.envs.scenario import Scenario
+from derbench.envs.start import EpisodeStart
 from derbench.grid.backend import PowerFlowBackend
 from derbench.grid.feeder import Feeder
 from derbench.grid.profiles import derive_profiles
@@ -39,8 +39,6 @@ from derbench.grid.regulator import TapControl
 from derbench.rowwise import SparseRows
 
 SUN_KW, P_MAX_FLOOR = 1e-6, 1e-9  # _p_ratio: a defending part with sun; the p_max clamp
-INIT_ITERATIONS = 8  # damped power flows to find the static operating point before the warm-up
-Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
 
 
 def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: int) -> torch.Tensor:
@@ -53,49 +51,9 @@ def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: in
     return x.remainder(high + 1)
 
 
-def _where(mask: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
-    """``new`` on the rows of ``mask`` (all rows when None), ``old`` elsewhere."""
-    if mask is None:
-        return new
-    return torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)
-
-
-@dataclass
-class StepStats:
-    """What one agent step produced, per row (tensors of shape [n] or [n, 3])."""
-
-    vo_max: torch.Tensor  # max over the step's seconds of the worst VO
-    vo_mean: torch.Tensor  # mean over the step's seconds of the mean VO over observers (PyCIGAR's y)
-    vi_max: torch.Tensor  # max over the step's seconds of the worst VI
-    vo_end: torch.Tensor
-    vi_end: torch.Tensor
-    v_bus: torch.Tensor  # [n, 3] phase voltages of the worst-VI bus, last second
-    p_def: torch.Tensor  # [n, 3] kW injected per phase by defending parts (generation > 0)
-    q_def: torch.Tensor
-    p_att: torch.Tensor
-    q_att: torch.Tensor
-    curtail: torch.Tensor  # mean over defending inverters of (1 - p/p_max)^2, last second
-    p_ratio: torch.Tensor  # mean over the step's seconds and sunny defending inverters of p_set/p_max
-    q_avail_nom: torch.Tensor  # observation feature (normalised)
-    attack_active: torch.Tensor
-    converged: torch.Tensor
-    seconds: torch.Tensor  # seconds simulated in this step
-    per_second: TensorDict | None = None  # [n, step_s] when asked for (see ``run``)
-    local: LocalStats | None = None  # deploy="local": what each inverter's node measured
-
-
-@dataclass
-class LocalStats:
-    """Per nearest three-phase node (``[n, M]``) and per inverter (``[n, N]``), deploy="local"."""
-
-    vo_mean: torch.Tensor  # [n, M] mean over the step's seconds of the node's VO (its worst phase's)
-    vi_end: torch.Tensor  # [n, M] the node's VI, last second
-    v_end: torch.Tensor  # [n, M, 3] its phase voltages, last second
-    q_avail_nom: torch.Tensor  # [n, N] each inverter's q_avail_nom observation feature
-
-
-class FeederSimulator:
-    """``n`` scenarios of one feeder; see the module docstring."""
+class FeederSimulator(EpisodeStart, Readout):
+    """``n`` scenarios of one feeder; see the module docstring (starting rows:
+    :class:`~derbench.envs.start.EpisodeStart`; reports: :class:`~derbench.envs.readout.Readout`)."""
 
     def __init__(
         self,
@@ -248,105 +206,6 @@ class FeederSimulator:
         # (a row that did not converge at first was not sampled, so it did not move)
         return _where(moved, vmag2, vmag), torch.where(moved, ok2, ok), all_ok and all_ok2
 
-    def reset(self, rows: torch.Tensor, scenarios: list[Scenario]) -> None:
-        """Start ``rows`` on ``scenarios``: static operating point, then the warm-up."""
-        cfg, dev = self.cfg, self.device
-        rows = rows.to(dev)
-        for r, sc in zip(rows.tolist(), scenarios, strict=True):
-            self.scenarios[r] = sc
-        col = lambda attr, dtype: torch.tensor([getattr(s, attr) for s in scenarios], dtype=dtype, device=dev)  # noqa: E731
-        self.start[rows] = col("profile_start", torch.long)
-        self.seed[rows] = col("seed", torch.long)
-        self.share[rows] = col("share", torch.float64)
-        self.load_base[rows] = self.load_kw_nom * (cfg.load_level * col("load_scale", torch.float64)).view(-1, 1)
-        self.pv_base[rows] = self.pv_peak * (cfg.pv_level * col("pv_scale", torch.float64)).view(-1, 1)
-        self.s_rated[rows] = cfg.sbar_ratio * self.pv_base[rows]
-        if len(self.feeder.regulators):
-            taps = torch.tensor([s.taps for s in scenarios], dtype=torch.long, device="cpu")
-            self.backend.set_taps(rows.cpu(), taps)
-            if self.tap_control is not None:
-                self.tap_control.reset(rows, taps[:, 0])
-                phase = torch.tensor([s.regulator_phase for s in scenarios], device=dev)
-                self.sense_node[rows] = self._sense_nodes[phase]
-        # The solver starts from the feeder's base case, not from the row's last solve, so the
-        # episode is a pure function of its scenario (whichever row or process runs it).
-        self.backend.reset(rows.cpu())
-        self.t[rows] = -cfg.warmup_s
-        self.decision[rows] = 0
-        self.failed[rows] = False
-        self.offsets[rows] = 0.0
-        eta = self.eta_default.expand(len(rows), 2, -1, -1).clone()
-        self.eta_pending[rows] = self.eta_default
-        self.switch_at[rows] = 0
-        # Output filter constants (+ noise when randomised), the same for both parts until an
-        # oscillation attack rewrites the attacker parts' response time.
-        w_def = torch.full((len(rows), self.n_inv), cfg.w_out, dtype=torch.float64, device="cpu")  # CPU draws: the same bits on every device
-        if cfg.w_out_std > 0:
-            gens = [torch.Generator().manual_seed(s.seed) for s in scenarios]
-            noise = torch.stack([torch.randn(self.n_inv, generator=g, dtype=torch.float64, device="cpu") for g in gens])
-            w_def = (w_def + cfg.w_out_std * noise).clamp_min(0.01)
-        w_out = torch.stack([w_def, w_def], dim=1).to(dev)
-
-        # Static operating point: from unity power factor, a damped fixed point of "power flow
-        # -> curves" (undamped, the loop gain of the default curves exceeds 1 on a loaded
-        # feeder). Rows where it does not settle (IEEE 8500: the many secondary-side inverters'
-        # aggregate gain makes it diverge) start at unity power factor and let the warm-up's
-        # filtered dynamics find the operating point.
-        mask = torch.zeros(self.n, dtype=torch.bool, device=dev)
-        mask[rows] = True
-        _, _, p_avail = self._inputs(self.t)
-        ones = torch.ones(len(rows), self.n_inv, dtype=torch.float64, device=dev)
-        def bank_reset(sel, v):  # sel: a bool mask over ``rows``
-            self.bank.reset(rows[sel], attacked_share=self.share[rows[sel]], eta=eta[sel], v=v[sel],
-                            p_avail=p_avail[rows[sel]], s_rated=self.s_rated[rows[sel]], w_out=w_out[sel])
-
-        every = torch.ones(len(rows), dtype=torch.bool, device=dev)
-        bank_reset(every, ones)
-        self.bank.set_unity_power_factor(rows, p_avail[rows])
-        vmag, ok, _, _ = self._solve(self.t, rows.cpu())
-        v_start = v_inv = self.inverter_average(vmag)[rows]
-        for _ in range(INIT_ITERATIONS):
-            bank_reset(every, v_inv)
-            vmag, ok, _, _ = self._solve(self.t, rows.cpu())
-            v_new = 0.5 * v_inv + 0.5 * self.inverter_average(vmag)[rows]
-            step, v_inv = (v_new - v_inv).abs().amax(dim=-1), v_new
-        bank_reset(every, v_inv)
-        unsettled = ~ok[rows] | (step > 1e-3)
-        if unsettled.any():
-            bank_reset(unsettled, v_start)
-            moved = rows[unsettled]
-            self.bank.set_unity_power_factor(moved, p_avail[moved])
-            # only these rows are solved again: a settled row's solution must not depend on
-            # whether another row of its batch settled (the OpenDSS backend warm-starts)
-            again = torch.zeros(self.n, dtype=torch.bool, device=dev)
-            again[moved] = True
-            vmag2, ok2, _, _ = self._solve(self.t, moved.cpu())
-            vmag, ok = _where(again, vmag2, vmag), torch.where(again, ok2, ok)
-            v_inv = torch.where(unsettled.view(-1, 1), v_start, v_inv)
-        self.failed[rows] = ~ok[rows]
-        v_mon = vmag[:, : self.n_monitored]
-        v_all = self.inverter_average(vmag)
-        self.vo_obs.reset(rows, (v_all if self.per_device_vo else v_mon)[rows])
-        if self.local_vo is not None:
-            self.local_vo.reset(rows, self._node_voltage(v_mon)[rows])
-        kind = torch.tensor([KINDS.index(s.attack) for s in scenarios], device=dev)
-        end = cfg.attack_end_s if cfg.attack_end_s is not None else cfg.episode_s + 1
-        self.attack.reset(rows, kind, cfg.attack_start_s, end, v_inv)
-        vi_bus = imbalance(v_mon[:, self.imb_index])
-        self._snapshot(mask, v_mon, v_all, self.vo_obs.value, vi_bus, *vi_bus.max(dim=-1), p_avail,
-                       None if self.local_vo is None else self._node_vo(self.local_vo.value))
-        if cfg.warmup_s:
-            self.run(mask, cfg.warmup_s, record=False)
-            # The VO observer starts at rest with the controlled episode, so the warm-up's
-            # settling transient is not counted as oscillation.
-            v_rest = self.snap["v_inv"] if self.per_device_vo else self.snap["v_mon"]
-            self.vo_obs.reset(rows, v_rest[rows])
-            self.snap["vo"][rows] = 0.0
-            self.snap["vo_worst"][rows] = 0.0
-            if self.local_vo is not None:
-                self.local_vo.reset(rows, self._node_voltage(self.snap["v_mon"])[rows])
-                self.snap["vo_local"][rows] = 0.0
-
     def apply_action(self, offsets: torch.Tensor, rows_mask: torch.Tensor) -> None:
         """New offsets for the defending parts, each inverter after its own delay: per phase
         (``[n, 3]``), or per inverter (``[n, N, 3]``, deploy="local": each applies its own
@@ -472,100 +331,3 @@ class FeederSimulator:
         n_sun = sun.sum(-1)
         return torch.where(n_sun > 0, ratio.sum(-1) / n_sun.clamp_min(1), 1.0)
 
-    # ---------------------------------------------------------------------------------
-    def _snapshot(self, mask, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local=None,
-                  vo_worst=None) -> None:
-        """Keep the latest second's quantities of the rows in ``mask`` (None: all rows);
-        ``vo_worst``: ``vo.amax(-1)`` when already computed."""
-        vo_worst = vo.amax(dim=-1) if vo_worst is None else vo_worst
-        new = dict(v_mon=v_mon, v_inv=v_inv, vo=vo, vi_bus=vi_bus, vo_worst=vo_worst, vi_worst=vi_worst,
-                   worst_bus=worst_bus, p_avail=p_avail)
-        if vo_local is not None:
-            new["vo_local"] = vo_local
-        if not self.snap or mask is None:
-            self.snap = new
-        else:
-            self.snap = {k: _where(mask, v, self.snap[k]) for k, v in new.items()}
-
-    def _node_voltage(self, v_mon: torch.Tensor) -> torch.Tensor:
-        """[n, 3 M] the phase voltages of the nearest three-phase nodes (the VO inputs)."""
-        return v_mon[:, self.local_channels.flatten()]
-
-    def _node_vo(self, vo_phases: torch.Tensor) -> torch.Tensor:
-        """[n, M] each node's VO from its phases' observers ``[n, 3 M]``: the worst phase's."""
-        return vo_phases.view(self.n, -1, 3).amax(-1)
-
-    def worst_bus_voltages(self) -> torch.Tensor:
-        """[n, 3] phase voltages of each row's worst-imbalance bus at its latest second."""
-        bus = self.imb_index[self.snap["worst_bus"]]  # [n, 3] channel indices
-        return self.snap["v_mon"].gather(1, bus)
-
-    def _phase_totals(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-phase totals of a per-inverter quantity, injection positive."""
-        return -self.phase_split(x)
-
-    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None, local_vo=None) -> StepStats:
-        snap, bank = self.snap, self.bank
-        share_def = bank.share[:, DEFEND]  # [n, 1]
-        p_max = snap["p_avail"] * share_def
-        sun = p_max > 1e-6
-        ratio = torch.where(sun, -bank.p[:, DEFEND] / p_max.clamp_min(1e-9), 1.0)
-        curtail = ((1.0 - ratio) ** 2 * sun).sum(-1) / sun.sum(-1).clamp_min(1)
-        s_def = self.s_rated * share_def
-        q_inv = (s_def**2 - p_max.clamp_min(Q_FLOOR_KW) ** 2).abs().sqrt()
-        q_nom = q_inv.mean(-1) * Q_NORM
-        local = None
-        if self.local_vo is not None:
-            local = LocalStats(
-                vo_mean=snap["vo_local"] if local_vo is None else local_vo,
-                vi_end=snap["vi_bus"][:, self.local_bus_index],
-                v_end=snap["v_mon"][:, self.local_channels], q_avail_nom=q_inv * Q_NORM,
-            )
-        return StepStats(
-            vo_max=vo_max, vi_max=vi_max, vo_end=snap["vo_worst"], vi_end=snap["vi_worst"],
-            vo_mean=snap["vo"].mean(-1) if vo_mean is None else vo_mean,
-            p_ratio=self._p_ratio(snap["p_avail"]) if p_ratio is None else p_ratio,
-            v_bus=self.worst_bus_voltages(),
-            p_def=self._phase_totals(bank.p[:, DEFEND]), q_def=self._phase_totals(bank.q[:, DEFEND]),
-            p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
-            curtail=curtail, q_avail_nom=q_nom, attack_active=self.attack.active(self.t - 1),
-            converged=converged, seconds=seconds, local=local,
-        )
-
-    def observe(self) -> StepStats:
-        """The present state as step statistics of an empty step (used after a reset)."""
-        zero = torch.zeros(self.n, dtype=torch.long, device=self.device)
-        return self._stats(self.snap["vo_worst"], self.snap["vi_worst"], ~self.failed, zero)
-
-    def second(self, solved: torch.Tensor, active: torch.Tensor) -> TensorDict:
-        """The present second's quantities, ``[n]``: ``solved`` rows had their power flow run,
-        ``active`` ones also converged (only those count; the others keep earlier values)."""
-        snap, bank = self.snap, self.bank
-        return TensorDict(
-            {
-                "sim_time": self.t.clone(),
-                "solved": solved,
-                "active": active,
-                "v": snap["v_mon"],
-                "vo": snap["vo"],  # per VO observer (bus: ``vo_bus``)
-                "vo_mean": snap["vo"].mean(-1),
-                "vi_bus": snap["vi_bus"],
-                "vo_worst": snap["vo_worst"],
-                "vi_worst": snap["vi_worst"],
-                "worst_bus": snap["worst_bus"],
-                "v_worst_bus": self.worst_bus_voltages(),
-                "offsets": self.offsets.clone(),
-                "p_def": self._phase_totals(bank.p[:, DEFEND]),
-                "q_def": self._phase_totals(bank.q[:, DEFEND]),
-                "p_att": self._phase_totals(bank.p[:, ATTACK]),
-                "q_att": self._phase_totals(bank.q[:, ATTACK]),
-                "inv_p": -bank.p,
-                "inv_q": -bank.q,
-                "inv_p_set": -bank.u_p,  # the curves' active-power setpoints, before H_o
-                "p_avail": snap["p_avail"],
-                "att_kva": self.share.view(-1, 1) * self.s_rated,  # rated kVA of the attacker parts
-                "attack_active": self.attack.active(self.t),
-                **({} if self.tap_control is None else {"reg_tap": self.tap_control.tap.clone()}),
-            },
-            batch_size=[self.n],
-        )
