@@ -184,6 +184,8 @@ def _parse_override(cls: type[TrainConfig], text: str) -> tuple[str, Any]:
         raise DerbenchError(f"override {text!r} is not of the form field=value")
     if key.startswith("env."):
         name = key.removeprefix("env.")
+        if name == "fuse":  # from before the engines had names: TrainConfig maps it, in one line
+            return key, parse_string(key, raw, bool)
         if name not in ENV_FIELDS:
             raise DerbenchError(unknown_env_field(name))
         return key, parse_string(key, raw, typing.get_type_hints(EnvConfig)[name])

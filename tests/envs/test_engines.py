@@ -62,6 +62,9 @@ def test_old_fuse_settings_map_to_an_engine(capsys):
     assert cfg.backend == "compiled" and "fuse" not in cfg.env
     assert "is the engine 'compiled'" in capsys.readouterr().err
     assert paper_config("ars", "imbalance", backend="torch", env={"fuse": False}).backend == "torch"
+    from derbench.algos.config import apply_overrides
+
+    assert apply_overrides(paper_config("ars", "imbalance", backend="torch"), ["env.fuse=true"]).backend == "compiled"
 
 
 @pytest.mark.parametrize("engine", [e for e in ("torch", "compiled") if e != "compiled" or COMPILED])
