@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import sys
 
-import torch
-
 __all__ = ["CHOICES", "ENGINES", "REFERENCE", "compiled_available", "from_fuse", "resolve"]
 
 ENGINES = ("opendss", "torch", "compiled")
@@ -51,11 +49,13 @@ def compiled_available() -> tuple[bool, str]:
     return True, ""
 
 
-def resolve(name: str | None, device: torch.device | str = "cpu") -> str:
+def resolve(name: str | None, device="cpu") -> str:
     """The concrete engine ``name`` ("auto" or None: the fastest present) means on ``device``."""
     name = "auto" if name is None else str(name).strip().lower()
     if name not in CHOICES:
         raise ValueError(f"unknown engine {name!r}; choose from {', '.join(CHOICES)}")
+    import torch  # (here: naming the engines imports nothing heavy, e.g. for --help)
+
     dev = torch.device(device)
     if name == "compiled":
         if dev.type != "cpu":
