@@ -28,6 +28,8 @@ step's end, q_avail_nom_k the inverter's own and a_k its own offsets in force. T
 observation is ``[*B, N, 9]``, the action ``[*B, N, 3]`` (inverter k applies the offset of its
 phase), the reward the feeder's, with the action terms a device mean of each inverter's own
 (the central terms when every inverter acts alike).
+Cost (``"cost"``, ``[*B, 1]``, beside the reward, for constrained RL): the step's monitored
+node-seconds outside ANSI C84.1 range A (0.95-1.05 pu), a count, never weighed into the reward.
 A step whose power flow fails ends the episode (truncated, ``info/converged`` False) and
 costs ``failure_penalty``; a reset whose power flow fails is done straight away and its
 first step costs the penalty. Diagnostics that are not part of the observation sit under
@@ -172,7 +174,8 @@ class FeederEnv(EnvBase):
         )
         A = self._agents
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(*B, *A, OBS_DIM), **f32), info=info, shape=B
+            observation=Unbounded(shape=(*B, *A, OBS_DIM), **f32), info=info,
+            cost=Unbounded(shape=(*B, 1), **f32), shape=B,
         )
         if self.record_seconds:
             self.observation_spec["seconds"] = self._seconds_spec()
@@ -300,6 +303,7 @@ class FeederEnv(EnvBase):
         truncated = (self.sim.t >= cfg.episode_s) | failed
         out = {
             "observation": f(obs, *self._agents, OBS_DIM),
+            "cost": f(stats.cost, 1),  # the constrained-RL channel beside the reward
             "info": {
                 "vo_worst": f(stats.vo_max),
                 "vi_worst": f(stats.vi_max),

@@ -80,7 +80,9 @@ class FeederGymEnv(gymnasium.Env):
 
     @staticmethod
     def _info(td: TensorDict) -> dict:
-        return {k: v.numpy().copy() for k, v in td.get("info").items()}
+        info = {k: v.numpy().copy() for k, v in td.get("info").items()}
+        info["cost"] = float(td.get("cost").reshape(-1)[0])  # node-seconds outside 0.95-1.05 pu
+        return info
 
     def _record(self, obs: np.ndarray, info: dict, *, first: bool) -> None:
         if self.render_mode is None:

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from derbench.der.inverter import ATTACK, DEFEND
 
+V_RANGE_A = (0.95, 1.05)  # ANSI C84.1 range A, service voltage (pu): the safety cost's band
 Q_NORM, Q_FLOOR_KW = 1.5e-3, 10.0  # PyCIGAR's q_avail_nom observation: 1.5e-3 sqrt(|S^2 - max(10, P)^2|)
 
 
@@ -40,6 +41,7 @@ class StepStats:
     attack_active: torch.Tensor
     converged: torch.Tensor
     seconds: torch.Tensor  # seconds simulated in this step
+    cost: torch.Tensor | None = None  # monitored node-seconds outside V_RANGE_A in this step
     per_second: TensorDict | None = None  # [n, step_s] when asked for (see ``run``)
     local: LocalStats | None = None  # deploy="local": what each inverter's node measured
 
@@ -88,7 +90,8 @@ class Readout:
         """Per-phase totals of a per-inverter quantity, injection positive."""
         return -self.phase_split(x)
 
-    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None, local_vo=None) -> StepStats:
+    def _stats(self, vo_max, vi_max, converged, seconds, vo_mean=None, p_ratio=None, local_vo=None,
+               cost=None) -> StepStats:
         snap, bank = self.snap, self.bank
         share_def = bank.share[:, DEFEND]  # [n, 1]
         p_max = snap["p_avail"] * share_def
@@ -114,6 +117,7 @@ class Readout:
             p_att=self._phase_totals(bank.p[:, ATTACK]), q_att=self._phase_totals(bank.q[:, ATTACK]),
             curtail=curtail, q_avail_nom=q_nom, attack_active=self.attack.active(self.t - 1),
             converged=converged, seconds=seconds, local=local,
+            cost=torch.zeros(self.n, dtype=torch.float64, device=self.device) if cost is None else cost,
         )
 
     def observe(self) -> StepStats:

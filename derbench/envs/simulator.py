@@ -29,7 +29,7 @@ from derbench.der.attacks import OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
 from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
 from derbench.envs.config import EnvConfig
-from derbench.envs.readout import LocalStats, Readout, StepStats, _where  # noqa: F401 (re-exported)
+from derbench.envs.readout import V_RANGE_A, LocalStats, Readout, StepStats, _where  # noqa: F401 (re-exported)
 from derbench.envs.scenario import Scenario
 from derbench.envs.start import EpisodeStart
 from derbench.grid.backend import PowerFlowBackend
@@ -246,6 +246,7 @@ class FeederSimulator(EpisodeStart, Readout):
         converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
         done_s = torch.zeros_like(remaining)
         local_sum = None if self.local_vo is None else vo_max.new_zeros(self.n, len(self.local_nodes))
+        cost = torch.zeros_like(vo_max)  # node-seconds outside ANSI C84.1 range A
         kept: list[TensorDict] = []
         for _ in range(int(remaining.max())):
             if self._fused is None:
@@ -305,6 +306,8 @@ class FeederSimulator(EpisodeStart, Readout):
             else:  # in place: the four are this loop's own tensors, read only after it
                 self._fused.accumulate(vo, vo_worst, vi_worst, p_avail, self.bank.share, self.bank.u_p,
                                        self._ratio_coef, vo_max, vi_max, vo_sum, ratio_sum, every)
+            outside = ((v_mon < V_RANGE_A[0]) | (v_mon > V_RANGE_A[1])).sum(-1)
+            cost = _where(every, cost + outside, cost)
             if keep_seconds:
                 kept.append(self.second(solved, active).clone())  # state may change in place later
             if self._fused is None:
@@ -315,7 +318,7 @@ class FeederSimulator(EpisodeStart, Readout):
                 self._fused.advance(active, self.t, done_s)
         per_s = done_s.clamp_min(1).to(torch.float64)
         stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s,
-                            None if local_sum is None else local_sum / per_s.view(-1, 1))
+                            None if local_sum is None else local_sum / per_s.view(-1, 1), cost=cost)
         if keep_seconds:
             if len(kept) < seconds:  # the episode's last step, or rows already done
                 none = torch.zeros(self.n, dtype=torch.bool, device=self.device)

@@ -103,3 +103,17 @@ def test_oscillation_engines_agree_by_statistics(engine):
         gap = abs(d.mean().item())
         print(f"\n{engine} vs opendss, {key}: {a.mean():.4f} vs {b.mean():.4f}, gap {gap:.2e}, 95 % half-width {half:.2e}")
         assert gap <= max(half.item(), 0.01 * abs(b.mean().item())), key
+
+
+def test_the_env_emits_a_safety_cost_beside_the_reward():
+    """``cost``: the step's monitored node-seconds outside ANSI C84.1 range A (0.95-1.05 pu),
+    counted from the per-second voltages."""
+    env, seconds = _episodes("compiled" if COMPILED else "torch", lambda o: torch.full((o.shape[0], 3), 0.1), 2)
+    v, solved = seconds["v"], seconds["solved"]
+    want = (((v < 0.95) | (v > 1.05)).sum(-1) * solved).sum(-1).to(torch.float32)
+    td = env.reset(TensorDict({"scenario_seed": torch.arange(2)}, batch_size=[2]))
+    got = torch.zeros(2)
+    for _ in range(env.cfg.n_steps):
+        td = env.step(td.set("action", torch.full((2, 3), 0.1)))["next"]
+        got += td["cost"].squeeze(-1)
+    assert float(want.sum()) > 0 and torch.equal(got, want)
