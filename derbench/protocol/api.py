@@ -1,0 +1,143 @@
+"""One call scores any agent on a task: :func:`score` (``derbench score`` on the command line).
+
+    import derbench.protocol
+    card = derbench.protocol.score("ieee37-imbalance-v1", "runs/my_run", out="card.json")
+    card["score"]["iqm"], card["score"]["ci"]
+
+It loads the task's split (hash-checked), runs no defence and every run's agent on its
+episodes on the reference engine (``opendss`` unless told otherwise), and returns the
+scorecard (:mod:`derbench.protocol.scorecard`), written to ``out`` when given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+
+from derbench.errors import DerbenchError
+from derbench.protocol.agents import Agent, as_agent
+from derbench.protocol.runner import run_split
+from derbench.protocol.scorecard import (
+    FORMAT,
+    SCHEMA_VERSION,
+    feeder_files,
+    hardware,
+    package_version,
+    save_scorecard,
+    seal,
+    validate,
+)
+from derbench.protocol.scoring import episode_bootstrap_ci, kpis, score_from_values
+from derbench.protocol.splits import load_split
+from derbench.protocol.stats import iqm, stratified_bootstrap_ci
+from derbench.protocol.tasks import get_task
+
+__all__ = ["REFERENCE_ENGINE", "score"]
+
+REFERENCE_ENGINE = "opendss"
+"""The engine scores are computed on by default, so rows stay comparable whatever trained them."""
+METRIC = {
+    "oscillation": "1 - sum_e int vo_worst dt (policy) / the same for no defence, over the scoring window, floor -1",
+    "imbalance": "1 - sum_e int max(vi_worst - 0.01, 0) dt (policy) / the same for no defence, over the "
+                 "scoring window, floor -1",
+}
+
+
+def score(
+    task: str,
+    policy,
+    *,
+    split: str = "test",
+    backend: str = REFERENCE_ENGINE,
+    episodes: int | None = None,
+    out: str | os.PathLike | None = None,
+    device: str = "cpu",
+    bootstrap_seed: int = 0,
+    reps: int = 2000,
+    overrides: dict | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict:
+    """Score ``policy`` (a SPEC string, an :class:`Agent` or a callable; a list of them: one
+    per run, e.g. seeds) on ``task``'s ``split``; returns the sealed scorecard.
+
+    ``episodes``: only the split's first N entries (a smoke run; the card says so).
+    ``overrides``: env fields on every entry (tests only; the card records them and marks the
+    score as not a protocol score)."""
+    t = get_task(task)
+    full = load_split(t, split)
+    sp = full.head(episodes)
+    if out is not None:
+        from derbench.files import check_writable
+
+        check_writable(out)
+    runs = list(policy) if isinstance(policy, list | tuple) else [policy]
+    if not runs:
+        raise DerbenchError("no policy to score")
+    from derbench.envs.config import EnvConfig
+
+    action_max = EnvConfig.from_overrides(**t.env).action_max
+    agents: list[Agent | None] = [as_agent(p, task=t.task, action_max=action_max) for p in runs]
+    for agent in agents:
+        if agent is not None:
+            agent.probe()  # a wrong action shape: one line before any simulation
+    t0 = time.perf_counter()
+    say = log or (lambda _m: None)
+    say(f"{t.id} {sp.name}: {len(sp.entries)} episodes, no defence")
+    base = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
+    results, values = [], []
+    for k, agent in enumerate(agents):
+        say(f"run {k}: {agent.name if agent else 'none'}")
+        ran = run_split(agent, sp, backend=backend, device=device, overrides=overrides, log=log) \
+            if agent is not None else base
+        results.append(score_from_values(ran["episodes"], base["episodes"]))
+        values.append(ran["episodes"])
+    run_scores = [r["score"] for r in results]
+    ci = list(stratified_bootstrap_ci(run_scores, iqm, reps=reps, seed=bootstrap_seed)) if len(runs) > 1 else None
+    per_episode = [
+        {"id": e["id"], "group": e["group"], "none": e["none"],
+         "policy": [r["per_episode"][i]["policy"] for r in results]}
+        for i, e in enumerate(results[0]["per_episode"])
+    ]
+    seeds = [e.scenario.seed for e in sp.entries]
+    protocol = len(sp.entries) == len(full.entries) and not overrides and base["engine"] == REFERENCE_ENGINE
+    card = {
+        "format": FORMAT,
+        "schema_version": SCHEMA_VERSION,
+        "derbench_version": package_version(),
+        "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "protocol_score": protocol,
+        "task": {"id": t.id, "feeder": t.feeder, "attack": t.task, "version": t.version, "env": t.env},
+        "split": {"name": sp.name, "file": sp.file, "sha256": sp.sha256, "episodes": len(sp.entries),
+                  "complete": len(sp.entries) == len(full.entries)},
+        "env_overrides": dict(overrides or {}),
+        "window": base["windows"],
+        "engine": base["engine"],
+        "hardware": hardware(),
+        "feeder_files": feeder_files(t.feeder, t.env.get("regulator")),
+        "seeds": {"env_seed": 0, "scenario_seeds_sha256": hashlib.sha256(json.dumps(seeds).encode()).hexdigest(),
+                  "scenario_seeds": [min(seeds), max(seeds)], "bootstrap": bootstrap_seed, "reps": reps},
+        "agents": [a.description if a is not None else {"spec": "none", "kind": "none"} for a in agents],
+        "score": {
+            "metric": METRIC[t.task],
+            "runs": run_scores,
+            "iqm": iqm(run_scores),
+            "ci": ci,
+            "episode_ci": [episode_bootstrap_ci([p["policy"] for p in r["per_episode"]],
+                                                [p["none"] for p in r["per_episode"]],
+                                                reps=reps, seed=bootstrap_seed) for r in results],
+            "failed": [r["failed"] for r in results],
+            "per_episode": per_episode,
+        },
+        "kpis": {"runs": [kpis(v, base["episodes"]) for v in values], "none": kpis(base["episodes"])},
+        "wall_s": time.perf_counter() - t0,
+    }
+    card = seal(card)
+    validate(card)
+    if out is not None:
+        save_scorecard(card, out)
+    return card
+
