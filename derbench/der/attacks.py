@@ -15,8 +15,8 @@ imbalance attack, when the worst VI has stayed below 0.012 for 40 s, rotates its
 pattern to the next phase (a->b->c), derbench's reading of "re-triggers".
 
 ``fuse=True`` (the env's ``fuse`` option, CPU, no re-arming): the per-second record and the
-launch / stop test run as one C loop (:mod:`derbench.cbuild`); the seconds that launch or
-stop an attack take the eager code (tests/der/test_attacks.py).
+launch / stop test run as one C loop (``derbench/native/src/attack_record.c``); the seconds
+that launch or stop an attack take the eager code (tests/der/test_attacks.py).
 """
 
 from __future__ import annotations
@@ -25,31 +25,10 @@ import ctypes
 
 import torch
 
-from derbench import cbuild
+from derbench import native
 
 KINDS = ("none", "oscillation", "imbalance")
 NONE, OSCILLATION, IMBALANCE = 0, 1, 2
-
-_SOURCE = r"""
-#include <stdint.h>
-/* Record the active rows' voltages in their history slot; whether any active row launches or
-   stops its attack at this second (the eager test, row by row). */
-int attack_record(int64_t n, int64_t n_inv, int64_t window, const int64_t *t, const double *v,
-                  const uint8_t *active, const int64_t *kind, const uint8_t *launched,
-                  const int64_t *start, const int64_t *end, double *v_hist) {
-    int any = 0;
-    for (int64_t r = 0; r < n; r++) {
-        if (!active[r]) continue;
-        int64_t slot = ((t[r] % window) + window) % window;  /* (torch.remainder: never negative) */
-        double *h = v_hist + (r * window + slot) * n_inv;
-        const double *x = v + r * n_inv;
-        for (int64_t k = 0; k < n_inv; k++) h[k] = x[k];
-        int in_window = t[r] >= start[r] && t[r] < end[r];
-        any |= (kind[r] != 0 && !launched[r] && in_window) || (launched[r] && t[r] >= end[r]);
-    }
-    return any;
-}
-"""
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -58,7 +37,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.attack_record.restype = ctypes.c_int
 
 
-_LIBRARY = cbuild.LazyLibrary(_SOURCE, ["-O2", "-shared", "-fPIC"], "the fused attack record", _declare)
+_LIBRARY = native.Library("attack_record", "the fused attack record", _declare)
 
 
 class AttackState:

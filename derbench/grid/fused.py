@@ -9,8 +9,8 @@ code for complex ops, and on a real/imaginary rewrite of the same step each comp
 ~50-80 us of guards and wrappers on a 2-core CPU (as much as the eager ops it replaces; with the
 recompiles on every new batch size the compiled step was 0.6-1.0x the eager one). So the
 elementwise work is written once in C on the complex tensors' interleaved (real, imaginary)
-storage, compiled with the system C compiler at first use (~0.4 s) and called through
-``ctypes``:
+storage (``derbench/native/src/fused_step.c``, built when the package is installed:
+:mod:`derbench.native`) and called through ``ctypes``:
 
 * :meth:`FusedStep.current`: ``J = (A + B/|U| + C/|U|^2) U`` from ``|U|^2`` and the
   coefficient planes (one pass, no temporaries);
@@ -43,138 +43,12 @@ import ctypes
 
 import torch
 
-from derbench import cbuild
+from derbench import native
 
 __all__ = ["FusedStep", "available"]
 
 _COMPLEX = {torch.float64: torch.complex128, torch.float32: torch.complex64}
 
-_SOURCE = r"""
-#include <math.h>
-#include <stdint.h>
-/* 0 when every sel[r] indexes one of the n_set matrices, else -1 (gather_mm reads sel blind) */
-int64_t sel_in_range(int64_t b, const int64_t *sel, int64_t n_set) {
-    for (int64_t r = 0; r < b; r++)
-        if (sel[r] < 0 || sel[r] >= n_set) return -1;
-    return 0;
-}
-#define DEF(T, SUF)                                                                          \
-void current_##SUF(int64_t b, int64_t nb, const T *u, const T *vm2, const T *abc, T *j) {     \
-    for (int64_t r = 0; r < b; r++) {                                                        \
-        const T *a = abc + r * 6 * nb, *ur = u + r * 2 * nb, *v = vm2 + r * nb;              \
-        T *jr = j + r * 2 * nb;                                                              \
-        for (int64_t k = 0; k < nb; k++) {                                                   \
-            T inv = (T)1 / sqrt##SUF(v[k]);                                                  \
-            T g = fma##SUF(fma##SUF(a[4 * nb + k], inv, a[2 * nb + k]), inv, a[k]);          \
-            T s = fma##SUF(fma##SUF(a[5 * nb + k], inv, a[3 * nb + k]), inv, a[nb + k]);     \
-            T x = ur[2 * k], y = ur[2 * k + 1];                                              \
-            jr[2 * k] = g * x - s * y;                                                       \
-            jr[2 * k + 1] = g * y + s * x;                                                   \
-        }                                                                                    \
-    }                                                                                        \
-}                                                                                            \
-int check_##SUF(int64_t b, int64_t nb, const T *nw, const T *u, const T *vm2, const T *prev, \
-                const T *lo2, const T *hi2, T tol2, const T *beta, T *err2, uint8_t *done,   \
-                uint8_t *grow, T *nxt, T *vm2n, uint8_t *stale) {                            \
-    int flags = 0;                                                                           \
-    for (int64_t r = 0; r < b; r++) {                                                        \
-        const T *nr = nw + r * 2 * nb, *ur = u + r * 2 * nb, *v = vm2 + r * nb;              \
-        T m = -INFINITY;                                                                     \
-        for (int64_t k = 0; k < nb; k++) {                                                   \
-            T sr = nr[2 * k] - ur[2 * k], si = nr[2 * k + 1] - ur[2 * k + 1];                \
-            T e = (sr * sr + si * si) / v[k];                                                \
-            if (e > m || e != e) m = (m != m) ? m : e;  /* amax: NaN propagates */           \
-        }                                                                                    \
-        err2[r] = m;                                                                         \
-        done[r] = m <= tol2;                                                                 \
-        grow[r] = m > prev[r];                                                               \
-        flags |= done[r] | (grow[r] << 1);                                                   \
-        const T *x = nr;                                                                     \
-        if (beta != 0) {  /* u + beta step (as addcmul with a complex beta) where beta < 1 */ \
-            T bt = beta[r], *o = nxt + r * 2 * nb;                                           \
-            int damp = bt < (T)1;                                                            \
-            for (int64_t k = 0; k < 2 * nb; k += 2) {                                        \
-                if (damp) {                                                                  \
-                    T sr = nr[k] - ur[k], si = nr[k + 1] - ur[k + 1];                        \
-                    o[k] = ur[k] + (sr * bt - si * (T)0);                                    \
-                    o[k + 1] = ur[k + 1] + (sr * (T)0 + si * bt);                            \
-                } else {                                                                     \
-                    o[k] = nr[k];                                                            \
-                    o[k + 1] = nr[k + 1];                                                    \
-                }                                                                            \
-            }                                                                                \
-            x = o;                                                                           \
-        }                                                                                    \
-        T *w = vm2n + r * nb;                                                                \
-        uint8_t *st = stale + r * nb;                                                        \
-        const T *l = lo2 + r * nb, *h = hi2 + r * nb;                                        \
-        int any = 0;                                                                         \
-        for (int64_t k = 0; k < nb; k++) {                                                   \
-            T q = x[2 * k] * x[2 * k] + x[2 * k + 1] * x[2 * k + 1];                         \
-            w[k] = q;                                                                        \
-            st[k] = (q <= l[k]) | (q > h[k]);                                                \
-            any |= st[k];                                                                    \
-        }                                                                                    \
-        flags |= any << 2;                                                                   \
-    }                                                                                        \
-    return flags;                                                                            \
-}                                                                                            \
-/* out[r] = base[r] + j[r] @ M[sel[r]] (base may be NULL): table [S, nb, 2, nc] (each matrix row \
-   as a real plane then an imaginary plane), j / base / out interleaved complex. The sum runs   \
-   over k = 0..nb-1 in order for every output element, with explicit FMAs, so a row's bits      \
-   depend only on its j, its matrix and its base: not on the other rows or on b. */             \
-void gather_mm_##SUF(int64_t b, int64_t nb, int64_t nc, const T *base, const T *j,              \
-                     const T *table, const int64_t *sel, T *out, T *restrict are,               \
-                     T *restrict aim) {                                                          \
-    for (int64_t r = 0; r < b; r++) {                                                        \
-        const T *m = table + sel[r] * nb * 2 * nc, *jr = j + r * 2 * nb;                     \
-        for (int64_t c = 0; c < nc; c++) { are[c] = (T)0; aim[c] = (T)0; }                   \
-        int64_t k = 0;                                                                       \
-        for (; k + 4 <= nb; k += 4) {  /* four k per pass (the same order per element) */     \
-            const T x0 = jr[2 * k], y0 = jr[2 * k + 1], x1 = jr[2 * k + 2], y1 = jr[2 * k + 3];  \
-            const T x2 = jr[2 * k + 4], y2 = jr[2 * k + 5], x3 = jr[2 * k + 6], y3 = jr[2 * k + 7]; \
-            const T n0 = -y0, n1 = -y1, n2 = -y2, n3 = -y3;                                  \
-            const T *restrict r0 = m + k * 2 * nc, *restrict i0 = r0 + nc;                   \
-            const T *restrict r1 = i0 + nc, *restrict i1 = r1 + nc;                          \
-            const T *restrict r2 = i1 + nc, *restrict i2 = r2 + nc;                          \
-            const T *restrict r3 = i2 + nc, *restrict i3 = r3 + nc;                          \
-            for (int64_t c = 0; c < nc; c++) {                                               \
-                T p = are[c], q = aim[c];                                                    \
-                p = fma##SUF(n0, i0[c], fma##SUF(x0, r0[c], p));                             \
-                q = fma##SUF(y0, r0[c], fma##SUF(x0, i0[c], q));                             \
-                p = fma##SUF(n1, i1[c], fma##SUF(x1, r1[c], p));                             \
-                q = fma##SUF(y1, r1[c], fma##SUF(x1, i1[c], q));                             \
-                p = fma##SUF(n2, i2[c], fma##SUF(x2, r2[c], p));                             \
-                q = fma##SUF(y2, r2[c], fma##SUF(x2, i2[c], q));                             \
-                p = fma##SUF(n3, i3[c], fma##SUF(x3, r3[c], p));                             \
-                q = fma##SUF(y3, r3[c], fma##SUF(x3, i3[c], q));                             \
-                are[c] = p; aim[c] = q;                                                      \
-            }                                                                                \
-        }                                                                                    \
-        for (; k < nb; k++) {                                                                \
-            const T x = jr[2 * k], y = jr[2 * k + 1], ny = -y;                               \
-            const T *restrict mr = m + k * 2 * nc, *restrict mi = mr + nc;                   \
-            for (int64_t c = 0; c < nc; c++) {                                               \
-                are[c] = fma##SUF(ny, mi[c], fma##SUF(x, mr[c], are[c]));                    \
-                aim[c] = fma##SUF(y, mr[c], fma##SUF(x, mi[c], aim[c]));                     \
-            }                                                                                \
-        }                                                                                    \
-        T *o = out + r * 2 * nc;                                                             \
-        if (base != 0) {                                                                     \
-            const T *br = base + r * 2 * nc;                                                 \
-            for (int64_t c = 0; c < nc; c++) {                                               \
-                o[2 * c] = br[2 * c] + are[c];                                               \
-                o[2 * c + 1] = br[2 * c + 1] + aim[c];                                       \
-            }                                                                                \
-        } else {                                                                             \
-            for (int64_t c = 0; c < nc; c++) { o[2 * c] = are[c]; o[2 * c + 1] = aim[c]; }   \
-        }                                                                                    \
-    }                                                                                        \
-}
-DEF(double, )
-DEF(float, f)
-"""
-_FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC"]
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -188,8 +62,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.sel_in_range.argtypes, lib.sel_in_range.restype = [i64, p, i64], i64
 
 
-_LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "TorchBackend(fuse=True)'s fused step", _declare)
-available = cbuild.available
+_LIBRARY = native.Library("fused_step", "TorchBackend(fuse=True)'s fused step", _declare)
+available = _LIBRARY.available
 
 
 class FusedStep:

@@ -14,9 +14,10 @@ written), so the ``axpy`` is plain real vector arithmetic.
 The factors come from :func:`scipy.sparse.linalg.splu` (``Pr A Pc = L U``, ``L`` unit lower
 triangular): ``A x = B`` is ``L y = Pr B`` (forward, row by row over the strictly lower
 part of ``L`` in CSR), ``U z = y`` (backward over the strictly upper part of ``U``, times the
-stored reciprocal of its diagonal) and ``x = Pc z``. The C source is compiled with the system
-C compiler at first use (:mod:`derbench.cbuild`, ``-O3 -march=native``, contractions to
-FMA allowed) and called through ``ctypes``. The results agree with ``SuperLU.solve`` to
+stored reciprocal of its diagonal) and ``x = Pc z``. The C source
+(``derbench/native/src/sparse_lu.c``) is built when the package is installed
+(:mod:`derbench.native`: ``-O3``, contractions to FMA allowed, on x86-64 also an x86-64-v3
+build) and called through ``ctypes``. The results agree with ``SuperLU.solve`` to
 rounding (largest difference per right-hand side < 1e-14 of its largest value on IEEE 8500's
 network; not bit for bit: another order of the operations, FMAs, a reciprocal instead of a
 division). On IEEE 8500 (8 531 unknowns, 58 800 entries in L + U, one core) a 32-row solve took
@@ -30,68 +31,18 @@ import ctypes
 import numpy as np
 import scipy.sparse as sp
 
-from derbench import cbuild
+from derbench import native
 
 __all__ = ["BatchLU", "available"]
 
-_SOURCE = r"""
-#include <stdint.h>
-
-/* z -= a y on one unknown's planes (real zr, zi; ar + i ai times yr + i yi), m values. */
-static inline void axpy(int64_t m, double ar, double ai, const double *restrict yr,
-                        const double *restrict yi, double *restrict zr, double *restrict zi) {
-    for (int64_t c = 0; c < m; c++) {
-        zr[c] -= ar * yr[c] - ai * yi[c];
-        zi[c] -= ar * yi[c] + ai * yr[c];
-    }
-}
-
-/* A x = b for m right-hand sides. b, x: [n][m] interleaved complex (row-major); z: the
-   [n][2][m] workspace; lower (lp, li, lv): the strictly lower part of L in CSR, upper (up,
-   ui, uv): the strictly upper part of U, dinv: 1 / diag(U), all values interleaved complex;
-   row i of Pr b is b[src[i]], and z's row i is x's row dst[i]. */
-void lu_solve(int64_t n, int64_t m, const int64_t *lp, const int64_t *li, const double *lv,
-              const int64_t *up, const int64_t *ui, const double *uv, const double *dinv,
-              const int64_t *src, const int64_t *dst, const double *b, double *z, double *x) {
-    for (int64_t i = 0; i < n; i++) {  /* L y = Pr b */
-        double *restrict zr = z + i * 2 * m, *restrict zi = zr + m;
-        const double *restrict bi = b + src[i] * 2 * m;
-        for (int64_t c = 0; c < m; c++) {
-            zr[c] = bi[2 * c];
-            zi[c] = bi[2 * c + 1];
-        }
-        for (int64_t k = lp[i]; k < lp[i + 1]; k++) {
-            const double *y = z + li[k] * 2 * m;
-            axpy(m, lv[2 * k], lv[2 * k + 1], y, y + m, zr, zi);
-        }
-    }
-    for (int64_t i = n - 1; i >= 0; i--) {  /* U z = y, then x = Pc z */
-        double *restrict zr = z + i * 2 * m, *restrict zi = zr + m;
-        for (int64_t k = up[i]; k < up[i + 1]; k++) {
-            const double *y = z + ui[k] * 2 * m;
-            axpy(m, uv[2 * k], uv[2 * k + 1], y, y + m, zr, zi);
-        }
-        double dr = dinv[2 * i], di = dinv[2 * i + 1];
-        double *restrict xi = x + dst[i] * 2 * m;
-        for (int64_t c = 0; c < m; c++) {
-            double re = zr[c] * dr - zi[c] * di, im = zr[c] * di + zi[c] * dr;
-            zr[c] = re;
-            zi[c] = im;
-            xi[2 * c] = re;
-            xi[2 * c + 1] = im;
-        }
-    }
-}
-"""
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC"]
 
 
 def _declare(lib: ctypes.CDLL) -> None:
     lib.lu_solve.argtypes, lib.lu_solve.restype = [ctypes.c_int64] * 2 + [ctypes.c_void_p] * 12, None
 
 
-_LIBRARY = cbuild.LazyLibrary(_SOURCE, _FLAGS, "the batched sparse LU solve", _declare)
-available = cbuild.available
+_LIBRARY = native.Library("sparse_lu", "the batched sparse LU solve", _declare)
+available = _LIBRARY.available
 
 
 def _csr_part(m: sp.spmatrix, lower: bool):

@@ -124,8 +124,8 @@ class TorchBackend(PowerFlowBackend):
             the CPU for feeders with at least ``SPARSE_MIN_BRANCHES`` load branches and no
             regulator under tap control, dense otherwise.
         fuse: run the elementwise part of every iteration (load currents, step size, damping,
-            region check) as two fused C loops (:mod:`derbench.grid.fused`, built with the
-            system C compiler at first use) instead of ~16 eager ops; CPU only. The same
+            region check) as two fused C loops (:mod:`derbench.grid.fused`, built when the
+            package is installed) instead of ~16 eager ops; CPU only. The same
             iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
             dispatch dominates (small batches), not where the matrix products do. Under tap
             control it also replaces the per-row ``bmm`` products by ``gather_mm`` (a fixed

@@ -5,13 +5,12 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from derbench import cbuild
 from derbench.der import fused
 from derbench.der.inverter import InverterBank
 from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
 from derbench.envs.simulator import FeederSimulator, _where
 
-pytestmark = pytest.mark.skipif(not cbuild.available(), reason="needs a C compiler")
+pytestmark = pytest.mark.skipif(not fused.available(), reason="needs the compiled kernels (installed, or a C compiler)")
 F64 = torch.float64
 
 

@@ -1,0 +1,79 @@
+"""The compiled kernels' libraries: each one's C source under ``src/`` and its compiler flags.
+
+Read by ``setup.py`` (which builds every library at install) and by :mod:`derbench.native`
+(which loads the installed one, or builds a missing one at first use), so both compile the
+same code with the same flags. Standard library only: ``setup.py`` loads this file by its path,
+without torch and without importing derbench.
+
+No ``-march=native``: a library must run on any CPU of its platform. The vectorised ones
+(``v3``) are built twice on x86-64, for the baseline and for x86-64-v3 (AVX2, FMA, ...), and
+the loader picks the latter on a CPU that has it. The x86-64-v3 builds give the bits of the
+``-march=native`` builds they replace (the kernels at 43 branch counts, the fused env's hashes on
+IEEE 13 / 37 / 123, an AVX2 machine). The baseline builds round as written (``-ffp-contract=off``;
+the explicit ``fma`` calls are libm's, correctly rounded), and so do the x86-64-v3 ones with one
+exception that FMA machines had before as well: GCC 12 fuses the scalar tail of
+``fused_step``'s ``current`` (an odd branch count, float64) into one ``vfmaddsub`` despite
+``-ffp-contract=off``, so there the last bit differs between the two builds. ``sparse_lu``
+allows contractions: its results agree with SuperLU's to rounding only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parent / "src"
+
+V3 = "_v3"  # the x86-64-v3 build's name suffix
+V3_FLAGS = ("-march=x86-64-v3",)
+_STRICT = ("-O3", "-ffp-contract=off", "-fno-math-errno")
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A library ``derbench/native/_<name>[_v3]<extension suffix>`` built from ``src/<source>``
+    (and the headers it includes) with ``flags``; ``v3``: also built for x86-64-v3."""
+
+    name: str
+    source: str
+    flags: tuple[str, ...]
+    v3: bool
+
+
+LIBRARIES = {spec.name: spec for spec in (
+    Spec("fused_second", "fused_second.c", _STRICT, True),  # derbench.der.fused
+    Spec("fused_step", "fused_step.c", _STRICT, True),  # derbench.grid.fused
+    Spec("fused_solve", "fused_solve.c", _STRICT, True),  # derbench.grid.fused_solve
+    Spec("sparse_lu", "sparse_lu.c", ("-O3", "-fno-math-errno"), True),  # derbench.grid.sparse_solve
+    Spec("tap_control", "tap_control.c", ("-O2", "-ffp-contract=off"), False),  # derbench.grid.regulator
+    Spec("attack_record", "attack_record.c", ("-O2",), False),  # derbench.der.attacks
+)}
+
+
+def is_x86_64(machine: str) -> bool:
+    return machine.lower() in ("x86_64", "amd64")
+
+
+def variants(spec: Spec, machine: str) -> list[tuple[str, tuple[str, ...]]]:
+    """The builds of ``spec`` on ``machine`` (``platform.machine()``): ``(name suffix, flags)``,
+    the x86-64-v3 one first where there is one."""
+    builds = [("", spec.flags)]
+    if spec.v3 and is_x86_64(machine):
+        builds.insert(0, (V3, spec.flags + V3_FLAGS))
+    return builds
+
+
+def source_files(spec: Spec, src: Path = SRC) -> list[Path]:
+    """The files a build of ``spec`` reads: its source and every header beside it."""
+    return [src / spec.source, *sorted(src.glob("*.h"))]
+
+
+def source_key(spec: Spec, flags: tuple[str, ...], src: Path = SRC) -> str:
+    """A hash of the library's name, ``flags`` and source files (names and contents)."""
+    h = hashlib.sha256(f"{spec.name}\0{' '.join(flags)}\0".encode())
+    for path in source_files(spec, src):
+        h.update(f"{path.name}\0".encode())
+        h.update(path.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
