@@ -45,12 +45,12 @@ import numpy as np
 import torch
 
 from derbench.grid.backend import PowerFlowBackend
-from derbench.grid.damping import Damping
 from derbench.grid.feeder import Feeder
+from derbench.grid.fixed_point import FixedPoint
 from derbench.grid.fused import FusedStep
 from derbench.grid.fused_solve import FusedSolve
 from derbench.grid.loadmodels import LoadModels
-from derbench.grid.sparse_solve import BatchLU
+from derbench.grid.network import Network
 from derbench.grid.ybus import NetworkExtractor, reduce_network, reference_admittances, tap_update
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -59,53 +59,7 @@ SOLVERS = ("auto", "dense", "sparse")
 SPARSE_MIN_BRANCHES = 500  # "auto" factorises feeders with at least this many load branches
 
 
-class _Network:
-    """The default tap setting's branch-space model on the backend's device.
-
-    Dense: ``-Zb^T`` and ``X^T`` as matrices. Sparse: the factors of ``Y`` (with the reference
-    branch admittances folded in) and the sparse ``D``; every product ``Zb J`` and ``X J`` is
-    then one pair of triangular solves for all rows (SciPy's SuperLU, on the CPU; with
-    ``batch_solve``, the same factors solved by :class:`derbench.grid.sparse_solve.BatchLU`,
-    row-major: the rows of every unknown side by side)."""
-
-    def __init__(self, reduced, loads, *, device, cdtype, batch_solve: bool = False):
-        c = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).to(cdtype).contiguous()  # noqa: E731
-        self.reduced = reduced
-        self.v0_64 = torch.as_tensor(reduced.v0, dtype=torch.complex128, device=device)
-        self.u0 = c(reduced.u0)
-        self.sparse = reduced.lu is not None
-        # The tap corrections stay in complex128: K holds the regulators' large admittances and
-        # P K Q J is a small difference of large terms that complex64 would blur.
-        c128 = lambda x: torch.as_tensor(x, dtype=torch.complex128, device=device).contiguous()  # noqa: E731
-        self.p_t, self.zs_t = c128(reduced.p.T), c128(reduced.zs.T)
-        if not self.sparse:
-            self.neg_zbt = c(-reduced.zb.T)  # U = U0 + J @ neg_zbt (row vectors)
-            self.xt = c(reduced.xt)  # V = V0 - J @ xt
-            self.q_t = c128(reduced.q.T)
-            self.y_ref = None
-            return
-        self.d = loads.incidence(len(reduced.v0))  # csr [Nb, n]
-        self.nodes = reduced.nodes
-        self.y_ref = None if reduced.y_ref is None else c(reduced.y_ref)
-        self.batch_lu = BatchLU(reduced.lu) if batch_solve else None
-
-    def solve(self, j: torch.Tensor) -> np.ndarray:
-        """``X J`` (sparse): ``[b, Nb]`` branch currents -> node voltage drops ``[n, b]``
-        (complex128; SuperLU: column per row, ``.T`` is row-major; ``batch_lu``: row-major,
-        ``.T`` is column per row)."""
-        rhs = self.d.T @ j.detach().to(torch.complex128).numpy().T
-        return self.reduced.lu.solve(rhs) if self.batch_lu is None else self.batch_lu.solve(rhs)
-
-    def branch_drops(self, x: np.ndarray, dtype) -> torch.Tensor:
-        """``D x``: node values ``[n, b]`` -> branch values ``[b, Nb]``."""
-        return torch.from_numpy(self.d @ x).T.to(dtype)
-
-    def at_nodes(self, x: np.ndarray) -> torch.Tensor:
-        """``x`` at the regulators' terminal nodes, ``[b, m]`` (``Q J`` when ``x = X J``)."""
-        return torch.from_numpy(x[self.nodes]).T
-
-
-class TorchBackend(PowerFlowBackend):
+class TorchBackend(FixedPoint, PowerFlowBackend):
     """``n`` scenarios of ``feeder`` solved together (see the module docstring).
 
     Args:
@@ -194,7 +148,7 @@ class TorchBackend(PowerFlowBackend):
             kvar = np.concatenate([feeder.load_kvar, np.zeros(feeder.n_inverters)])
             y_ref = reference_admittances(loads, kw, kvar)
         reduced = reduce_network(y, v0, loads, ex.regulator_nodes, dense=solver == "dense", y_ref=y_ref)
-        self._net = _Network(reduced, loads, device=dev, cdtype=self.cdtype, batch_solve=fuse and solver == "sparse")
+        self._net = Network(reduced, loads, device=dev, cdtype=self.cdtype, batch_solve=fuse and solver == "sparse")
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
         # Tap control: one exact network per setting, and each row's copy of its matrices.
@@ -244,12 +198,12 @@ class TorchBackend(PowerFlowBackend):
                 self._updates[taps] = (c(up.k.T), c(up.u0).to(self.cdtype), c(up.v0))
         return self._updates[taps]
 
-    def _network(self, taps: tuple[int, ...]) -> _Network:
+    def _network(self, taps: tuple[int, ...]) -> Network:
         """The exact network of a tap setting (tap control; cached)."""
         if taps not in self._nets:
             y, v0 = self._extractor.network(taps)
             reduced = reduce_network(y, v0, self.loads, self._extractor.regulator_nodes)
-            self._nets[taps] = net = _Network(reduced, self.loads, device=self.device, cdtype=self.cdtype)
+            self._nets[taps] = net = Network(reduced, self.loads, device=self.device, cdtype=self.cdtype)
             if self._slots is not None:  # (fused: the new setting joins the tables)
                 self._slots[taps] = len(self._slots)
                 self._zbt_table = torch.cat([self._zbt_table, FusedStep.table([net.neg_zbt])])
@@ -357,174 +311,3 @@ class TorchBackend(PowerFlowBackend):
             self._tables[good], self._lo[good], self._hi[good] = tables[ok], lo[ok], hi[ok]
         converged[self._arange[~ok] if whole else rows[~ok]] = False
         return self._v, converged, all_ok  # (never written in place afterwards)
-
-    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None, sel=None):
-        """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
-        ``w``, starting with the coefficient ``tables`` valid for ``|u|`` in ``(lo, hi]``;
-        ``u0``: no-load branch voltages (``[Nb]``, or ``[b, Nb]`` with per-row taps), ``k_t``:
-        the per-row tap corrections (``[b, m, m]``) or None, ``zbt``: per-row ``-Zb^T``
-        (``[b, Nb, Nb]``, tap control) or None for the shared network, ``sel``: per-row
-        indices into the fused tables of ``-Zb^T`` (tap control, ``fuse=True``) or None.
-
-        Every iterate is checked against its rows' validity intervals; where a load changed
-        region, that row's tables are re-read at the new iterate before the next step, so each
-        step is taken with the exact load models of its starting point. A row whose step grows
-        twice in a row (the map is not contracting there, e.g. heavily loaded feeders whose
-        loads have turned into impedances below ``vminpu``) or whose loads keep changing
-        region is damped, ``U <- U + beta (G(U) - U)``: ``beta`` is halved, down to 1/8, and
-        doubled back after ``UNDAMP_AFTER`` shrinking steps in a row (:mod:`derbench.grid.damping`).
-
-        Returns ``(converged, U, J, changed)`` per row: the accepted iterate and the branch
-        currents it was computed from (both valid where converged); ``tables``, ``lo``, ``hi``
-        are updated in place where a load changed region (``changed``: whether any did).
-        """
-        net, tol2 = self._net, self.tolerance**2
-        kern = self._fused
-        b = u.shape[0]
-        # Per-row iteration state, compacted together when rows leave.
-        st = {"u": u, "w": w, "tables": tables, "lo": lo, "hi": hi, "abc": self.models.coefficients(tables, w),
-              "lo2": lo * lo.abs(), "hi2": hi * hi}  # (lo |lo| keeps lo's sign: -1 stays below 0)
-        if u0.dim() == 2:
-            st["u0"] = u0
-        if k_t is not None:
-            st["k_t"] = k_t
-        if zbt is not None:
-            st["zbt"] = zbt
-        if sel is not None:
-            st["sel"] = sel
-        idx = None  # the rows still iterating once some have left (None: all of them)
-        acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
-        prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
-        damp = Damping(b, self.dtype, self.device, per_branch=net.sparse)
-        vm2 = (u * u.conj()).real
-        stale = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])
-        changed = bool(stale.any())
-        if changed:  # (a row that failed last time keeps tables of another iterate)
-            self._refresh(st, stale, vm2)
-        it = 0
-        while it < self.max_iterations:
-            it += 1
-            u, abc = st["u"], st["abc"]
-            if kern is not None:
-                j = kern.current(u, vm2, abc)
-            else:
-                inv = torch.rsqrt(vm2).unsqueeze(1)  # [b, 1, Nb]
-                y = torch.addcmul(abc[:, 0], torch.addcmul(abc[:, 1], abc[:, 2], inv), inv)
-                j = torch.complex(y[:, 0], y[:, 1]) * u
-            if net.sparse:  # U0 - D Z D^T J by one solve; Q J = (Z D^T J)[N]
-                if net.y_ref is not None:
-                    j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
-                x = net.solve(j)
-                new = st.get("u0", net.u0) - net.branch_drops(x, u.dtype)
-            elif sel is not None:  # per-row setting, one fixed-order sum per row (fused)
-                new = kern.gather_mm(j, self._zbt_table, st["sel"], st["u0"])
-            elif zbt is None:
-                new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
-            else:
-                new = st["u0"] + torch.bmm(j.unsqueeze(1), st["zbt"]).squeeze(1)
-            if k_t is not None:  # + P K Q J, row-wise
-                qj = net.at_nodes(x) if net.sparse else self._qj(j)
-                new = new + self._tap_term(qj, st["k_t"], net.p_t).to(new.dtype)
-            if kern is not None:
-                err2, done, grow, nxt, vm2, stale_at, (any_done, any_grow, any_stale) = kern.check(
-                    new, u, vm2, prev, st["lo2"], st["hi2"], tol2, damp.beta)
-            else:
-                step = new - u
-                err2 = ((step * step.conj()).real / vm2).amax(dim=-1)
-                done, grow = err2 <= tol2, err2 > prev
-                nxt = new if damp.beta is None else damp.mix(u, step, new)
-                vm2 = (nxt * nxt.conj()).real
-                stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
-                any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
-            prev = err2
-            st["u"] = nxt
-            stale = None
-            if any_stale:  # new regions: new tables at the new iterate; not a growth sign
-                self._refresh(st, stale_at, vm2)
-                stale = stale_at.any(-1)
-                prev = torch.where(stale, torch.inf, prev)
-                changed = True
-                if any_grow:
-                    grow = grow & ~stale
-            damp.update(grow if any_grow else None, stale, stale_at if any_stale else None)
-            if not any_done:
-                if it % 8 == 0 and not bool(torch.isfinite(err2).any()):
-                    break  # every row diverged
-                continue
-            # Accepted rows keep their first accepted iterate: a row that goes on iterating
-            # while others finish must not depend on how long they take.
-            if acc is None:
-                acc = [done, new, j]
-            else:
-                first = (done & ~acc[0])[:, None]
-                acc = [acc[0] | done, torch.where(first, new, acc[1]), torch.where(first, j, acc[2])]
-            finished = acc[0] | ~torch.isfinite(err2)
-            n_fin, n_rows = int(finished.sum()), finished.numel()
-            if n_fin == n_rows:
-                break
-            if n_rows < 64 or n_fin < n_rows // 2:
-                continue  # keep iterating everyone until half of a large batch can leave
-            # Compaction: finished rows leave the batch.
-            if out is None:
-                out = [torch.zeros(b, dtype=torch.bool, device=self.device), torch.zeros_like(new), torch.zeros_like(j)]
-                idx = torch.arange(b, device=self.device)
-            self._scatter(out, idx, acc, finished)
-            if changed and st["tables"] is not tables:
-                tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
-            keep = ~finished
-            idx, prev, vm2 = idx[keep], prev[keep], vm2[keep]
-            acc = [x[keep] for x in acc]
-            damp.keep(keep)
-            st = {k: v[keep] for k, v in st.items()}
-        self.iterations = it
-        if acc is None:  # nobody converged
-            acc = [torch.zeros(len(st["u"]), dtype=torch.bool, device=self.device), st["u"], j]
-        if out is None:
-            return acc[0], acc[1], acc[2], changed
-        self._scatter(out, idx, acc, acc[0])
-        if changed and st["tables"] is not tables:
-            tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
-        return out[0], out[1], out[2], changed
-
-    def _drop(self, j, k_t, xt, sel) -> torch.Tensor:
-        """The node-voltage drops ``X J`` (``[b, n]``) of the branch currents ``j`` (the
-        arguments as :meth:`_iterate`'s, ``xt`` the per-row ``X^T`` or None)."""
-        net = self._net
-        if net.sparse:
-            x = net.solve(j)
-            drop = torch.from_numpy(x).T.contiguous()  # (a copy only after BatchLU's row-major solve)
-            if k_t is not None:
-                drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
-            return drop
-        if sel is not None:
-            return self._fused.gather_mm(j, self._xt_table, sel)
-        drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
-        if k_t is not None:
-            drop = drop - self._tap_term(self._qj(j), k_t, net.zs_t).to(drop.dtype)
-        return drop
-
-    @staticmethod
-    def _scatter(out, idx, acc, rows) -> None:
-        """Write the accepted values of the local ``rows`` into the batch-wide ``out``."""
-        hit = idx[rows]
-        out[0][hit] = acc[0][rows]
-        out[1][hit], out[2][hit] = acc[1][rows], acc[2][rows]
-
-    def _qj(self, j):
-        """``Q J`` per row (dense), in complex128 (see ``_Network``)."""
-        return j.to(torch.complex128) @ self._net.q_t
-
-    @staticmethod
-    def _tap_term(qj, k_t, right):
-        """``((Q J)^T K^T) right`` per row, in complex128 (see ``_Network``)."""
-        return torch.bmm(qj.unsqueeze(1), k_t).squeeze(1) @ right
-
-    def _refresh(self, st, stale, vm2) -> None:
-        """Re-read the tables (and coefficients) of the ``stale`` (scenario, branch) entries at
-        the magnitudes ``vm2``."""
-        r, br = stale.nonzero().unbind(1)
-        t_new, lo_new, hi_new = self.models.branch_tables(vm2[r, br].sqrt(), br)
-        st["tables"][r, :, :, :, br] = t_new
-        st["lo"][r, br], st["hi"][r, br] = lo_new, hi_new
-        st["lo2"][r, br], st["hi2"][r, br] = lo_new * lo_new.abs(), hi_new * hi_new
-        st["abc"][r, :, :, br] = self.models.coefficients(t_new, st["w"][r, :, :, br])
