@@ -20,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 import opendssdirect
 
-from derbench.grid.manifest import Manifest, load_manifest
+from derbench.grid.manifest import Manifest, feeder_name, load_manifest
 from derbench.grid.topology import nearest_nodes
 
 PHASE_INDEX = {"a": 0, "b": 1, "c": 2, "abc": 3}
@@ -351,6 +351,7 @@ class Feeder:
 def load_feeder(name: str, regulator: str | None = None) -> Feeder:
     """The feeder called ``name`` (or a manifest path), compiled once per process;
     ``regulator``: "control" or "fixed" (:meth:`Manifest.with_regulator`), None the manifest's."""
+    name = feeder_name(name)  # any case: one compiled feeder for "IEEE37" and "ieee37"
     manifest = load_manifest(name)
     return _feeder(name, manifest.with_regulator(regulator).regulator)
 

@@ -13,15 +13,69 @@ from __future__ import annotations
 import os
 import tomllib
 from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 
 PHASES = ("a", "b", "c", "abc")
 
 
 def feeders_dir() -> Path:
-    """The folder holding the feeder data (``$DERBENCH_FEEDERS`` or the checkout's ``feeders/``)."""
+    """The folder holding the feeder data: ``$DERBENCH_FEEDERS`` when set, else the installed
+    package ``derbench.feeders`` (the repository's top-level ``feeders/``, mapped into the
+    package by pyproject.toml), as a real folder: OpenDSS reads the DSS files by path."""
     env = os.environ.get("DERBENCH_FEEDERS")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "feeders"
+    if env:
+        return Path(env)
+    return _package_feeders()
+
+
+@lru_cache(maxsize=1)
+def _package_feeders() -> Path:
+    try:
+        root = resources.files("derbench.feeders")
+    except ModuleNotFoundError:  # a source tree on sys.path without an install: the checkout's
+        return Path(__file__).resolve().parents[2] / "feeders"
+    if isinstance(root, Path):  # an installed (or editable) package on the filesystem
+        return root
+    return _extracted(root)  # a zip or other loader: copied once to a temporary folder
+
+
+def _extracted(root: Traversable) -> Path:
+    """Copy a non-filesystem package tree to a temporary folder removed at exit (Python 3.11's
+    ``importlib.resources.as_file`` takes files only, and the DSS files redirect to each other)."""
+    import atexit
+    import shutil
+    import tempfile
+
+    out = Path(tempfile.mkdtemp(prefix="derbench-feeders-"))
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
+
+    def copy(node: Traversable, dest: Path) -> None:
+        for child in node.iterdir():
+            if child.is_dir():
+                (dest / child.name).mkdir()
+                copy(child, dest / child.name)
+            else:
+                (dest / child.name).write_bytes(child.read_bytes())
+
+    copy(root, out)
+    return out
+
+
+def feeder_name(name: str) -> str:
+    """The feeder ``name`` as its manifest is called, matched case-insensitively
+    (``"IEEE37"`` -> ``"ieee37"``); a manifest path or an unknown name is returned unchanged
+    (:func:`load_manifest` names the choices). The one place feeder names are normalised."""
+    text = str(name)
+    if text.endswith(".toml") or os.sep in text:
+        return text
+    known = available_feeders()
+    if text in known:
+        return text
+    folded = {k.casefold(): k for k in known}
+    return folded.get(text.casefold(), text)
 
 
 @dataclass(frozen=True)
@@ -128,7 +182,7 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
     """Read and check a manifest by feeder name (``"ieee37"``) or path to a ``.toml`` file."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
-        path = feeders_dir() / f"{name_or_path}.toml"
+        path = feeders_dir() / f"{feeder_name(name_or_path)}.toml"
         if not path.exists():
             raise ValueError(
                 f"unknown feeder {str(name_or_path)!r}; available: {', '.join(available_feeders())}"
