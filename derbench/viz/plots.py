@@ -1,4 +1,4 @@
-"""Static figures with matplotlib (an optional extra: ``pip install derbench[plot]``), headless.
+"""Static figures with matplotlib (a dependency of derbench, imported on first use), headless.
 
 * :func:`plot_episode`: the paper's 4-panel episode figure (Figs. 6-9): phase voltages at the
   worst bus, the largest VI (imbalance task) or VO (oscillation task), the agent's offsets per
@@ -39,7 +39,7 @@ def _pyplot():
         import matplotlib
     except ModuleNotFoundError:
         raise ModuleNotFoundError(
-            "the plot commands need matplotlib: pip install 'derbench[plot]' (or matplotlib>=3.8)"
+            "the plot commands need matplotlib, a dependency of derbench: pip install 'matplotlib>=3.8'"
         ) from None
     matplotlib.use("Agg", force=True)  # headless: never a display
     import matplotlib.pyplot as plt
