@@ -63,7 +63,8 @@ def test_an_edited_card_and_another_schema_version_are_refused(card, tmp_path):
 
 def test_cli_scores_and_checks(tmp_path, capsys):
     out = tmp_path / "c.json"
-    rc = main(["score", "--task", "ieee13-oscillation-v1", "--policy", "derbench.rollout:zero_policy",
+    # no defence as the agent: one run of one 700 s episode (the agents' kinds are tested elsewhere)
+    rc = main(["score", "--task", "ieee13-oscillation-v1", "--policy", "none",
                "--episodes", "1", "--backend", "torch", "--out", str(out), "--reps", "50"])
     text = capsys.readouterr().out
     assert rc == 0 and "score 0.000" in text and "not a protocol score" in text
