@@ -23,6 +23,7 @@ __all__ = [
     "atomic_write",
     "check_writable",
     "clean_stale_temps",
+    "file_in_the_way",
     "pid_alive",
     "temp_path",
     "write_json_atomic",
@@ -117,11 +118,26 @@ def clean_stale_temps(folder: str | os.PathLike, *, owned: bool = False) -> list
     return removed
 
 
+def file_in_the_way(folder: str | os.PathLike) -> Path | None:
+    """The nearest existing ancestor of ``folder`` (itself included) when it is not a folder:
+    the file that stops ``folder`` from being created (``mkdir`` says only "File exists" or
+    "Not a directory"); None when there is none."""
+    path = Path(folder)
+    for candidate in (path, *path.parents):
+        if candidate.exists() or candidate.is_symlink():
+            return None if candidate.is_dir() else candidate
+    return None
+
+
 def check_writable(path: str | os.PathLike) -> Path:
-    """Create the parent folder and probe it; a PermissionError names the path."""
+    """Create the parent folder and probe it; a PermissionError names the path (and the file
+    that is in the way, when a parent is a regular file)."""
     path = Path(path)
     if path.is_dir():
         raise PermissionError(f"cannot write {path}: it is a directory")
+    blocker = file_in_the_way(path.parent)
+    if blocker is not None:
+        raise PermissionError(f"cannot write {path}: {blocker} is a file, not a folder")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         probe = temp_path(path)

@@ -32,7 +32,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from derbench.errors import DerbenchError
-from derbench.files import clean_stale_temps, pid_alive
+from derbench.files import clean_stale_temps, file_in_the_way, pid_alive
 
 __all__ = [
     "LOCK_NAME",
@@ -57,8 +57,11 @@ _HELD: dict[str, list] = {}
 def prepare_folder(folder: str | os.PathLike, *, option: str = "--out") -> Path:
     """``folder`` as a Path, created if needed; a file or an unwritable parent is one error line."""
     folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
+    blocker = file_in_the_way(folder)
+    if blocker == folder:
         raise DerbenchError(f"{option} {folder} is a file, not a folder")
+    if blocker is not None:
+        raise DerbenchError(f"{option} {folder}: cannot create the folder: {blocker} is a file, not a folder")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:

@@ -36,7 +36,6 @@ def test_evaluate_runs_the_fixed_tap_variant_on_request(tmp_path):
 @pytest.mark.parametrize(
     "args, match",
     [
-        (["--feeder", "ieee99"], "unknown feeder"),
         (["--attack", "0.9"], "must be in"),
         (["--policy", "/no/such/run"], "does not exist"),
     ],
@@ -45,6 +44,13 @@ def test_evaluate_bad_input_is_one_clear_line(args, match, capsys):
     assert main(["evaluate", "--episodes", "1", *args]) == 2
     err = capsys.readouterr().err
     assert match in err and "Traceback" not in err
+
+
+def test_an_unknown_feeder_is_refused_by_the_parser_in_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "--episodes", "1", "--feeder", "ieee99"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "unknown feeder 'ieee99'; available:" in err and err.count("\n") == 1
 
 
 def test_unwritable_output_fails_before_the_work(tmp_path, capsys):

@@ -15,6 +15,7 @@ from derbench.envs.config import EnvConfig
 from derbench.envs.engine import from_fuse, resolve
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
+from derbench.grid.manifest import feeder_name
 from derbench.typed import check_ranges, coerce_value, did_you_mean
 
 __all__ = [
@@ -79,6 +80,7 @@ class TrainConfig:
                 raise DerbenchError(f"env.fuse: {err}") from None
             object.__setattr__(self, "env", env)
         _check_types(self)
+        object.__setattr__(self, "feeder", feeder_name(self.feeder))  # any case: "IEEE37" -> "ieee37"
         object.__setattr__(self, "env", _checked_env(self.env))
         if self.task not in TASKS:
             raise DerbenchError(f"unknown task {self.task!r}: expected one of {TASKS}")

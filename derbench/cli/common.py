@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
 import sys
 from collections.abc import Callable
@@ -19,8 +20,47 @@ from derbench.errors import DerbenchError
 EPISODES_MAX = 100_000
 
 
+_ROLE = re.compile(r":[a-z]+:`~?([^`<]+?)(?: <[^`]*>)?`")  # :func:`x`, :mod:`~a.b` -> x, a.b
+_LITERAL = re.compile(r"``([^`]+)``")
+
+
+def plain_text(text: str) -> str:
+    """A docstring's reStructuredText markup dropped, for ``--help``: ``:func:`x``` and
+    ````x```` become ``x``."""
+    return _LITERAL.sub(r"\1", _ROLE.sub(r"\1", text))
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written (line breaks kept, reStructuredText markup dropped); every
+    option's help ends with its default, unless its text already says it (or that the option
+    is required) or the option is a flag."""
+
+    def _fill_text(self, text, width, indent):
+        return super()._fill_text(plain_text(text), width, indent)
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or action.nargs == 0 or action.required
+                or action.default is argparse.SUPPRESS
+                or "default" in text.lower() or "required" in text.lower()):
+            return text
+        value = action.default
+        if value is None:
+            shown = "none"
+        elif isinstance(value, list | tuple):
+            shown = " ".join(map(str, value)) or "none"
+        else:
+            shown = str(value)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line on stderr, like derbench's own errors."""
+    """An ArgumentParser whose errors are one line on stderr, like derbench's own errors, and
+    whose help shows every option's default (:class:`HelpFormatter`; its sub-commands' too)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -43,6 +83,18 @@ def int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
     return parse
 
 
+def feeder_arg(text: str) -> str:
+    """An argparse type: a feeder name, any case (``IEEE37`` -> ``ieee37``), or a manifest path."""
+    from derbench.grid.manifest import available_feeders, feeder_name
+
+    name = feeder_name(text)
+    if not name.endswith(".toml") and name not in available_feeders():
+        raise argparse.ArgumentTypeError(
+            f"unknown feeder {text!r}; available: {', '.join(available_feeders())}")
+    return name
+
+
+feeder_arg.__name__ = "feeder"
 seed_arg = int_in(0, SEED_MAX)
 positive_int = int_in(1)
 episodes_arg = int_in(1, EPISODES_MAX)
@@ -88,12 +140,15 @@ def set_torch_threads() -> int:
 
 def add_env_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by the commands that run episodes."""
-    p.add_argument("--feeder", default="ieee37", help="feeder name (default: ieee37)")
-    p.add_argument("--task", default="imbalance", choices=(*TASKS, "none"))
+    p.add_argument("--feeder", type=feeder_arg, default="ieee37",
+                   help="feeder name, any case (ieee13, ieee37, ieee123, ieee8500) or a manifest .toml")
+    p.add_argument("--task", default="imbalance", choices=(*TASKS, "none"),
+                   help="the attack of the episodes ('none': no attack)")
     p.add_argument("--attack", type=float, default=None, metavar="P",
                    help="compromised share in [0, 0.5] (default: the evaluation set's 10-40 %%)")
     p.add_argument("--policy", default="none",
-                   help="'none' (default curves) or a trained policy file / run directory")
+                   help="'none' (no defence: the inverters' own curves) or a trained policy file / "
+                        "run directory")
     p.add_argument("--seed", type=seed_arg, default=0, help=f"seed, 0..{SEED_MAX} (default 0)")
     p.add_argument("--backend", default="auto", choices=CHOICES, metavar="ENGINE",
                    help="simulation engine: 'auto' (default: the fastest present, 'compiled' on the "
@@ -138,7 +193,8 @@ def add_ray_arguments(p: argparse.ArgumentParser, *, what: str, units: str = "th
     p.add_argument(
         "--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
         help=f"run {what} on a Ray cluster: HOST:PORT of its head, or no address for a private "
-             "cluster on this machine (needs pip install 'derbench[ray]'; docs/scale-out.md)",
+             "cluster on this machine (needs pip install 'derbench[ray]'; the project's "
+             "docs/scale-out.md)",
     )
     p.add_argument("--workers", type=positive_int, default=None, metavar="K",
                    help=f"with --ray: number of Ray workers (default: this machine's CPUs, "

@@ -11,12 +11,11 @@ Everything lands in ``OUT`` (default ``demo/``): ``run/`` (the training run), ``
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
 from derbench.algos.config import TASKS
-from derbench.cli.common import positive_int, seed_arg
+from derbench.cli.common import feeder_arg, positive_int, seed_arg
 from derbench.files import check_writable, write_json_atomic
 
 DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
@@ -24,19 +23,19 @@ DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="train Adam-ARS briefly on IEEE 37 and compare it with no defence",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="oscillation", choices=TASKS)
-    p.add_argument("--feeder", default="ieee37")
+                       description=__doc__)
+    p.add_argument("--task", default="oscillation", choices=TASKS, help="the attack to defend against")
+    p.add_argument("--feeder", type=feeder_arg, default="ieee37", help="feeder name, any case")
     p.add_argument("--epochs", type=positive_int, default=None,
                    help=f"training epochs (default {DEFAULT_EPOCHS['oscillation']} for oscillation, "
                         f"{DEFAULT_EPOCHS['imbalance']} for imbalance)")
     p.add_argument("--seed", type=seed_arg, default=0, help="training seed")
     p.add_argument("--eval-seed", type=seed_arg, default=1000, help="evaluation seed (not used in training)")
     p.add_argument("--attack", type=float, default=0.3, help="attacked share of the recorded episode")
-    p.add_argument("--out", type=Path, default=Path("demo"))
+    p.add_argument("--out", type=Path, default=Path("demo"), help="output folder")
     p.add_argument("--force", action="store_true",
                    help="retrain OUT/run when it holds results of another kind; take over a stale lock")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 

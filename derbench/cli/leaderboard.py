@@ -10,7 +10,7 @@ the oscillation and imbalance tasks, one run per seed ``0..K-1`` under ``DIR/run
 evaluates every final policy and the no-defence baseline on the fixed 8-scenario evaluation
 set, and writes ``DIR/leaderboard.md``, ``DIR/leaderboard.csv`` (one row per algorithm and
 task) and ``DIR/runs.csv`` (one row per run). Running it again reuses finished runs and
-resumes interrupted ones. The columns are defined in ``docs/leaderboard.md``.
+resumes interrupted ones. The columns are defined in the project's ``docs/leaderboard.md``.
 
 DIR and every run folder are locked while in use (``derbench.lock``); ``--force`` takes over
 a stale lock left by a killed leaderboard and retrains a run folder it cannot reuse.
@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from derbench.cli.common import add_ray_arguments, ray_settings, seed_arg
+from derbench.cli.common import add_ray_arguments, feeder_arg, ray_settings, seed_arg
 from derbench.envs.engine import CHOICES
 
 
@@ -39,9 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "leaderboard",
         help="train every algorithm on every task and write a leaderboard table",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--feeder", default="ieee37", help="feeder name (default ieee37)")
+    p.add_argument("--feeder", type=feeder_arg, default="ieee37", help="feeder name, any case")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="small",
                    help="training budget: " + "; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()))
     p.add_argument("--seeds", type=int, default=3, metavar="K", help="seeds 0..K-1 per algorithm and task (default 3)")
@@ -50,15 +49,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
     p.add_argument("--eval-seed", type=seed_arg, default=EVAL_SEED,
                    help=f"evaluate() seed of the final evaluations (default {EVAL_SEED})")
-    p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm)")
+    p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm; default: the budget's)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a config field of every run (repeatable)")
+                   help="override a config field of every run (repeatable; default: none)")
     p.add_argument("--backend", choices=CHOICES, default="auto", metavar="ENGINE",
                    help="engine of the training runs: 'auto' (default: the fastest present), 'compiled', "
                         "'torch' or 'opendss'; every score is computed on the reference engine, 'opendss'")
     p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="named configuration: the paper's hyperparameters, or derbench's "
-                        "(derbench/configs/derbench.toml on top of them); one --out per configuration")
+                        "(derbench/configs/derbench.toml in the package, on top of them); one --out per "
+                        "configuration")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")

@@ -15,29 +15,37 @@ from derbench.cli.common import add_env_arguments
 
 
 def register(sub) -> None:
-    p = sub.add_parser("plot", help="write PNG figures of an episode or of training runs")
+    p = sub.add_parser("plot", help="write PNG figures of an episode or of training runs",
+                       description=__doc__)
     kinds = p.add_subparsers(dest="figure", required=True, metavar="FIGURE")
 
-    e = kinds.add_parser("episode", help="the paper's 4-panel episode figure (policies side by side)")
+    e = kinds.add_parser("episode", help="the paper's 4-panel episode figure (policies side by side)",
+                         description="The paper's 4-panel figure of episodes on one scenario, one "
+                                     "column per policy (--policy, then every --compare), or of "
+                                     "the episodes of a recording (--rrd).")
     add_env_arguments(e)
     e.add_argument("--compare", action="append", default=[], metavar="POLICY",
                    help="another policy on the same scenario (a column each); repeatable")
-    e.add_argument("--label", action="append", default=[], metavar="NAME", help="column titles, in order")
+    e.add_argument("--label", action="append", default=[], metavar="NAME",
+                   help="column titles, in order (default: from the policies)")
     e.add_argument("--rrd", default=None, metavar="FILE",
-                   help="plot the episodes saved by `derbench view` instead of running them")
-    e.add_argument("--episode-s", type=int, default=None, metavar="S", help="controlled seconds per episode")
+                   help="plot the episodes saved by 'derbench view' instead of running them")
+    e.add_argument("--episode-s", type=int, default=None, metavar="S",
+                   help="controlled seconds per episode (default: the benchmark's 700)")
     e.add_argument("--out", default="episode.png", help="PNG to write (default episode.png)")
-    e.add_argument("--title", default=None)
+    e.add_argument("--title", default=None, help="figure title (default: none)")
     e.set_defaults(func=run_episode)
 
-    t = kinds.add_parser("training", help="reward curves, mean +- std over seeds")
+    t = kinds.add_parser("training", help="reward curves, mean +- std over seeds",
+                         description="Reward curves, mean +- std over the seeds of each algorithm "
+                                     "(runs grouped by --group-by).")
     t.add_argument("runs", nargs="+", metavar="DIR", help="run folders (metrics.csv) or metrics CSV files")
     t.add_argument("--metric", action="append", default=None, metavar="NAME",
                    help="metric to plot, one panel each (default: train/reward and eval/reward)")
     t.add_argument("--group-by", default="algo", choices=("algo", "name", "dir"),
                    help="which runs are seeds of one curve (default: the config's algo)")
     t.add_argument("--out", default="training.png", help="PNG to write (default training.png)")
-    t.add_argument("--title", default=None)
+    t.add_argument("--title", default=None, help="figure title (default: none)")
     t.set_defaults(func=run_training)
 
 

@@ -22,7 +22,7 @@ env field: ``--set env.s_u=0.5``) are applied on top, each type-checked. A resum
 address): ARS's population split over ``--workers`` actors, the same run bit for bit; PPO's
 episodes by TorchRL's RayCollector. A resumed ARS run may use other workers and stays the
 same run; PPO's draws depend on the worker count, so resume it with the same --workers
-(docs/scale-out.md).
+(the project's docs/scale-out.md).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from derbench.algos.config import (
 from derbench.cli.common import (
     add_device_argument,
     add_ray_arguments,
+    feeder_arg,
     positive_int,
     ray_settings,
     seed_arg,
@@ -54,27 +55,32 @@ __all__ = ["add_arguments", "build_config", "register", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the training options."""
-    parser.add_argument("--algo", choices=sorted(ALGOS), help="training algorithm")
+    parser.add_argument("--algo", choices=sorted(ALGOS),
+                        help="training algorithm (required unless --resume or a --config naming one)")
     parser.add_argument(
         "--task", choices=TASKS, help="attack to defend against (required unless --resume)"
     )
-    parser.add_argument("--feeder", help="feeder name (default: ieee37)")
+    parser.add_argument("--feeder", type=feeder_arg,
+                        help="feeder name, any case (default: the config's, ieee37)")
     parser.add_argument(
-        "--epochs", type=positive_int, help="number of epochs (a resumed run may raise it)"
+        "--epochs", type=positive_int,
+        help="number of epochs (a resumed run may raise it; default: the config's)"
     )
     parser.add_argument("--seed", type=seed_arg, help="random seed, 0..2**32-1 (default 0)")
     parser.add_argument(
-        "--out", type=Path, help="run folder: config.toml, metrics.csv, checkpoint.pt, policy.pt"
+        "--out", type=Path, help="run folder: config.toml, metrics.csv, checkpoint.pt, policy.pt (required unless --resume)"
     )
     parser.add_argument(
-        "--resume", type=Path, metavar="DIR", help="continue the run in DIR where it stopped"
+        "--resume", type=Path, metavar="DIR",
+        help="continue the run in DIR where it stopped (default: a new run)"
     )
     parser.add_argument(
         "--config",
         type=Path,
         metavar="FILE",
         help="TOML config: a flat file (env fields in an [env] table), or one with an [<algo>] "
-        "table (as derbench/configs/<task>.toml)",
+        "table (as derbench/configs/<task>.toml in the package; default: the paper's values for "
+        "--algo and --task)",
     )
     parser.add_argument(
         "--set",
@@ -83,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="override one config field (repeatable), e.g. --set directions=16; env fields as "
-        "--set env.attack_share=0.3",
+        "--set env.attack_share=0.3 (default: none)",
     )
     parser.add_argument(
         "--force",
@@ -101,7 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "or rerun (DIR/train_run.rrd; with --spawn / --connect also live)",
     )
     parser.add_argument("--spawn", action="store_true", help="with --logger rerun: start a viewer")
-    parser.add_argument("--connect", metavar="ADDR", help="with --logger rerun: stream to a viewer")
+    parser.add_argument("--connect", metavar="ADDR",
+                        help="with --logger rerun: stream to a viewer at ADDR (default: none)")
 
 
 def _from_file(path: Path, algo: str | None, task: str | None) -> TrainConfig:
@@ -234,7 +241,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train Adam-ARS, ARS or PPO",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_arguments(parser)
     parser.set_defaults(func=run)

@@ -18,16 +18,19 @@ from derbench.cli.common import add_env_arguments, load_policy_arg
 
 
 def register(sub) -> None:
-    p = sub.add_parser("view", help="stream episodes (policy vs others on one scenario) to rerun")
+    p = sub.add_parser("view", help="stream episodes (policy vs others on one scenario) to rerun",
+                       description=__doc__)
     add_env_arguments(p)
     p.add_argument("--compare", action="append", default=[], metavar="POLICY",
                    help="another policy ('none' or a file / run dir) on the same scenario; repeatable")
     p.add_argument("--label", action="append", default=[], metavar="NAME",
-                   help="entity-root label per episode, in order (--policy first, then --compare)")
+                   help="entity-root label per episode, in order (--policy first, then --compare; "
+                        "default: from the policies)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--spawn", action="store_true", help="start a rerun viewer and stream to it")
     where.add_argument("--connect", metavar="ADDR", default=None,
-                       help="stream to a running viewer (host:port or rerun+http://host:port/proxy)")
+                       help="stream to a running viewer (host:port or rerun+http://host:port/proxy; "
+                            "default: none)")
     p.add_argument("--save", metavar="FILE", default=None,
                    help="write the recording to FILE (.rrd); default episode.rrd without --spawn/--connect")
     p.add_argument("--no-map", action="store_true", help="leave the feeder map out (time series only)")

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from derbench.der.attacks import KINDS
 from derbench.envs.config import EnvConfig
 
 TASKS = ("oscillation", "imbalance")
@@ -41,6 +40,9 @@ class Scenario:
     regulator_phase: int = 0  # controlled regulator: which of its phases the control senses
 
     def __post_init__(self):
+        # (torch: imported here, not with the module, which the CLI's parser reads)
+        from derbench.der.attacks import KINDS
+
         if self.attack not in KINDS:
             raise ValueError(f"unknown attack {self.attack!r}; choose from {KINDS}")
         if not 0.0 <= self.share <= 0.5:

@@ -43,15 +43,26 @@ Modules (one idea each): ``budgets`` (how long a cell trains, its config), ``sco
 (what is measured of a policy, the no-defence baseline), ``records`` (``record.json`` and when
 it is reused), ``cells`` (train and evaluate one cell), ``table`` (the summary rows, CSV and
 markdown) and ``run`` (the driver).
+
+The names are imported on first use (torch and torchrl are slow to import).
 """
 
-from derbench.algos.config import ALGOS, TASKS  # re-exported: the CLI's choices
-from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
-from derbench.leaderboard.cells import train_and_evaluate
-from derbench.leaderboard.records import RECORD_VERSION, RunRecord, convergence, suite_summary
-from derbench.leaderboard.run import machine_description, run_leaderboard
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from derbench.lazy import lazy_exports
+
+# eager (a light module): the function ``scores`` shadows its submodule's name, as before
 from derbench.leaderboard.scores import EVAL_SEED, GEN_SEED, SUITES, no_defense, scores
-from derbench.leaderboard.table import cut_pct, format_markdown, summarize, write_csv
+
+if TYPE_CHECKING:
+    from derbench.algos.config import ALGOS, TASKS  # re-exported: the CLI's choices
+    from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
+    from derbench.leaderboard.cells import train_and_evaluate
+    from derbench.leaderboard.records import RECORD_VERSION, RunRecord, convergence, suite_summary
+    from derbench.leaderboard.run import machine_description, run_leaderboard
+    from derbench.leaderboard.table import cut_pct, format_markdown, summarize, write_csv
 
 __all__ = [
     "ALGOS",
@@ -76,3 +87,11 @@ __all__ = [
     "train_and_evaluate",
     "write_csv",
 ]
+__getattr__, __dir__ = lazy_exports(globals(), {
+    **dict.fromkeys(('ALGOS', 'TASKS'), 'derbench.algos.config'),
+    **dict.fromkeys(('BUDGETS', 'Budget', 'budget_config'), 'derbench.leaderboard.budgets'),
+    **dict.fromkeys(('train_and_evaluate',), 'derbench.leaderboard.cells'),
+    **dict.fromkeys(('RECORD_VERSION', 'RunRecord', 'convergence', 'suite_summary'), 'derbench.leaderboard.records'),
+    **dict.fromkeys(('machine_description', 'run_leaderboard'), 'derbench.leaderboard.run'),
+    **dict.fromkeys(('cut_pct', 'format_markdown', 'summarize', 'write_csv'), 'derbench.leaderboard.table'),
+})

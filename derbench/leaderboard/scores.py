@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from derbench.algos.config import TrainConfig
 from derbench.envs.engine import REFERENCE
-from derbench.evaluation import evaluate
-from derbench.suites import run_suite
 
 __all__ = [
     "EVAL_SEED",
@@ -48,6 +46,8 @@ FLAT_SUITES = ("share30", "fresh")
 def scores(policy, cfg: TrainConfig, *, eval_seed: int = EVAL_SEED, backend: str = REFERENCE) -> dict:
     """``policy`` (None: no defence) on the 8 evaluation episodes of ``eval_seed``: its summary,
     with the :data:`SUITES` summaries under ``"suites"``; simulated on the engine ``backend``."""
+    from derbench.evaluation import evaluate  # (torch: not when the CLI's parser reads EVAL_SEED)
+
     out = _summary(evaluate(
         policy, feeder=cfg.feeder, task=cfg.task, episodes=8, seed=eval_seed,
         backend=backend, **cfg.env_overrides(),
@@ -66,6 +66,9 @@ def suite_summaries(policy, cfg: TrainConfig, *, eval_seed: int, backend: str = 
     set their own attack shares, so of the config's env fields only the regulator and the
     deployment apply;
     'generalisation' keeps the config's env fields but those its members set."""
+    from derbench.evaluation import evaluate
+    from derbench.suites import run_suite
+
     common = dict(feeder=cfg.feeder, task=cfg.task, backend=backend)
     for key in ("regulator", "deploy"):  # a deployed policy is evaluated deployed everywhere
         if key in cfg.env:
