@@ -14,9 +14,21 @@ become :class:`EnvConfig` overrides, except ``render_mode`` and ``normalize_acti
   also truncates itself at ``episode_s``. If you lengthen episodes (``episode_s``,
   ``step_s``), pass ``max_episode_steps`` to ``gymnasium.make`` too, or the TimeLimit
   wrapper cuts them at 24 decisions.
+* Observations: a ``float32`` box with finite bounds (:func:`observation_bounds`), derived
+  from voltages in ``[0, V_MAX_PU]`` (2 pu; a converged power flow on these feeders stays within
+  0.8-1.2 pu): VO in ``[0, vo_gain vo_c (2 V_MAX_PU)^2]``, VI / 0.1 in ``[0, 20]`` (VI <= 2 for
+  non-negative phase voltages), q_avail_nom in ``[0, 2 Q_NORM max(10 kW, Sbar)]`` (Sbar the largest
+  rating a scenario can give an inverter), the offsets within ``+-action_max`` and the bus
+  voltages ``20 (v - 1)`` in ``[-20, 20]``.
 * Rendering: ``render_mode="rgb_array"`` draws the episode so far (worst-bus phase voltages,
-  VO or VI, the offsets, the DER reactive power) as a ``uint8 [800, 640, 3]`` array; it needs
-  matplotlib (``pip install 'derbench[plot]'``) only when ``render()`` is called.
+  VO or VI, the offsets, the DER reactive power) as a ``uint8 [800, 640, 3]`` array
+  (matplotlib, imported when ``render()`` is first called).
+* Vectorised: the env never resets itself; Gymnasium's vector envs reset it on the step after
+  its episode ends (``metadata["autoreset_mode"]``: ``AutoresetMode.NEXT_STEP``, their default).
+
+The ids are registered by ``import derbench`` (:mod:`derbench.envs.registration`, which imports
+neither torch nor this module); ``gymnasium.make("derbench:derbench/IEEE37-Imbalance-v0")``
+imports derbench itself.
 """
 
 from __future__ import annotations
@@ -25,12 +37,45 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
 
 from derbench.envs.config import EnvConfig
 from derbench.envs.feeder_env import ACT_DIM, OBS_DIM, FeederEnv
+from derbench.envs.readout import Q_FLOOR_KW, Q_NORM
+from derbench.envs.registration import gym_id, register_all  # noqa: F401  (their old home)
 from derbench.envs.scenario import TASKS
-from derbench.grid.manifest import available_feeders
+
+__all__ = ["V_MAX_PU", "FeederGymEnv", "gym_id", "observation_bounds", "register_all", "render_trace",
+           "to_offsets"]
+
+V_MAX_PU = 2.0
+"""The voltage magnitude (pu) the observation bounds assume no bus exceeds (generous: a
+converged power flow on these feeders stays within 0.8-1.2 pu)."""
+
+
+def to_offsets(action, action_max: float = EnvConfig.action_max) -> np.ndarray:
+    """A Gymnasium action in ``[-1, 1]^3`` (the default ``normalize_actions=True`` box) as the
+    per-phase breakpoint offsets in pu, ``float32 [3]``: clipped to the box, times ``action_max``
+    (the env's ``cfg.action_max``, 0.1 pu by default). E.g. a Stable-Baselines3 policy's
+    ``model.predict(obs)[0]`` -> the offsets the defending inverters apply."""
+    act = np.asarray(action, dtype=np.float32)
+    if act.size != ACT_DIM:
+        raise ValueError(f"action must hold {ACT_DIM} offsets (phases a, b, c), got shape {act.shape}")
+    return np.clip(act.reshape(ACT_DIM), -1.0, 1.0) * np.float32(action_max)
+
+
+def observation_bounds(cfg: EnvConfig, s_rated_max_kva: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)``, ``float32 [9]``, of the central observation (see the module docstring);
+    ``s_rated_max_kva``: the largest inverter rating a scenario of ``cfg`` can draw."""
+    vo_max = cfg.vo_gain * cfg.vo_c * (2.0 * V_MAX_PU) ** 2  # |HP(d)| <= 2 |d|, |d| <= V_MAX_PU
+    q_max = 2.0 * Q_NORM * max(Q_FLOOR_KW, s_rated_max_kva)  # sqrt(|S^2 - max(10, P)^2|), P <= S
+    v_span = 20.0 * (V_MAX_PU - 1.0)
+    a = cfg.action_max
+    low = np.array([0.0, 0.0, 0.0, -a, -a, -a, -20.0, -20.0, -20.0], dtype=np.float32)
+    high = np.array([vo_max, 20.0, q_max, a, a, a, v_span, v_span, v_span], dtype=np.float32)
+    return low, high
+
 
 _TRACE_KEYS = ("sim_time", "v_worst_bus", "vo_worst", "vi_worst", "q_def", "q_att")
 
@@ -46,8 +91,9 @@ class FeederGymEnv(gymnasium.Env):
         overrides: :class:`EnvConfig` fields.
     """
 
-    # render_fps: frames are decisions; 4 fps plays a 24-decision episode in 6 s
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    # render_fps: frames are decisions; 4 fps plays a 24-decision episode in 6 s. The env does
+    # not reset itself: a vector env resets it on the next step (Gymnasium's default mode).
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(
         self,
@@ -71,12 +117,19 @@ class FeederGymEnv(gymnasium.Env):
                              "inverter) is derbench.make_env(..., deploy='local')")
         self._env = FeederEnv(feeder=feeder, task=task, batch_size=(), **overrides)
         self.render_mode, self.normalize_actions = render_mode, normalize_actions
-        a = self._env.cfg.action_max
-        self._scale = a if normalize_actions else 1.0  # box units -> pu
-        bound = 1.0 if normalize_actions else a
+        cfg = self._env.cfg
+        bound = 1.0 if normalize_actions else cfg.action_max
         self.action_space = spaces.Box(-bound, bound, shape=(ACT_DIM,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self.observation_space = spaces.Box(*observation_bounds(cfg, self._s_rated_max()),
+                                            shape=(OBS_DIM,), dtype=np.float32)
         self._trace: list[dict[str, np.ndarray]] = []  # per decision, kept only for render()
+
+    def _s_rated_max(self) -> float:
+        """The largest inverter rating (kVA) a scenario can draw: Sbar = sbar_ratio x peak PV x
+        pv_level x the largest PV scale (training range or evaluation setting)."""
+        cfg = self._env.cfg
+        scale = max(max(cfg.pv_scale), cfg.eval_pv_scale)
+        return float(self._env.sim.pv_peak.max()) * cfg.sbar_ratio * cfg.pv_level * scale
 
     @staticmethod
     def _info(td: TensorDict) -> dict:
@@ -106,12 +159,12 @@ class FeederGymEnv(gymnasium.Env):
         return obs, info
 
     def _physical(self, action) -> torch.Tensor:
+        if self.normalize_actions:
+            return torch.as_tensor(to_offsets(action, self._env.cfg.action_max))
         act = np.asarray(action, dtype=np.float32)
         if act.size != ACT_DIM:
-            raise ValueError(
-                f"action must hold {ACT_DIM} offsets (phases a, b, c), got shape {act.shape}"
-            )
-        return torch.as_tensor(act.reshape(ACT_DIM) * np.float32(self._scale))
+            raise ValueError(f"action must hold {ACT_DIM} offsets (phases a, b, c), got shape {act.shape}")
+        return torch.as_tensor(act.reshape(ACT_DIM))  # physical: FeederEnv clips to +-action_max
 
     def step(self, action):
         td = self._env.step(TensorDict({"action": self._physical(action)}, batch_size=[]))["next"]
@@ -134,13 +187,9 @@ def render_trace(trace: list[dict[str, np.ndarray]], task: str, cfg: EnvConfig) 
 
     Draws on a private Agg canvas: pyplot and the user's backend are left alone.
     """
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ModuleNotFoundError:
-        raise ModuleNotFoundError(
-            "render_mode='rgb_array' needs matplotlib: pip install 'derbench[plot]'"
-        ) from None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     from derbench.viz.plots import ATTACK_COLOR, DPI, EPISODE_COLUMN_IN, PHASE_COLORS
 
     fig = Figure(figsize=EPISODE_COLUMN_IN, dpi=DPI)
@@ -178,21 +227,3 @@ def render_trace(trace: list[dict[str, np.ndarray]], task: str, cfg: EnvConfig) 
     fig.tight_layout()
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
-
-
-def gym_id(feeder: str, task: str) -> str:
-    return f"derbench/{feeder.upper()}-{task.capitalize()}-v0"
-
-
-def register_all() -> None:
-    """Register every feeder x task with Gymnasium (idempotent)."""
-    for feeder in available_feeders():
-        for task in TASKS:
-            env_id = gym_id(feeder, task)
-            if env_id not in gymnasium.registry:
-                gymnasium.register(
-                    id=env_id,
-                    entry_point="derbench.envs.gym:FeederGymEnv",
-                    kwargs={"feeder": feeder, "task": task},
-                    max_episode_steps=EnvConfig().n_steps,  # one 700 s episode of 30 s decisions
-                )

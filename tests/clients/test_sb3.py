@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import derbench  # noqa: F401  (registers the ids)
+from derbench.envs.gym import to_offsets
 
 sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 is in the dev extra")
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
@@ -31,7 +32,8 @@ def test_sb3_env_checker_accepts_the_default_action_box():
 
 
 def test_ppo_trains_through_make_vec_env():
-    venv = make_vec_env(ID, n_envs=2, seed=0, env_kwargs=SHORT)  # SB3 passes render_mode="rgb_array"
+    # the README's form: "derbench:" imports derbench wherever the env is made
+    venv = make_vec_env(f"derbench:{ID}", n_envs=2, seed=0, env_kwargs=SHORT)  # SB3 passes render_mode="rgb_array"
     model = sb3.PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu")
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(total_timesteps=256)
@@ -45,5 +47,7 @@ def test_ppo_trains_through_make_vec_env():
     assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))
     action, _ = model.predict(venv.reset(), deterministic=True)
     assert action.shape == (2, 3) and np.isfinite(action).all()
+    offsets = to_offsets(action[0])  # the README's helper: the unit box -> pu
+    assert offsets.shape == (3,) and (np.abs(offsets) <= 0.1 + 1e-7).all()
     frames = venv.render()  # the rgb_array mode SB3 asked for: both envs' figures, tiled
     assert frames.dtype == np.uint8 and frames.ndim == 3

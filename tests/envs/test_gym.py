@@ -1,23 +1,72 @@
-"""The Gymnasium adapter: render modes, normalised actions, the registered time limit."""
+"""The Gymnasium adapter: render modes, normalised actions, bounds, the registered time limit."""
+
+import subprocess
+import sys
+import warnings
 
 import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
 
 import derbench  # noqa: F401  (registers the ids)
 from derbench.envs import EnvConfig
-from derbench.envs.gym import FeederGymEnv
+from derbench.envs.gym import FeederGymEnv, observation_bounds, to_offsets
 
 ID = "derbench/IEEE37-Oscillation-v0"
 SHORT = dict(episode_s=150, attack_start_s=60, warmup_s=20)  # 5 decisions per episode
 
 
-@pytest.mark.filterwarnings("ignore:.*Box observation space m:UserWarning")  # unbounded by design
-def test_rgb_array_rendering_passes_the_env_checker():
-    env = gymnasium.make(ID, render_mode="rgb_array", **SHORT)
-    check_env(env.unwrapped)  # render check included: it remakes the env per declared mode
-    assert env.unwrapped.metadata["render_modes"] == ["rgb_array"]
+def test_the_env_checker_passes_without_a_warning_render_check_included():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning (an unbounded box, a missing key) fails
+        env = gymnasium.make(ID, render_mode="rgb_array", **SHORT)
+        check_env(env.unwrapped)  # render check included: it remakes the env per declared mode
+    meta = env.unwrapped.metadata
+    assert meta["render_modes"] == ["rgb_array"] and meta["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    box = env.observation_space
+    assert box.dtype == np.float32 and np.isfinite(box.low).all() and np.isfinite(box.high).all()
+
+
+def test_the_module_form_makes_an_env_from_a_fresh_interpreter():
+    code = ("import sys, gymnasium; env = gymnasium.make('derbench:derbench/IEEE13-Imbalance-v0', "
+            "episode_s=60, attack_start_s=30, warmup_s=10); obs, _ = env.reset(seed=0); "
+            "print(obs.shape, 'derbench' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["(9,)", "True"]
+
+
+def test_observations_stay_inside_the_bounds_under_both_attacks():
+    for task in ("oscillation", "imbalance"):
+        env = FeederGymEnv(task=task, **SHORT)
+        low, high = env.observation_space.low, env.observation_space.high
+        obs, _ = env.reset(seed=4)
+        seen = [obs]
+        for k in range(5):
+            obs, *_ = env.step(np.full(3, (-1.0) ** k, dtype=np.float32))
+            seen.append(obs)
+        seen = np.stack(seen)
+        assert (seen >= low).all() and (seen <= high).all() and env.observation_space.contains(seen[-1])
+        assert seen[:, 3:6].max() == pytest.approx(0.1) and seen[:, 3:6].min() == pytest.approx(-0.1)
+
+
+def test_observation_bounds_follow_the_config():
+    cfg = EnvConfig.from_overrides(action_max=0.05, vo_gain=0.08)
+    low, high = observation_bounds(cfg, 500.0)
+    assert low.dtype == high.dtype == np.float32 and (low < high).all()
+    assert high[0] == pytest.approx(2 * observation_bounds(EnvConfig(), 500.0)[1][0])  # VO scales with g
+    assert high[3:6].tolist() == pytest.approx([0.05] * 3) and low[3:6].tolist() == pytest.approx([-0.05] * 3)
+    assert low[[0, 1, 2]].tolist() == [0.0] * 3  # VO, VI and q_avail are non-negative
+
+
+def test_to_offsets_maps_the_unit_box_to_pu():
+    np.testing.assert_allclose(to_offsets([1.0, -0.5, 2.0]), [0.1, -0.05, 0.1], rtol=1e-6)
+    np.testing.assert_allclose(to_offsets(np.array([[0.5, 0.5, -3.0]]), 0.2), [0.1, 0.1, -0.2], rtol=1e-6)
+    assert to_offsets(np.zeros(3)).dtype == np.float32
+    with pytest.raises(ValueError, match="3 offsets"):
+        to_offsets([0.0, 0.0])
 
 
 def test_rgb_array_draws_the_episode_so_far():
