@@ -49,7 +49,11 @@ def _load_recipe(script: str):
     return module
 
 
-@pytest.mark.parametrize("script,algo,sets", CASES, ids=IDS)
+# one algorithm in the default run (the contract), the others slow (~20 s each quiet)
+MATCH_CASES = [pytest.param(*c, id=c[1], marks=() if c[1] == "adam-ars" else pytest.mark.slow) for c in CASES]
+
+
+@pytest.mark.parametrize("script,algo,sets", MATCH_CASES)
 def test_recipe_matches_derbench_train(tmp_path, monkeypatch, capsys, script, algo, sets):
     recipe_out, train_out = tmp_path / "recipe", tmp_path / "train"
     argv = [script, "--task", "oscillation", "--epochs", "2", "--backend", "torch",
@@ -105,7 +109,7 @@ def test_recipe_is_short_and_its_arguments_document_themselves(script, capsys):
     args = parse_args(module.Args, module.__doc__, ["--task", "imbalance", "--seed", "3",
                                                            "--set", "noise=0.02", "--set", "hidden=8,8"])
     assert args == module.Args(task="imbalance", seed=3, set=("noise=0.02", "hidden=8,8"))
-    assert args.feeder == "ieee37" and args.epochs is None and args.backend == "opendss"
+    assert args.feeder == "ieee37" and args.epochs is None and args.backend == "auto"
     with pytest.raises(SystemExit):
         parse_args(module.Args, module.__doc__, ["--help"])
     help_text = capsys.readouterr().out

@@ -12,7 +12,7 @@ it is built at first use with the system C compiler (``$CC``, else ``gcc``, else
 cached on disk (``$DERBENCH_CACHE``, else ``$XDG_CACHE_HOME/derbench``, else
 ``~/.cache/derbench``), keyed by a hash of its source files (headers included), flags, the
 compiler's ``--version`` and ``platform.machine()``: written under a temporary name and
-published with ``os.replace``, so processes that build it at once each load a whole file, and a
+published by :func:`derbench.files.atomic_write`, so processes that build it at once each load a whole file, and a
 later process loads it with no compile. Without either, :meth:`Library.get` raises one
 ``RuntimeError`` saying so (the torch engine works without the kernels).
 """
@@ -30,11 +30,11 @@ import shutil
 import subprocess
 import tempfile
 import threading
-import uuid
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+from derbench.files import atomic_write, temp_path
 from derbench.native.libraries import LIBRARIES, SRC, V3, Spec, is_x86_64, source_key, variants
 
 __all__ = ["Library", "available", "cache_dir", "compiler", "counts", "jit_build"]
@@ -140,10 +140,11 @@ def jit_build(spec: Spec, suffix: str = "", flags: tuple[str, ...] | None = None
         counts["cache hits"] += 1
         return path
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
+    tmp = temp_path(path)  # the compiler's output, then published by derbench's one atomic writer
     try:
         _compile(cc, spec, flags, src, tmp, what)
-        os.replace(tmp, path)  # (atomic: a process loading it at once sees the whole file)
+        data = tmp.read_bytes()
+        atomic_write(path, lambda f: f.write(data), binary=True)  # (a process loading it sees a whole file)
     finally:
         tmp.unlink(missing_ok=True)
     return path

@@ -50,7 +50,7 @@ def _first_obs(penv) -> torch.Tensor:
         penv.close()
 
 
-@pytest.mark.parametrize("form", ["set_seed", "create_env_kwargs"])
+@pytest.mark.parametrize("form", [pytest.param("set_seed", marks=pytest.mark.slow), "create_env_kwargs"])
 def test_parallel_env_workers_draw_different_scenarios(form):
     if form == "set_seed":
         penv = ParallelEnv(2, partial(make_env, task="imbalance", batch_size=(1,), seed=0, **SHORT))

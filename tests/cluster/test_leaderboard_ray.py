@@ -82,6 +82,7 @@ def test_a_lock_is_left_by_a_dead_process_only_when_its_pid_here_is_gone(tmp_pat
 
 
 # ------------------------------------------------------------------------ on the cluster
+@pytest.mark.slow  # ~220 s quiet: a whole leaderboard on Ray and locally
 def test_ray_cells_give_the_local_tables_and_are_reused(tmp_path, ray_local):
     t0 = time.perf_counter()
     assert main(["leaderboard", *TWO, "--out", str(tmp_path / "local")]) == 0

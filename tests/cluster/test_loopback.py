@@ -102,6 +102,7 @@ def test_nodes_end_when_the_process_that_started_them_is_killed():
         owner.kill()
 
 
+@pytest.mark.slow  # ~20 s quiet; worker-count independence on one node: test_ars_ray
 def test_a_short_ars_run_on_two_nodes_is_the_local_run(ray_two_nodes, tmp_path):
     """Adam-ARS with one worker per node (1 CPU each) gives the local run's files bit for bit."""
     from cluster._runs import results, same, tiny

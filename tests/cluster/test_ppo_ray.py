@@ -165,6 +165,7 @@ class TestRayEpisodeCollector:
             assert torch.equal(replayed[key], original[key]), key
 
 
+@pytest.mark.slow  # ~35 s quiet; the collector: TestRayEpisodeCollector
 def test_derbench_train_collects_ppo_on_ray_workers(ray_local, tmp_path):
     """`train(..., ray=...)` on the real IEEE 37 feeder: the trainer's collector is the Ray one."""
     import csv

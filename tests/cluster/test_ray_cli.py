@@ -50,6 +50,7 @@ def policy(folder: Path) -> dict:
     return torch.load(folder / "policy.pt", weights_only=False)["state_dict"]
 
 
+@pytest.mark.slow  # ~70 s quiet; the race it hit: tests/algos/test_resume.py, deterministic
 def test_a_killed_head_resumes_from_its_checkpoint_to_the_same_run(tmp_path):
     full = derbench(*TRAIN, "--epochs", "3", "--out", str(tmp_path / "local"))
     head = derbench(*TRAIN, "--epochs", "3", "--out", str(tmp_path / "ray"), "--ray", "--workers", "2")

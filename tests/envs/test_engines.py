@@ -57,7 +57,10 @@ def test_runs_store_the_resolved_engine():
     assert res.config["backend"] == resolve("auto")
 
 
-def test_old_fuse_settings_map_to_an_engine(capsys):
+def test_old_fuse_settings_map_to_an_engine(capsys, monkeypatch):
+    from derbench.envs import engine
+
+    monkeypatch.setattr(engine, "_said", set())  # (said once per process: maybe by an earlier test)
     cfg = paper_config("adam-ars", "imbalance", backend="torch", env={"fuse": True})
     assert cfg.backend == "compiled" and "fuse" not in cfg.env
     assert "is the engine 'compiled'" in capsys.readouterr().err

@@ -16,6 +16,7 @@ def _cfg(**kw):
     return budget_config("ars", "oscillation", "small", overrides={**TINY, **kw})
 
 
+@pytest.mark.slow  # ~25 s quiet; bitwise resume: tests/algos/test_trainer.py
 def test_an_interrupted_cell_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     """(That a resumed run ends as an uninterrupted one does is tests/algos/test_trainer.py's.)"""
     crash_after_epoch(monkeypatch, 2)

@@ -49,6 +49,7 @@ def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~60 s quiet; the command itself: test_leaderboard_command_writes_the_tables_and_reuses_finished_runs
 def test_leaderboard_trains_the_named_derbench_configuration(tmp_path):
     """``--preset derbench`` applies derbench/configs/derbench.toml on top of the paper's values
     (imbalance, Adam-ARS: two scenarios shared by all directions, tanh squash)."""

@@ -35,6 +35,9 @@ from derbench.leaderboard import RunRecord, no_defense, train_and_evaluate
 
 from .conftest import TEST_EVAL_SEED
 
+# Real training at CI-sized budgets: ~9 min quiet in all, so outside the default run.
+pytestmark = pytest.mark.slow
+
 OSC_EPOCHS = 16  # Adam-ARS, linear, 8 directions: 16 episodes an epoch
 IMB_EPOCHS = 16  # Adam-ARS, MLP (16, 16), 16 directions x 2 shared scenarios: 64 episodes an epoch
 PPO_EPOCHS = 16  # PPO, 8 episodes an epoch. Under PyCIGAR's device-mean VO (issue 8) PPO needs
@@ -194,8 +197,9 @@ def test_ppo_trains_end_to_end_and_beats_its_initial_policy(ppo_run, tmp_path):
         f"{rec.out_dir}/policy.pt", expect_obs_dim=9, expect_task="oscillation", expect_feeder="ieee37"
     )
     assert meta["algo"] == "ppo" and meta["epoch"] == PPO_EPOCHS
-    # The saved policy file reproduces the run's final evaluation.
-    again = evaluate(module, feeder="ieee37", task="oscillation", episodes=8, seed=TEST_EVAL_SEED, **FIXED)
+    # The saved policy file reproduces the run's final evaluation (scored on the reference engine).
+    again = evaluate(module, feeder="ieee37", task="oscillation", episodes=8, seed=TEST_EVAL_SEED,
+                     backend=rec.extra["score_backend"], **FIXED)
     assert math.isclose(again.summary["reward"], rec.final_reward, rel_tol=1e-5)
     print(f"PPO eval reward: initial {rec.initial['reward']:.1f} -> final {rec.final_reward:.1f}")
     assert rec.final_reward > rec.initial["reward"]
