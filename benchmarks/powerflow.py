@@ -205,10 +205,10 @@ def part_ars(args) -> None:
     runs = {}
     settings = {"torch": {"backend": "torch"}, "opendss": {"backend": "opendss"}}
     if args.fuse:  # (CPU only)
-        settings["torch fused"] = {"backend": "torch", "env.fuse": True}
+        settings["compiled"] = {"backend": "compiled"}
     for backend_name, overrides in settings.items():
         run_cfg = apply_overrides(cfg, overrides)
-        device = args.device if backend_name == "torch" else "cpu"
+        device = args.device if backend_name == "torch" else "cpu"  # (compiled, OpenDSS: the CPU)
         algo = make_trainer(run_cfg, feeder_env_factory(run_cfg, device))
         backend = algo.env.sim.backend
         # (the torch backend's solve goes through solve_power, which the fused simulator calls)
@@ -241,7 +241,8 @@ def part_ars(args) -> None:
               f"flows): best of {args.reps} {walls[k]:.3f} s = power flow {pf[k]:.3f} s + rest of the "
               f"simulator and the policy {walls[k] - pf[k]:.3f} s")
     print(f"epoch ratio OpenDSS / torch: {best['opendss'] / best['torch']:.2f}"
-          + (f", torch / torch fused: {best['torch'] / best['torch fused']:.2f}" if args.fuse else "")
+          + (f", torch / compiled: {best['torch'] / best['compiled']:.2f}, OpenDSS / compiled: "
+             f"{best['opendss'] / best['compiled']:.2f}" if args.fuse else "")
           + f" (load average {os.getloadavg()[0]:.2f})")
 
 
@@ -260,7 +261,7 @@ def part_env(args) -> None:
     for solver in args.solver:
         settings[f"torch {solver}"] = dict(backend="torch", device=args.device, extra={"solver": solver})
         if args.fuse:
-            settings[f"torch {solver} fused"] = dict(backend="torch", fuse=True, extra={"solver": solver})
+            settings[f"compiled {solver}"] = dict(backend="compiled", extra={"solver": solver})
     envs = {k: make_env(feeder=name, task="oscillation", batch_size=(b,), seed=0, attack_share=0.3,
                         **short, **kw) for k, kw in settings.items()}
     cfg = next(iter(envs.values())).cfg
@@ -302,8 +303,8 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="torch backend precision")
     ap.add_argument("--solver", nargs="+", default=["auto"], choices=["auto", "dense", "sparse"],
                     help="torch backend solvers, each measured in the same round-robin")
-    ap.add_argument("--fuse", action="store_true",
-                    help="also measure every torch solver with fuse=True (fused C loops), same round-robin")
+    ap.add_argument("--compiled", "--fuse", dest="fuse", action="store_true",
+                    help="also measure the compiled engine (every torch solver's C loops), same round-robin")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
