@@ -16,7 +16,7 @@ from derbench.files import check_writable, file_in_the_way
 from derbench.rundir import prepare_folder
 
 HEAVY = ("torch", "torchrl", "tensordict")
-PENDING = {("score",)}  # its description and docs pointer: with the protocol work in flight
+PENDING: set[tuple[str, ...]] = set()  # commands whose help is not held to this yet
 
 
 def _commands(parser: argparse.ArgumentParser, prefix=()):

@@ -9,7 +9,12 @@ from derbench.cli.common import add_device_argument, positive_int, seed_arg
 
 
 def register(sub) -> None:
-    p = sub.add_parser("score", help="score an agent on a protocol task's held-out split (docs/protocol.md)")
+    p = sub.add_parser(
+        "score", help="score an agent on a protocol task's held-out split (the project's docs/protocol.md)",
+        description="Run an agent (a derbench run folder or policy.pt, a saved TensorDictModule, an "
+                    "SB3 model zip or a module:function callable) on a protocol task's fixed split on "
+                    "the reference engine, and write its scorecard: the primary score with its "
+                    "interval, the KPIs, and what it was computed from (the project's docs/protocol.md).")
     p.add_argument("--task", default=None, metavar="ID",
                    help="protocol task id, e.g. ieee37-imbalance-v1 (derbench.protocol.TASKS)")
     p.add_argument("--policy", action="append", default=None, metavar="SPEC",
