@@ -110,7 +110,7 @@ def _compiler_version(cc: tuple[str, ...]) -> str:
 def _missing(what: str) -> str:
     return (f"{what} needs derbench's compiled kernels: install the built package (pip builds them "
             "when a C compiler is present) or put a C compiler on the PATH ($CC, gcc or cc) to build "
-            "them at first use; the torch engine works without them (fuse=False)")
+            "them at first use; the torch engine works without them (backend='torch')")
 
 
 def _compile(cc: list[str], spec: Spec, flags: tuple[str, ...], src: Path, out: Path, what: str) -> None:
