@@ -453,8 +453,13 @@ class TestSmallItems:
     def test_a_failed_train_leaves_no_config_behind(self, tmp_path, capsys):
         out = tmp_path / "run"
         args = ["train", "--algo", "ars", "--task", "imbalance", "--epochs", "1", "--out", str(out)]
-        assert main([*args, "--feeder", "ieee99", "--no-progress"]) == 2  # the real feeder loader
+        with pytest.raises(SystemExit) as exit_:  # the parser knows the feeders: nothing written
+            main([*args, "--feeder", "ieee99", "--no-progress"])
+        assert exit_.value.code == 2
         _one_error_line(capsys.readouterr().err, "ieee99")
+        assert not out.exists()
+        with pytest.raises(ValueError, match="ieee99"):  # the real feeder loader, from Python
+            train(apply_overrides(_cfg(), {"feeder": "ieee99"}), out_dir=out, progress=False)
         assert sorted(p.name for p in out.iterdir()) == []
         with pytest.raises(ValueError, match="ieee99"):  # and again: not "already holds a run"
             train(apply_overrides(_cfg(), {"feeder": "ieee99"}), out_dir=out, progress=False)

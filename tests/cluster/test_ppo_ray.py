@@ -17,7 +17,7 @@ ray = pytest.importorskip("ray")
 
 from algos._standin import make_lqr_env, steps  # noqa: E402  (tests/ is on sys.path)
 
-from derbench.algos import run  # noqa: E402
+from derbench.algos import builders, run  # noqa: E402
 from derbench.algos.config import config_class  # noqa: E402
 from derbench.algos.ppo import PPO  # noqa: E402
 from derbench.cluster.ppo import (  # noqa: E402
@@ -72,13 +72,13 @@ def scenario(ray_local):
     out["loc_old"] = _loc(ppo, out["batch1"]["observation"], out["params0"])
     out["loc0"] = _loc(ppo, out["batch0"]["observation"], out["params0"])
 
-    # two more epochs through EpochTrainer, wired as run._ppo_trainer does it (this PPO and its
+    # two more epochs through EpochTrainer, wired as builders._ppo_trainer does it (this PPO and its
     # Ray collector; the config only sets the epochs); train() shuts the workers down at the end
     ppo.collector = collector
     cfg = config_class("ppo")(episodes_per_epoch=ROWS, env=steps(T), epochs=4, eval_every=0,
                               seed=SEED)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(run, "ppo_parts", lambda cfg, env: ppo)
+        mp.setattr(builders, "ppo_parts", lambda cfg, env: ppo)  # (make_trainer's builders)
         trainer = run.make_trainer(cfg, lambda batch_size, *, seed, scenarios=None: ppo.env)
     before = [p.detach().clone() for p in ppo.loss.parameters()]
     out["metrics"] = trainer.train()
