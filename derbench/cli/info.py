@@ -16,6 +16,8 @@ import platform
 import sys
 from importlib import metadata
 
+from derbench.machine import cpu_model
+
 DISTRIBUTIONS = (
     ("derbench", "derbench"), ("torch", "torch"), ("torchrl", "torchrl"),
     ("tensordict", "tensordict"), ("opendssdirect.py", "opendssdirect.py"),
@@ -36,17 +38,6 @@ def _version(dist: str) -> str:
         return metadata.version(dist)
     except metadata.PackageNotFoundError:
         return "not installed"
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.lower().startswith(("model name", "hardware", "cpu model")):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
 
 
 def _dss_c_api() -> str:
@@ -72,7 +63,7 @@ def collect() -> dict[str, str]:
     out = {name: _version(dist) for name, dist in DISTRIBUTIONS}
     out["dss_c_api"] = _dss_c_api()
     out["python"] = f"{platform.python_version()} ({platform.python_implementation()}, {sys.platform})"
-    out["cpu"] = f"{_cpu_model()} ({platform.machine()})"
+    out["cpu"] = f"{cpu_model()} ({platform.machine()})"
     try:
         import torch
 

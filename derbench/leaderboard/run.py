@@ -25,6 +25,7 @@ from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
 from derbench.leaderboard.remote import check_out_folder, default_workers, run_cells
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
 from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
+from derbench.machine import cpu_model
 from derbench.rundir import RunFolderLock, prepare_folder
 from derbench.suites import MEMBERS
 
@@ -184,13 +185,6 @@ def _fmt_load(load: Sequence[float]) -> str:
 
 def machine_description() -> str:
     """The CPU model, core count and OS of this machine."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from derbench.errors import DerbenchError
 from derbench.files import write_json_atomic
+from derbench.machine import cpu_model
 
 __all__ = [
     "FORMAT", "SCHEMA", "SCHEMA_VERSION", "feeder_files", "hardware", "load_scorecard",
@@ -154,14 +155,7 @@ def package_version() -> str:
 def hardware() -> dict:
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {"cpu": cpu, "cores": os.cpu_count(), "os": f"{platform.system()} {platform.release()}",
             "python": platform.python_version(), "torch": torch.__version__,
             "threads": torch.get_num_threads()}
