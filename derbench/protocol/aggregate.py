@@ -16,7 +16,12 @@ import numpy as np
 
 from derbench.errors import DerbenchError
 from derbench.protocol.scorecard import load_scorecard
-from derbench.protocol.stats import iqm, performance_profile, probability_of_improvement, stratified_bootstrap_ci
+from derbench.protocol.stats import (
+    iqm,
+    performance_profile,
+    probability_of_improvement,
+    stratified_bootstrap_ci,
+)
 
 __all__ = ["aggregate", "compare", "score_matrix"]
 
