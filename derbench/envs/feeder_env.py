@@ -44,6 +44,7 @@ past the seconds a step simulated (the episode's last step, a finished row, a re
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from tensordict import TensorDict
@@ -98,7 +99,8 @@ class FeederEnv(EnvBase):
         record_seconds: add the per-second ``"seconds"`` entry (see the module docstring).
 
     Reset accepts ``TensorDict({"scenario_seed": int64 [*B]})`` to choose each row's
-    scenario; ``"_reset"`` (bool ``[*B, 1]``) resets only some rows.
+    scenario; ``"_reset"`` (bool ``[*B, 1]``) resets only some rows. An action outside
+    ``action_spec`` (``+-action_max`` pu) is clipped to it, with one warning per env.
 
     Examples:
         >>> env = FeederEnv(feeder="ieee37", task="imbalance", batch_size=(2,), seed=0)
@@ -149,6 +151,7 @@ class FeederEnv(EnvBase):
             m = len(self.sim.local_nodes)
             self._local_frames = torch.zeros(self.n, m, self.cfg.vo_frames, dtype=torch.float64, device=self.device)
         self._reset_failed = torch.zeros(self.n, dtype=torch.bool, device=self.device)  # charged next step
+        self._clip_warned = False  # (one warning per env, see _step)
         self._make_specs()
         self._set_seed(seed)
 
@@ -247,6 +250,10 @@ class FeederEnv(EnvBase):
         if not torch.isfinite(action).all():
             raise ValueError("action contains NaN or inf; offsets must be finite numbers")
         a = self.cfg.action_max
+        if not self._clip_warned and bool((action.abs() > a * (1 + 1e-6)).any()):
+            self._clip_warned = True  # once per env: a policy's every step would flood the log
+            warnings.warn(f"FeederEnv: actions outside [-{a:g}, {a:g}] pu are clipped to the "
+                          "action box", stacklevel=2)
         action = action.clamp(-a, a)  # out-of-bound actions are clipped to the spec
         running = (self.sim.t < self.cfg.episode_s) & ~self.sim.failed  # rows whose episode goes on
         self.sim.apply_action(action, running)

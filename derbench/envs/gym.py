@@ -9,7 +9,8 @@ become :class:`EnvConfig` overrides, except ``render_mode`` and ``normalize_acti
   (Stable-Baselines3, CleanRL, ...) assume a unit box and unit-scale Gaussian noise; on the
   physical ``[-0.1, 0.1]`` box such a policy mostly saturates. ``normalize_actions=False``
   gives the physical box of the TorchRL :class:`FeederEnv`. Observations and ``info`` stay
-  physical either way (the offsets in the observation are in pu).
+  physical either way (the offsets in the observation are in pu). An action outside the box
+  is clipped to it, with one warning per env.
 * Episodes: the registration sets ``max_episode_steps = EnvConfig().n_steps`` (24); the env
   also truncates itself at ``episode_s``. If you lengthen episodes (``episode_s``,
   ``step_s``), pass ``max_episode_steps`` to ``gymnasium.make`` too, or the TimeLimit
@@ -32,6 +33,8 @@ imports derbench itself.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import gymnasium
 import numpy as np
@@ -123,6 +126,7 @@ class FeederGymEnv(gymnasium.Env):
         self.observation_space = spaces.Box(*observation_bounds(cfg, self._s_rated_max()),
                                             shape=(OBS_DIM,), dtype=np.float32)
         self._trace: list[dict[str, np.ndarray]] = []  # per decision, kept only for render()
+        self._clip_warned = False
 
     def _s_rated_max(self) -> float:
         """The largest inverter rating (kVA) a scenario can draw: Sbar = sbar_ratio x peak PV x
@@ -160,7 +164,12 @@ class FeederGymEnv(gymnasium.Env):
 
     def _physical(self, action) -> torch.Tensor:
         if self.normalize_actions:
-            return torch.as_tensor(to_offsets(action, self._env.cfg.action_max))
+            act = np.asarray(action, dtype=np.float32)
+            if not self._clip_warned and act.size == ACT_DIM and bool((np.abs(act) > 1.0 + 1e-6).any()):
+                self._clip_warned = True  # once per env (FeederEnv warns for the physical box)
+                warnings.warn("FeederGymEnv: actions outside the action space [-1, 1]^3 are clipped "
+                              "to it", stacklevel=3)
+            return torch.as_tensor(to_offsets(act, self._env.cfg.action_max))
         act = np.asarray(action, dtype=np.float32)
         if act.size != ACT_DIM:
             raise ValueError(f"action must hold {ACT_DIM} offsets (phases a, b, c), got shape {act.shape}")

@@ -1,5 +1,7 @@
 """The TorchRL and Gymnasium contracts of FeederEnv."""
 
+import warnings
+
 import gymnasium
 import pytest
 import torch
@@ -107,11 +109,18 @@ def test_partial_reset_restarts_only_the_masked_rows():
     assert env.sim.t.tolist() == [before[0].item(), 0, before[2].item()]
 
 
-def test_offsets_out_of_bounds_are_clipped():
+def test_offsets_out_of_bounds_are_clipped_with_one_warning():
     env = make_env(feeder="ieee37", task="imbalance", batch_size=(), seed=0, **SHORT)
     td = env.reset()
-    td = env.step(td.set("action", torch.tensor([0.5, -0.3, 0.05])))["next"]
-    assert torch.allclose(td["observation"][3:6], torch.tensor([0.1, -0.1, 0.05]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the box's own float32 edge is inside it
+        td = env.step(td.set("action", env.action_spec.high.clone()))["next"]
+    with pytest.warns(UserWarning, match=r"outside \[-0.1, 0.1\] pu are clipped") as rec:
+        td = env.step(td.set("action", torch.tensor([0.5, -0.3, 0.05])))["next"]
+        assert torch.allclose(td["observation"][3:6], torch.tensor([0.1, -0.1, 0.05]))
+        td = env.step(td.set("action", torch.tensor([-0.7, 0.0, 0.0])))["next"]  # no second warning
+        assert torch.allclose(td["observation"][3:6], torch.tensor([-0.1, 0.0, 0.0]))
+    assert len(rec) == 1
 
 
 def test_nan_action_is_refused():

@@ -97,9 +97,15 @@ def test_normalised_actions_are_scaled_to_the_physical_offsets():
     env = FeederGymEnv(**SHORT)  # default: normalize_actions=True
     assert env.action_space.low.tolist() == [-1.0] * 3 and env.action_space.high.tolist() == [1.0] * 3
     env.reset(seed=0)
-    obs, *_ = env.step(np.array([1.0, -0.5, 2.0], dtype=np.float32))
-    # observation[3:6] are the offsets in force (pu); 2.0 lies outside the box and is clipped
-    np.testing.assert_allclose(obs[3:6], [0.1, -0.05, 0.1], rtol=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the unit box's edge scales to the physical box's: no warning
+        obs, *_ = env.step(np.array([1.0, -1.0, 1.0], dtype=np.float32))
+    with pytest.warns(UserWarning, match=r"outside the action space \[-1, 1\]\^3 are clipped") as rec:
+        obs, *_ = env.step(np.array([1.0, -0.5, 2.0], dtype=np.float32))
+        # observation[3:6] are the offsets in force (pu); 2.0 lies outside the box and is clipped
+        np.testing.assert_allclose(obs[3:6], [0.1, -0.05, 0.1], rtol=1e-6)
+        env.step(np.array([-3.0, 0.0, 0.0], dtype=np.float32))  # one warning per env
+    assert len(rec) == 1
 
 
 def test_physical_actions_on_request():
@@ -108,6 +114,9 @@ def test_physical_actions_on_request():
     env.reset(seed=0)
     obs, *_ = env.step(np.array([0.05, -0.02, 0.0], dtype=np.float32))
     np.testing.assert_allclose(obs[3:6], [0.05, -0.02, 0.0], rtol=1e-6)
+    with pytest.warns(UserWarning, match=r"outside \[-0.1, 0.1\] pu are clipped"):
+        obs, *_ = env.step(np.array([0.5, -0.02, 0.0], dtype=np.float32))
+    np.testing.assert_allclose(obs[3:6], [0.1, -0.02, 0.0], rtol=1e-6)
 
 
 def test_bad_actions_and_options_are_clear_errors():
