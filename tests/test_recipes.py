@@ -138,3 +138,28 @@ def test_a_folder_with_results_is_refused_and_a_bad_field_is_one_line(tmp_path, 
     assert _common().main(module.train, module.Args, None) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "did you mean 'noise'" in err
+
+
+def test_the_deployed_ippo_recipe_runs_a_tiny_budget(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "ippo"
+    monkeypatch.setattr(sys, "argv", ["ippo_deployed.py", "--epochs", "2", "--envs", "2",
+                                      "--episode-s", "150", "--backend", "opendss", "--out", str(out)])
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the recipe puts recipes/ on it
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            runpy.run_path(str(RECIPES / "ippo_deployed.py"), run_name="__main__")
+    finally:
+        torch.set_num_threads(threads)
+    assert exc.value.code == 0
+    printed = capsys.readouterr().out
+    assert "epoch 2/2" in printed and "agents 15" in printed  # IEEE 13: one agent per inverter
+    columns, rows = _rows(out / "metrics.csv")
+    assert [r["epoch"] for r in rows] == ["1", "2"]
+    assert [r["time/env_steps"] for r in rows] == ["10.0", "20.0"]  # 2 episodes of 5 decisions
+    assert all(math.isfinite(float(r[c])) for r in rows for c in ("train/reward", "loss/objective"))
+    saved = torch.load(out / "policy.pt", weights_only=False)
+    assert saved["n_agents"] == 15
+    weights = [v for k, v in saved["actor"].items() if k.endswith("weight")]
+    # share_params: one MLP for all agents (9 inputs -> 32 -> 32 -> 6: loc and scale of 3 offsets)
+    assert [tuple(w.shape) for w in weights] == [(32, 9), (32, 32), (6, 32)]
