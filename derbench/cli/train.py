@@ -101,10 +101,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--logger",
-        choices=("csv", "rerun"),
+        choices=("csv", "rerun", "tensorboard", "mlflow", "wandb"),
         default="csv",
-        help="where training scalars go besides metrics.csv: torchrl's CSVLogger (DIR/logs) "
-        "or rerun (DIR/train_run.rrd; with --spawn / --connect also live)",
+        help="where training scalars go besides metrics.csv, under its names, one step per epoch: "
+        "torchrl's CSVLogger (DIR/logs), rerun (DIR/train_run.rrd; with --spawn / --connect also "
+        "live), TensorBoard (DIR/tensorboard), MLflow (DIR/mlflow.db) or W&B offline (DIR/wandb); "
+        "the last three are extras, e.g. pip install 'derbench[tensorboard]' (default: csv)",
     )
     parser.add_argument("--spawn", action="store_true", help="with --logger rerun: start a viewer")
     parser.add_argument("--connect", metavar="ADDR",
@@ -177,12 +179,18 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
     return cfg, args.out, False
 
 
-def make_logger(args: argparse.Namespace, out_dir: Path):
-    """None (the trainer's CSVLogger) or a rerun-backed torchrl logger."""
-    if getattr(args, "logger", "csv") == "csv":
-        if getattr(args, "spawn", False) or getattr(args, "connect", None):
-            raise DerbenchError("--spawn / --connect need --logger rerun")
+def make_logger(args: argparse.Namespace, out_dir: Path, resume: bool = False):
+    """None (the trainer's CSVLogger), a rerun-backed torchrl logger or a tracker
+    (:mod:`derbench.algos.tracking`; ``resume`` continues its run and step count)."""
+    kind = getattr(args, "logger", "csv")
+    if kind != "rerun" and (getattr(args, "spawn", False) or getattr(args, "connect", None)):
+        raise DerbenchError("--spawn / --connect need --logger rerun")
+    if kind == "csv":
         return None
+    if kind != "rerun":
+        from derbench.algos.tracking import make_tracker
+
+        return make_tracker(kind, out_dir, resume=resume)
     from derbench.viz.logger import RerunLogger
 
     return RerunLogger(exp_name="train_run", log_dir=out_dir, spawn=args.spawn, connect=args.connect)
@@ -196,6 +204,10 @@ def run(args: argparse.Namespace) -> int:
     cfg, out_dir, resume = build_config(args)
     ray = ray_settings(args)
     check_device(args.device, ray)  # before anything is written or joined
+    if getattr(args, "logger", "csv") not in ("csv", "rerun"):
+        from derbench.algos.tracking import require_extra
+
+        require_extra(args.logger)  # a missing extra: one line, before the folder is made
     if ray is None:
         return _run(args, cfg, out_dir, resume, None)
     ray = resolve_workers(cfg, ray)
@@ -214,7 +226,7 @@ def _run(args: argparse.Namespace, cfg, out_dir, resume: bool, ray) -> int:
     with RunFolderLock(folder=out_dir, force=force):
         if not resume:
             guard_results(out_dir, force=force)
-        logger = make_logger(args, out_dir)
+        logger = make_logger(args, out_dir, resume)
         try:
             metrics = train(cfg, out_dir=out_dir, resume=resume, force=force,
                             progress=not args.no_progress, logger=logger, ray=ray,
@@ -222,8 +234,12 @@ def _run(args: argparse.Namespace, cfg, out_dir, resume: bool, ray) -> int:
         finally:
             if logger is not None:
                 logger.shutdown()  # writes the recording's footer
-    if logger is not None:
+    if logger is not None and args.logger == "rerun":
         print(f"training scalars recorded in {out_dir / 'train_run.rrd'} (open with: rerun {out_dir / 'train_run.rrd'})")
+    elif logger is not None:
+        from derbench.algos.tracking import tracked_at
+
+        print(f"training scalars recorded in {tracked_at(args.logger, out_dir)}")
     if metrics:
         shown = ", ".join(
             f"{k}={metrics[k]:.4g}" for k in ("train/reward", "eval/reward") if k in metrics
