@@ -16,7 +16,7 @@ an exception.
 tasks take such locks over: a re-run task finds the lock of the worker that died).
 
 :func:`guard_results` refuses to start a fresh run in a folder that holds derbench results
-(``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt``, ``logs/``) unless
+(``config.toml``, ``metrics.csv``, ``checkpoint.pt``, ``policy.pt``, ``logs/``, ``manifest.json``) unless
 ``force``, which removes them first.
 """
 
@@ -47,7 +47,7 @@ __all__ = [
 
 LOCK_NAME = "derbench.lock"
 #: What a run leaves in its folder; a fresh run refuses a folder holding any of them.
-RESULT_NAMES = ("config.toml", "metrics.csv", "checkpoint.pt", "policy.pt", "logs")
+RESULT_NAMES = ("config.toml", "metrics.csv", "checkpoint.pt", "policy.pt", "logs", "manifest.json")
 
 # Locks this process holds, by real path: re-entrant, so `derbench train` can take the lock
 # before building its logger and `train()` can take it again.

@@ -14,7 +14,6 @@ transitions, rows x steps: the trainer's collected frames), plus algorithm-speci
 from __future__ import annotations
 
 import csv
-import io
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -26,9 +25,11 @@ from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import TrainerHookBase
 
 from derbench.algos.checkpoint import save_checkpoint, save_policy
+from derbench.algos.metricsfile import keep_rows_up_to, repair_metrics
 from derbench.algos.normalizer import RunningNorm
 from derbench.algos.trainer import EpochTrainer
 from derbench.files import write_text_atomic
+from derbench.manifest import RUN_MANIFEST, write_manifest
 
 __all__ = [
     "CheckpointHook",
@@ -210,33 +211,43 @@ class LogHook(_Hook):
     def __init__(self, logger: Logger | None = None, csv_path: str | Path | None = None) -> None:
         self.logger = logger
         self.csv = MetricsCSV(csv_path) if csv_path is not None else None
+        self.rows: list[list[str]] = []  # the file's rows so far, cells as written
+        self._restored = False  # rows came from a checkpoint
 
     def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
         super().register(trainer, name)
         trainer.register_op("setup", self.setup)
 
+    def state_dict(self) -> dict[str, Any]:
+        """The metrics rows so far, as the file holds them: the checkpoint carries them."""
+        if self.csv is None:
+            return {}
+        return {"metrics_columns": list(self.csv.columns or []), "metrics_rows": [list(r) for r in self.rows]}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if "metrics_rows" in state_dict and self.csv is not None:
+            self.csv.columns = list(state_dict["metrics_columns"]) or None
+            self.rows = [list(r) for r in state_dict["metrics_rows"]]
+            self._restored = True
+
     def setup(self) -> None:
-        """Keep the rows of epochs already done (a resumed run), drop any later ones."""
+        """Keep the rows of epochs already done (a resumed run), drop any later ones; a file
+        that is not the checkpoint's rows is rebuilt from them (:mod:`~derbench.algos.metricsfile`)."""
         epoch = self.trainer.epoch
         if isinstance(self.logger, CSVLogger):  # before it opens its files (it appends)
             _trim_scalar_files(Path(self.logger.experiment.log_dir) / "scalars", epoch)
-        if self.csv is None or not self.csv.path.exists():
+        if self.csv is None:
             return
         if epoch == 0:
-            self.csv.path.unlink()
+            self.rows = []
+            self.csv.path.unlink(missing_ok=True)
             return
-        with self.csv.path.open(newline="") as f:
-            reader = csv.DictReader(f)
-            self.csv.columns = list(reader.fieldnames or [])
-            rows = {}  # by epoch: a row repeated by an older resume counts once
-            for row in reader:
-                if _int(row.get("epoch")) is not None and _int(row["epoch"]) <= epoch:
-                    rows[_int(row["epoch"])] = row
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=self.csv.columns)
-        writer.writeheader()
-        writer.writerows(rows[k] for k in sorted(rows))
-        write_text_atomic(self.csv.path, buf.getvalue())
+        if self._restored:
+            repair_metrics(self.csv.path, self.csv.columns or [], self.rows)
+            return
+        if self.csv.path.exists():  # a checkpoint of an older derbench: it carries no rows
+            columns, self.rows = keep_rows_up_to(self.csv.path, epoch)
+            self.csv.columns = columns or None
 
     def post_steps_log(self, batch: TensorDictBase) -> None:
         metrics = self.trainer.metrics
@@ -246,7 +257,7 @@ class LogHook(_Hook):
                 if key != "epoch" and _finite_number(value):
                     self.logger.log_scalar(key, float(value), step=epoch)
         if self.csv is not None:
-            self.csv.write(metrics)
+            self.rows.append(self.csv.write(metrics))
 
 
 class MetricsCSV:
@@ -259,7 +270,8 @@ class MetricsCSV:
         self.path = Path(path)
         self.columns: list[str] | None = None
 
-    def write(self, row: dict[str, Any]) -> None:
+    def write(self, row: dict[str, Any]) -> list[str]:
+        """Append ``row``; returns its cells as written."""
         if self.columns is None:
             self.columns = [*METRIC_COLUMNS, *sorted(k for k in row if k not in METRIC_COLUMNS)]
         new = not self.path.exists()
@@ -269,12 +281,14 @@ class MetricsCSV:
             if new:
                 writer.writeheader()
             writer.writerow({k: _format(v) for k, v in row.items()})
+        return ["" if row.get(c) is None else str(_format(row[c])) for c in self.columns]
 
 
 class CheckpointHook(_Hook):
     """Every ``every`` epochs (0: only after the last), write ``checkpoint.pt`` and ``policy.pt``.
 
-    Both are written atomically and sealed with a digest (:mod:`derbench.algos.checkpoint`);
+    Both are written atomically and sealed with a digest (:mod:`derbench.algos.checkpoint`),
+    then the folder's ``manifest.json`` (:mod:`derbench.manifest`);
     ``checkpoint.pt`` carries the run's ``identity`` (``run_identity(cfg)``), ``policy.pt``
     ``metadata`` (algo, task, feeder, seed, identity, config) plus the epoch.
     """
@@ -306,6 +320,7 @@ class CheckpointHook(_Hook):
         save_checkpoint(self.checkpoint_path, self.trainer.state_dict(), identity=self.identity)
         meta = {**self.metadata, "epoch": self.trainer.epoch}
         save_policy(self.policy_path, self.trainer.policy, meta)
+        write_manifest(self.directory, RUN_MANIFEST, complete=self.trainer.is_last_epoch)
 
 
 class ProgressHook(_Hook):

@@ -39,6 +39,7 @@ from derbench.algos.builders import (  # noqa: F401 (the builders, public here a
 )
 from derbench.algos.config import TrainConfig, run_identity, to_dict, to_toml
 from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
+from derbench.algos.metricsfile import repair_from_checkpoint
 from derbench.algos.resume import run_status
 from derbench.algos.trainer import EpochTrainer
 from derbench.cluster.connect import RaySettings, connect
@@ -161,7 +162,8 @@ def _train(cfg, *, out_dir, resume, force, env_factory, logger, progress, ray=No
                 if trainer is None or trainer.epoch == 0:  # nothing worth keeping was made
                     clear_results(out_dir)
                 raise
-        if status.kind == "done":
+        if status.kind == "done":  # nothing to train; its metrics are still checked
+            repair_from_checkpoint(out_dir / "metrics.csv", status.checkpoint)
             return {}
         trainer, _ = build_run(cfg, out_dir=out_dir, env_factory=env_factory, logger=logger,
                                progress=progress, write_config=cfg.epochs > status.saved.epochs,

@@ -10,7 +10,7 @@ from derbench.cli.common import OneLineParser, error_line, exit_on_sigterm, set_
 from derbench.errors import DerbenchError
 
 # Each module defines ``register(subparsers)`` adding its parser with ``set_defaults(func=...)``.
-COMMANDS = ("evaluate", "train", "leaderboard", "score", "view", "plot", "demo", "info")
+COMMANDS = ("evaluate", "train", "leaderboard", "score", "view", "plot", "demo", "info", "verify")
 
 
 def build_parser() -> argparse.ArgumentParser:

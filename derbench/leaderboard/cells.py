@@ -1,7 +1,8 @@
 """One leaderboard cell: train a config into its run folder (resuming it), then evaluate it.
 
 A cell's folder is the usual run folder plus ``initial.json`` (the initial policy's scores,
-written before training) and ``record.json`` (the finished :class:`RunRecord`).
+written before training), ``record.json`` (the finished :class:`RunRecord`, sealed) and
+``manifest.json`` (:mod:`derbench.manifest`).
 """
 
 from __future__ import annotations
@@ -14,16 +15,18 @@ from pathlib import Path
 import torch
 
 from derbench.algos.config import TrainConfig, to_dict
+from derbench.algos.metricsfile import repair_from_checkpoint
 from derbench.algos.resume import run_status
 from derbench.algos.run import build_run, restore
 from derbench.envs.engine import REFERENCE
 from derbench.errors import DerbenchError
 from derbench.files import write_json_atomic
-from derbench.leaderboard.records import RunRecord, read_json, reusable_record
+from derbench.leaderboard.records import RunRecord, read_json, reusable_record, write_record
 from derbench.leaderboard.scores import EVAL_SEED, scores
+from derbench.manifest import RUN_MANIFEST, write_manifest
 from derbench.rundir import RESULT_NAMES, RunFolderLock, clear_results, prepare_folder, results_in
 
-__all__ = ["RUN_FILES", "train_and_evaluate"]
+__all__ = ["RUN_FILES", "learning_curve", "read_metrics", "train_and_evaluate"]
 
 #: What a leaderboard run leaves in its folder.
 RUN_FILES = (*RESULT_NAMES, "initial.json", "record.json")
@@ -81,6 +84,8 @@ def _train_and_evaluate(
                                     write_config=not resume)  # on cfg's feeder and backend
     if resume:
         restore(trainer, status.checkpoint, out_dir / "checkpoint.pt")
+        if status.kind == "done":  # trained, not recorded: no set-up checks its metrics
+            repair_from_checkpoint(out_dir / "metrics.csv", status.checkpoint)
     else:
         policy = trainer.policy_module()
         curve_reward = curve_eval(policy)["eval/reward"] if curve_eval else None
@@ -90,17 +95,8 @@ def _train_and_evaluate(
         write_json_atomic(initial_path, initial)
     trainer.train()
 
-    rows = _read_metrics(out_dir / "metrics.csv")
-    # the learning curve: epoch 0 (the initial policy) and every evaluated epoch; none without
-    epochs, rewards, walls = ([0], [initial["curve_reward"]], [0.0]) if curve_eval else ([], [], [])
-    wall, env_steps = 0.0, 0
-    for row in rows:
-        wall += float(row["time/epoch_s"])
-        env_steps = int(float(row["time/env_steps"]))
-        if curve_eval and row.get("eval/reward") not in (None, ""):
-            epochs.append(int(row["epoch"]))
-            rewards.append(float(row["eval/reward"]))
-            walls.append(wall)
+    rows = read_metrics(out_dir / "metrics.csv")
+    epochs, rewards, walls, wall, env_steps = learning_curve(rows, initial["curve_reward"], bool(curve_eval))
     final = scores(trainer.policy_module(), cfg, eval_seed=eval_seed)
     suites = final.pop("suites")
     rec = RunRecord(
@@ -125,10 +121,27 @@ def _train_and_evaluate(
         suites=suites,
         initial_suites=initial.get("suites", {}),
     )
-    write_json_atomic(record_path, rec.to_json())
+    write_record(record_path, rec)
+    write_manifest(out_dir, RUN_MANIFEST, complete=True)
     return rec
 
 
-def _read_metrics(path: Path) -> list[dict[str, str]]:
+def learning_curve(rows: list[dict[str, str]], initial_reward: float | None, evaluated: bool):
+    """``(curve epochs, rewards, wall_s, train wall_s, env_steps)`` of a run's metrics rows: epoch
+    0 (the initial policy, ``initial_reward``) and every evaluated epoch; no curve unless
+    ``evaluated``."""
+    epochs, rewards, walls = ([0], [initial_reward], [0.0]) if evaluated else ([], [], [])
+    wall, env_steps = 0.0, 0
+    for row in rows:
+        wall += float(row["time/epoch_s"])
+        env_steps = int(float(row["time/env_steps"]))
+        if evaluated and row.get("eval/reward") not in (None, ""):
+            epochs.append(int(row["epoch"]))
+            rewards.append(float(row["eval/reward"]))
+            walls.append(wall)
+    return epochs, rewards, walls, wall, env_steps
+
+
+def read_metrics(path: Path) -> list[dict[str, str]]:
     with path.open(newline="") as fh:
         return [row for row in csv.DictReader(fh) if row.get("epoch")]

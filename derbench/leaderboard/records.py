@@ -1,5 +1,9 @@
 """A trained cell's record (``record.json``): its learning curve, cost and final evaluation,
-and when a saved record may stand for a run again."""
+and when a saved record may stand for a run again.
+
+A record is written sealed (:mod:`derbench.leaderboard.seal`): it is read only when its
+fields and the files it was computed from are what was written; a record of another
+derbench version is read as *stale* (``RunRecord.stale`` names the version)."""
 
 from __future__ import annotations
 
@@ -11,8 +15,11 @@ from pathlib import Path
 from derbench.algos.config import TrainConfig, to_dict
 from derbench.algos.resume import config_changes
 from derbench.errors import DerbenchError
+from derbench.files import write_json_atomic
+from derbench.leaderboard.seal import check_seal, record_inputs, seal_record
 
-__all__ = ["RECORD_VERSION", "RunRecord", "convergence", "read_json", "reusable_record", "suite_summary"]
+__all__ = ["RECORD_VERSION", "RunRecord", "convergence", "load_record", "read_json", "reusable_record",
+           "suite_summary", "write_record"]
 
 RECORD_VERSION = 4  # 2: PyCIGAR-faithful model (issue 8), steady-state metrics, suites; 3: tap control;
 # 4: the generalisation suite (issue 13); the earlier suites["generalisation"] is now "fresh"
@@ -42,6 +49,7 @@ class RunRecord:
     extra: dict = field(default_factory=dict)
     suites: dict = field(default_factory=dict)  # final policy: SUITES name -> summary
     initial_suites: dict = field(default_factory=dict)
+    stale: str = field(default="", compare=False)  # read from another version (not in the file)
 
     @property
     def final_reward(self) -> float:
@@ -51,11 +59,14 @@ class RunRecord:
         return convergence(self.curve_epochs, self.curve_reward, self.curve_wall_s, fraction)
 
     def to_json(self) -> dict:
-        return asdict(self)
+        data = asdict(self)
+        del data["stale"]
+        return data
 
     @classmethod
     def from_json(cls, data: dict) -> RunRecord:
-        return cls(**data)
+        """The record of ``data`` (its ``"seal"`` is :func:`load_record`'s to check)."""
+        return cls(**{k: v for k, v in data.items() if k not in ("seal", "stale")})
 
 
 def suite_summary(suites: dict, name: str) -> dict | None:
@@ -95,33 +106,53 @@ def convergence(
     return int(epochs[-1]), (float(wall_s[-1]) if wall_s is not None else None)  # pragma: no cover
 
 
+def write_record(path: Path, rec: RunRecord) -> Path:
+    """``rec`` sealed with the digests of its fields and of the cell's files, atomically."""
+    return write_json_atomic(path, seal_record(rec.to_json(), record_inputs(path.parent, rec.feeder)))
+
+
+def load_record(path: Path) -> RunRecord:
+    """The verified record at ``path``: a torn, edited or foreign one raises DerbenchError in
+    one line (naming the field, or the input file, that does not match)."""
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise DerbenchError(f"{path} is damaged (not a readable JSON record)")
+    stale = check_seal(path, data)
+    try:
+        rec = RunRecord.from_json(data)
+    except TypeError as err:
+        raise DerbenchError(f"{path} is damaged (not a derbench record: {err})") from None
+    rec.stale = stale
+    return rec
+
+
 def reusable_record(path: Path, cfg: TrainConfig, eval_seed: int, *, force: bool = False) -> RunRecord | None:
     """The record at ``path`` when it is this model's run of ``cfg`` at ``eval_seed``; None when
-    there is none. Another record raises DerbenchError, or with ``force`` is None too (the
-    caller retrains over it)."""
+    there is none. A damaged, edited or another run's record raises DerbenchError, or with
+    ``force`` is None too (the caller retrains over it)."""
     if not path.is_file():
         return None
-    data = read_json(path)
     try:
-        rec = RunRecord.from_json(data) if isinstance(data, dict) else None
-    except TypeError:
-        rec = None
-    if rec is not None and rec.version == RECORD_VERSION and rec.config == to_dict(cfg) \
-            and rec.eval_seed == eval_seed:
+        rec = load_record(path)
+    except DerbenchError as err:
+        if force:
+            return None
+        raise DerbenchError(f"{err}; use another folder or pass --force to retrain it") from None
+    if rec.version == RECORD_VERSION and rec.config == to_dict(cfg) and rec.eval_seed == eval_seed:
         return rec
     if force:
         return None
-    if rec is not None and rec.version != RECORD_VERSION:
+    if rec.version != RECORD_VERSION:
         raise DerbenchError(
             f"{path.parent} holds a run of an older model (record version {rec.version}, now "
             f"{RECORD_VERSION}); its numbers no longer hold: use another folder"
         )
-    changes = [] if rec is None else config_changes(rec.config, to_dict(cfg))
-    if rec is not None and rec.eval_seed != eval_seed:
+    changes = config_changes(rec.config, to_dict(cfg))
+    if rec.eval_seed != eval_seed:
         changes.append(f"eval_seed: {rec.eval_seed!r} -> {eval_seed!r}")
-    what = f"changed: {', '.join(changes)}" if changes else "its record cannot be read"
     raise DerbenchError(
-        f"{path.parent} holds a different run ({what}); use another folder or pass --force to retrain it"
+        f"{path.parent} holds a different run (changed: {', '.join(changes)}); use another folder "
+        "or pass --force to retrain it"
     )
 
 

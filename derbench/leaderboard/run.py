@@ -25,14 +25,19 @@ from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
 from derbench.leaderboard.remote import check_out_folder, default_workers, run_cells
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
 from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
+from derbench.leaderboard.seal import is_sealed, seal_json
 from derbench.machine import cpu_model
 from derbench.rundir import RunFolderLock, prepare_folder
+from derbench.manifest import write_manifest
 from derbench.suites import MEMBERS
 
 if TYPE_CHECKING:
     from derbench.cluster import Cluster, RaySettings
 
-__all__ = ["machine_description", "run_leaderboard"]
+__all__ = ["LEADERBOARD_FILES", "machine_description", "run_leaderboard"]
+
+#: The tables a leaderboard folder's manifest lists (with its ``baseline_<task>.json``).
+LEADERBOARD_FILES = ("leaderboard.md", "leaderboard.csv", "leaderboard.json", "runs.csv")
 
 
 def run_leaderboard(
@@ -165,17 +170,19 @@ def _run_leaderboard(
     }
     write_json_atomic(out_dir / "leaderboard.json", {"meta": meta, "rows": rows})
     return rows, paths
+    write_manifest(out_dir, [*LEADERBOARD_FILES, *(f"baseline_{t}.json" for t in tasks)], complete=True)
 
 
 def _baseline(path: Path, cfg: TrainConfig, eval_seed: int) -> dict:
     """:func:`no_defense` of ``cfg``, cached in ``path`` for its evaluation seed, env and model."""
     key = {"feeder": cfg.feeder, "eval_seed": eval_seed, "backend": REFERENCE,
            "env": cfg.env_overrides(), "version": RECORD_VERSION}
-    cached = read_json(path)  # torn or foreign: recomputed
-    if isinstance(cached, dict) and "summary" in cached and all(cached.get(k) == v for k, v in key.items()):
+    cached = read_json(path)  # torn, edited or foreign: recomputed
+    if isinstance(cached, dict) and "summary" in cached and all(cached.get(k) == v for k, v in key.items()) \
+            and is_sealed(cached):
         return cached["summary"]
     summary = no_defense(cfg, eval_seed=eval_seed)
-    write_json_atomic(path, {**key, "summary": summary})
+    write_json_atomic(path, seal_json({**key, "summary": summary}))
     return summary
 
 

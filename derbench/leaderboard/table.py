@@ -90,6 +90,9 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
                 continue
             row = {"task": task, "algorithm": algo, "seeds": len(group)}
             row["reward_mean"], row["reward_std"], _ = _mean_std(r.final_reward for r in group)
+            stale = sorted({r.stale for r in group if r.stale})  # records of another derbench
+            if stale:
+                row["stale"] = "; ".join(stale)
             for key in METRIC_KEYS:
                 mean, std, _ = _mean_std(r.final[key] for r in group)
                 row[f"{key}_mean"], row[f"{key}_std"] = mean, std
@@ -214,7 +217,8 @@ def format_markdown(rows: Sequence[dict], *, meta: dict | None = None) -> str:
         seeds = row["seeds"]
         cells = [
             row["task"],
-            row["algorithm"] + (f" ({seeds} seeds)" if seeds > 1 else ""),
+            row["algorithm"] + (f" ({seeds} seeds)" if seeds > 1 else "")
+            + (f" ({row['stale']})" if row.get("stale") else ""),
             _pm(row["reward_mean"], row["reward_std"], ".1f", seeds),
             *(_score_cell(row, col) for col in SCORE_COLUMNS),
             _metric_cell(row, "vo_attack_max", 1.0, ".3f"),

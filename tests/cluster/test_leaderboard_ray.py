@@ -38,7 +38,7 @@ def _csv(path):
 
 def _record(run):
     rec = json.loads((run / "record.json").read_text())
-    for key in (*TIMING, "out_dir"):  # out_dir: the run folder, another one here
+    for key in (*TIMING, "out_dir", "seal"):  # out_dir: the run folder, another one here; seal: of those
         rec.pop(key, None)
     rec["extra"].pop("loadavg_end")
     return rec
