@@ -29,7 +29,7 @@ rest of the simulator.
 ``--solver dense sparse`` measures both torch solvers side by side (default ``auto``: sparse on
 IEEE 8500, dense on the others, see docs/powerflow.md). ``--device cuda`` runs the torch backend on a GPU (when one is present); ``--dtype float32``
 runs its iteration in complex64; ``--fuse`` adds, for every torch solver, the same backend with
-``fuse=True`` (the iteration's elementwise part as fused C loops, derbench.grid.fused) to the
+``compiled=True`` (the iteration's elementwise part as fused C loops, derbench.grid.fused) to the
 same round-robin (rows "... fused").
 """
 
@@ -150,12 +150,12 @@ def part_table(args) -> None:
             steps, taps = make(f, b, args.warmup + chunk * args.rounds)
             torch_runs = {}
             for solver in args.solver:
-                for fuse in (False, True) if args.fuse else (False,):
+                for compiled in (False, True) if args.fuse else (False,):
                     tb = TorchBackend(f, b, device=args.device, tolerance=args.tolerance, dtype=args.dtype,
-                                      solver=solver, fuse=fuse)
+                                      solver=solver, compiled=compiled)
                     if taps is not None:
                         tb.set_taps(torch.arange(b), taps)
-                    key = tb.solver + (" fused" if fuse else "")
+                    key = tb.solver + (" fused" if compiled else "")
                     torch_runs[key] = Runner(tb, [tuple(x.to(args.device) for x in s) for s in steps], args.warmup)
             ob = OpenDSSBackend(f, n_dss, tolerance=args.tolerance)
             if taps is not None:

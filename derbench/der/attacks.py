@@ -14,7 +14,7 @@ present operating point when the worst VO has stayed below 0.02 for a 40 s count
 imbalance attack, when the worst VI has stayed below 0.012 for 40 s, rotates its shift
 pattern to the next phase (a->b->c), derbench's reading of "re-triggers".
 
-``fuse=True`` (the env's ``fuse`` option, CPU, no re-arming): the per-second record and the
+``compiled=True`` (the compiled engine, CPU, no re-arming): the per-second record and the
 launch / stop test run as one C loop (``derbench/native/src/attack_record.c``); the seconds
 that launch or stop an attack take the eager code (tests/der/test_attacks.py).
 """
@@ -56,12 +56,12 @@ class AttackState:
         rearm_vo: float = 0.02,
         rearm_vi: float = 0.012,
         countdown_s: int = 40,
-        fuse: bool = False,
+        compiled: bool = False,
     ):
         dtype, device = eta_default.dtype, eta_default.device
-        if fuse and (device.type != "cpu" or dtype != torch.float64):
+        if compiled and (device.type != "cpu" or dtype != torch.float64):
             raise ValueError(f"the fused attack record runs on float64 CPU tensors, not {dtype} on {device}")
-        self._lib = _LIBRARY.get() if fuse and not rearm else None  # (re-arming: the eager code)
+        self._lib = _LIBRARY.get() if compiled and not rearm else None  # (re-arming: the eager code)
         self.n, self.n_inv = n, phase.numel()
         self.phase = phase
         self.eta_default = eta_default  # [n_inv, 5]
@@ -75,7 +75,7 @@ class AttackState:
         self.countdown, self.rotation = li(countdown_s), li(0)
         self.v_hist = torch.zeros(n, window_s, self.n_inv, dtype=dtype, device=device)
         self._rows = torch.arange(n, device=device)
-        self._none = self._rows[:0]  # (fuse: the rows changed when none are, made once)
+        self._none = self._rows[:0]  # (compiled: the rows changed when none are, made once)
 
     def reset(self, rows, kind, start_s, end_s, v: torch.Tensor) -> None:
         self.kind[rows], self.start[rows], self.end[rows] = kind, start_s, end_s

@@ -1,4 +1,4 @@
-"""The simulator's per-second work outside the power flow as fused C loops (``EnvConfig.fuse``).
+"""The simulator's per-second work outside the power flow as C loops (the compiled engine).
 
 Why: after the power flow, one simulated second of :class:`derbench.envs.simulator.
 FeederSimulator` is ~100 small eager ops on ``[n, N]`` tensors (IEEE 37: 16 rows x 30
@@ -27,19 +27,11 @@ power flow; ``torch.compile`` was slower than eager here. So they are written on
 * :meth:`FusedSecond.tick` and :meth:`FusedSecond.advance`: the run loop's active mask and clock.
 
 Each takes an optional active-row mask (a masked row keeps its state) and computes every row
-on its own. The results are the eager ops' bit for bit (tests/der/test_fused_second.py, and the
-env's observations and rewards): the loops evaluate the same expressions in the same order
-(``-ffp-contract=off``), with three of torch's own roundings reproduced:
-
-* ``add(x, y, alpha=b)`` (the high-pass) is one fused multiply-add in torch's vectorised and
-  its scalar loops alike, so ``fma`` here;
-* the sums (the template product's ``sum(-2)``, ``mean(-1)``, ``_p_ratio``'s ``sum(-1)``) follow
-  torch's cascade sum (``aten/src/ATen/native/cpu/SumKernel.cpp``: four interleaved partial
-  sums, the vectorised inner sum's lanes, 16-step levels), with the lane count of torch's
-  vectors (4 doubles on AVX2, tested; 8 on AVX512, untested);
-* ``torch.sqrt`` (the curves' ``q_avail``) runs MKL's ``vmdSqrt`` in torch's x86 builds, which
-  is not correctly rounded for ~1 % of values (the C ``sqrt`` differed from it by 1 ulp): the
-  bank's kernel runs in two passes around ``torch.sqrt`` itself.
+on its own, in one fixed order, so a row's result does not depend on the batch it is in. The
+loops evaluate the eager ops' expressions in C's own order and rounding (plain sums in index
+order, C's ``sqrt``): they agree with the torch engine to a tolerance, not bit for bit
+(tests/der/test_fused_second.py), and with OpenDSS within the engines' contract
+(tests/envs/test_engines.py).
 
 Outputs are fresh tensors (the eager code rebinds its state each second and others keep
 references), or, where the eager code aliases its input (an observer's or the bank's last
@@ -68,10 +60,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     for name, args in (
         ("device_vo", [i64, i64] + [p] * 15),
         ("channel_vo", [i64, i64] + [p] * 12),
-        ("bank", [i64, i64] + [p] * 22 + [i64]),  # (the last: the pass)
+        ("bank", [i64, i64] + [p] * 21),
         ("stats", [i64, i64, p, i64, p, i64, p, p, p, p, p]),
-        ("accumulate", [i64, i64, i64, i64] + [p] * 13),
-        ("sparse_rows", [i64, p, i64, i64, i64, i64, p, p, i64, p, i64]),
+        ("accumulate", [i64, i64, i64] + [p] * 13),
+        ("sparse_rows", [i64, p, i64, i64, i64, i64, p, p, p, i64]),
         ("inputs", [i64, i64, i64, i64, p, p, i64] + [p] * 8),
         ("power", [i64, i64, i64, i64, p, p, i64] + [p] * 9),
         ("advance", [i64, p, p, p]),
@@ -82,7 +74,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.pick.argtypes, lib.pick.restype = [i64, i64, p, p, p], i64
 
 
-_LIBRARY = native.Library("fused_second", "the simulator's fused second (EnvConfig.fuse)", _declare)
+_LIBRARY = native.Library("fused_second", "the compiled engine's simulator second", _declare)
 available = _LIBRARY.available
 _F64 = torch.float64
 
@@ -117,8 +109,6 @@ class FusedSecond:
         self._pick = lib.pick
         self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
         self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
-        # doubles per vector of torch's CPU kernels (the lanes of its inner sums)
-        self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
 
     def _fixed(self, site: str, key: tuple, tensors: tuple, specs) -> tuple:
         """The data pointers of the tensors that persist across a wrapper's calls
@@ -186,26 +176,24 @@ class FusedSecond:
         n, u = v_hat.shape
         s1, s2 = (n, u), (n, 2, u)
         v_in_o = v if active is None else torch.empty_like(v_in)
-        # u_p, u_q, p, q, scratch: contiguous views of one allocation (~5 us less than five)
-        outs = (torch.empty_like(v_hat), *u_p.new_empty((5, n, 2, u)).unbind(0))
+        # u_p, u_q, p, q: contiguous views of one allocation (~4 us less than four)
+        outs = (torch.empty_like(v_hat), *u_p.new_empty((4, n, 2, u)).unbind(0))
         ptrs = self._returned("bank", (v_in, v_hat, u_p, u_q, p, q))
         if ptrs is None:
             ptrs = (_ptr("v_in", v_in, s1), _ptr("v_hat", v_hat, s1), _ptr("u_p", u_p, s2), _ptr("u_q", u_q, s2),
                     _ptr("p", p, s2), _ptr("q", q, s2))
         v_ptr = _ptr("v", v, s1)
-        out_ptrs = (v_ptr if active is None else v_in_o.data_ptr(), *(t.data_ptr() for t in outs[:5]))
+        out_ptrs = (v_ptr if active is None else v_in_o.data_ptr(), *(t.data_ptr() for t in outs))
         args = (
             n, u, v_ptr, _ptr("p_avail", p_avail, s1),
             *self._fixed("bank", s1, (s_rated, share, eta, out_a, out_b, coef), lambda: (
                 ("s_rated", s1), ("share", (n, 2, 1)), ("eta", (n, 2, u, 5)), ("output filter a", s2),
                 ("output filter b", s2), ("coef", (3,)))),
-            *ptrs, _mask(active, n), None if active is None else out_ptrs[0], *out_ptrs[1:], outs[5].data_ptr(),
+            *ptrs, _mask(active, n), None if active is None else out_ptrs[0], *out_ptrs[1:],
         )
-        self._bank(*args, 1)
-        outs[5].sqrt_()  # q_avail: torch's own square root (see the C source)
-        self._bank(*args, 2)
-        self._last["bank"] = ((v_in_o, *outs[:5]), out_ptrs)
-        return (v_in_o, *outs[:5])
+        self._bank(*args)
+        self._last["bank"] = ((v_in_o, *outs), out_ptrs)
+        return (v_in_o, *outs)
 
     def stats(self, vmag, n_monitored: int, imb_index, vo):
         """``imbalance(vmag[:, :n_monitored][:, imb_index])``, its ``max(-1)`` (values, first
@@ -270,7 +258,7 @@ class FusedSecond:
             hit = (index, weight, cols, _ptr("index", index, (m.k, width), torch.long),
                    _ptr("weight", weight, (m.k, width)))
             m.fused_check = hit
-        self._sparse_rows(n, x_ptr, rs, es, m.k, width, hit[3], hit[4], self._lanes, out_ptr, ors)
+        self._sparse_rows(n, x_ptr, rs, es, m.k, width, hit[3], hit[4], out_ptr, ors)
 
     def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,
                    active=None) -> None:
@@ -285,7 +273,7 @@ class FusedSecond:
             "accumulate", (n,), (share, coef, vo_max, vi_max, vo_sum, ratio_sum), lambda: (
                 ("share", (n, 2, 1)), ("coef", (2,)), ("vo_max", r), ("vi_max", r), ("vo_sum", r), ("ratio_sum", r)))
         self._accumulate(
-            n, nvo, u, self._lanes, _ptr("vo", vo, (n, nvo)), _ptr("vo_worst", vo_worst, r), _ptr("vi_worst", vi_worst, r),
+            n, nvo, u, _ptr("vo", vo, (n, nvo)), _ptr("vo_worst", vo_worst, r), _ptr("vi_worst", vi_worst, r),
             _ptr("p_avail", p_avail, (n, u)), share_ptr, _ptr("u_p", u_p, (n, 2, u)), _mask(active, n), coef_ptr, *acc, tmp.data_ptr(),
         )
 

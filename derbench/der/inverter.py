@@ -37,12 +37,12 @@ class InverterBank:
         dt: float = 1.0,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
-        fuse: bool = False,
+        compiled: bool = False,
     ):
         self.n, self.n_inv, self.dt = n, n_inv, dt
         self.meas_filter = LowPass(w_meas, dt)
-        # fuse: ``step`` as one compiled call (derbench.der.fused; CPU, float64), same bits
-        self.fused = _fused.kernels(dtype, device) if fuse else None
+        # compiled: ``step`` as one C call (derbench.der.fused; CPU, float64), equal to rounding
+        self.fused = _fused.kernels(dtype, device) if compiled else None
         self._coef = torch.tensor([self.meas_filter.a, self.meas_filter.b, NO_SUN], dtype=torch.float64)
         z = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
         # output filter constant per (row, part, inverter): randomisable per scenario

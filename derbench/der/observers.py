@@ -45,14 +45,14 @@ class _EnergyChain:
         dt: float = 1.0,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
-        fuse: bool = False,
+        compiled: bool = False,
     ):
         self.c, self.gain = c, gain
         self.hp, self.lp_filter = HighPass(h, dt), LowPass(l, dt)
         z = lambda: torch.zeros(n, units, dtype=dtype, device=device)  # noqa: E731
         self.psi, self.s, self.lp = z(), z(), z()
-        # fuse: ``step`` as one compiled call (derbench.der.fused; CPU, float64), same bits
-        self.fused = _fused.kernels(dtype, device) if fuse else None
+        # compiled: ``step`` as one C call (derbench.der.fused; CPU, float64), equal to rounding
+        self.fused = _fused.kernels(dtype, device) if compiled else None
         self._coef = _fused.FusedSecond.observer_coefficients(
             self.hp.a, self.hp.b, c, self.lp_filter.a, self.lp_filter.b, gain, STEP_RANGE, STEP_CORR)
 

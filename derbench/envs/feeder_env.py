@@ -78,7 +78,7 @@ def make_backend(name: str, feeder, n: int, config: EnvConfig, device):
             raise ValueError("the torch power-flow backend is not available in this build") from err
         return TorchBackend(
             feeder, n, device=device, tolerance=config.tolerance,
-            max_iterations=config.max_iterations, **{"fuse": name == "compiled", **config.extra},
+            max_iterations=config.max_iterations, **{"compiled": name == "compiled", **config.extra},
         )
     raise ValueError(f"unknown engine {name!r}; choose from {ENGINES}")
 

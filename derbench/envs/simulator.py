@@ -65,7 +65,7 @@ class FeederSimulator(EpisodeStart, Readout):
         compiled: bool = False,
     ):
         self.feeder, self.backend, self.cfg = feeder, backend, config
-        fuse = self.compiled = bool(compiled)  # the compiled engine's device dynamics
+        compiled = self.compiled = bool(compiled)  # the compiled engine's device dynamics
         self.n = n = backend.n
         self.device = device = torch.device(device)
         f64 = dict(dtype=torch.float64, device=device)
@@ -106,11 +106,11 @@ class FeederSimulator(EpisodeStart, Readout):
         self.single_phase_onehot = onehot[:, :3] * self.single_phase.view(-1, 1)  # [N, 3]
 
         # the compiled engine: the per-second work outside the power flow as C calls (derbench.der.fused)
-        self._fused = fused.kernels(torch.float64, device) if fuse else None
+        self._fused = fused.kernels(torch.float64, device) if compiled else None
         self._ratio_coef = torch.tensor([SUN_KW, P_MAX_FLOOR], dtype=torch.float64)
-        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, fuse=fuse)
+        self.bank = InverterBank(n, n_inv, w_meas=config.w_meas, w_out=config.w_out, device=device, compiled=compiled)
         vo_args = dict(h=config.vo_h, c=config.vo_c, l=config.vo_l, gain=config.vo_gain, device=device,
-                       fuse=fuse)
+                       compiled=compiled)
         self.per_device_vo = config.vo_observer == "device"
         if self.per_device_vo:
             self.vo_obs = DeviceOscillationObserver(n, n_inv, **vo_args)
@@ -131,7 +131,7 @@ class FeederSimulator(EpisodeStart, Readout):
             self.local_vo = observer(n, 3 * len(self.local_nodes), **vo_args)  # one per phase
         self.attack = AttackState(
             n, self.phase, self.eta_default,
-            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm, fuse=fuse,
+            osc_offsets=config.osc_offsets, imb_shift=config.imb_shift, rearm=config.rearm, compiled=compiled,
         )
         li = lambda v=0: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
         self.t, self.start, self.seed, self.decision = li(), li(), li(), li()
@@ -146,7 +146,7 @@ class FeederSimulator(EpisodeStart, Readout):
         self.failed = torch.zeros(n, dtype=torch.bool, device=device)
         rc = feeder.regulator_control
         self.tap_control = None if rc is None else TapControl(
-            rc, n, base_v=feeder.regulator_base_v, device=device, fuse=fuse)
+            rc, n, base_v=feeder.regulator_base_v, device=device, compiled=compiled)
         if rc is not None:  # the node each row's control senses (its scenario's phase)
             self._sense_nodes = torch.as_tensor(feeder.regulator_sense_nodes, device=device)
             self.sense_node = self._sense_nodes[0].expand(n).clone()

@@ -12,13 +12,13 @@ from derbench.grid.damping import Damping
 class FixedPoint:
     """The iteration of :class:`~derbench.grid.torch_backend.TorchBackend`, on its state."""
 
-    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None, sel=None):
+    def _iterate(self, u, w, tables, lo, hi, u0, k_t, zbt=None):
         """Z-bus fixed point from the branch voltages ``u`` (``[b, Nb]``) for slot weights
         ``w``, starting with the coefficient ``tables`` valid for ``|u|`` in ``(lo, hi]``;
         ``u0``: no-load branch voltages (``[Nb]``, or ``[b, Nb]`` with per-row taps), ``k_t``:
         the per-row tap corrections (``[b, m, m]``) or None, ``zbt``: per-row ``-Zb^T``
-        (``[b, Nb, Nb]``, tap control) or None for the shared network, ``sel``: per-row
-        indices into the fused tables of ``-Zb^T`` (tap control, ``fuse=True``) or None.
+        (``[b, Nb, Nb]``, tap control) or None for the shared network. (The compiled engine
+        solves under tap control in one C call instead: :mod:`derbench.grid.fused_solve`.)
 
         Every iterate is checked against its rows' validity intervals; where a load changed
         region, that row's tables are re-read at the new iterate before the next step, so each
@@ -44,8 +44,6 @@ class FixedPoint:
             st["k_t"] = k_t
         if zbt is not None:
             st["zbt"] = zbt
-        if sel is not None:
-            st["sel"] = sel
         idx = None  # the rows still iterating once some have left (None: all of them)
         acc = out = None  # accepted (converged, U, J): of the iterating rows / of the batch
         prev = torch.full((b,), torch.inf, dtype=self.dtype, device=self.device)
@@ -70,8 +68,6 @@ class FixedPoint:
                     j = j - net.y_ref * u  # (the reference part is inside the factorised Y)
                 x = net.solve(j)
                 new = st.get("u0", net.u0) - net.branch_drops(x, u.dtype)
-            elif sel is not None:  # per-row setting, one fixed-order sum per row (fused)
-                new = kern.gather_mm(j, self._zbt_table, st["sel"], st["u0"])
             elif zbt is None:
                 new = torch.addmm(st.get("u0", net.u0), j, net.neg_zbt)
             else:
@@ -140,7 +136,7 @@ class FixedPoint:
             tables[idx], lo[idx], hi[idx] = st["tables"], st["lo"], st["hi"]
         return out[0], out[1], out[2], changed
 
-    def _drop(self, j, k_t, xt, sel) -> torch.Tensor:
+    def _drop(self, j, k_t, xt) -> torch.Tensor:
         """The node-voltage drops ``X J`` (``[b, n]``) of the branch currents ``j`` (the
         arguments as :meth:`_iterate`'s, ``xt`` the per-row ``X^T`` or None)."""
         net = self._net
@@ -150,8 +146,6 @@ class FixedPoint:
             if k_t is not None:
                 drop = drop - self._tap_term(net.at_nodes(x), k_t, net.zs_t)
             return drop
-        if sel is not None:
-            return self._fused.gather_mm(j, self._xt_table, sel)
         drop = j @ net.xt if xt is None else torch.bmm(j.unsqueeze(1), xt).squeeze(1)
         if k_t is not None:
             drop = drop - self._tap_term(self._qj(j), k_t, net.zs_t).to(drop.dtype)

@@ -1,4 +1,4 @@
-"""The elementwise part of one Z-bus iteration, and the per-row tap products, as fused C loops (``TorchBackend(fuse=True)``).
+"""The elementwise part of one Z-bus iteration, and the per-row tap products, as C loops (the compiled engine).
 
 Why: on the CPU a dense iteration of :class:`derbench.grid.torch_backend.TorchBackend` is one
 matrix product and ~16 small eager ops on ``[b, Nb]`` complex tensors (``|U|^2``, ``rsqrt``,
@@ -17,23 +17,19 @@ storage (``derbench/native/src/fused_step.c``, built when the package is install
 * :meth:`FusedStep.check`: the step, its largest relative size per row, acceptance and growth,
   the damped next iterate, its ``|U|^2`` and region check, and the three "any" flags as the C
   function's return value (no tensor sync);
-* :meth:`FusedStep.gather_mm` (a regulator under tap control): ``base[r] + J[r] @ M[sel[r]]``
-  for every row, ``M`` the stacked matrices of the distinct tap settings (``-Zb^T`` or
-  ``X^T``), ``sel`` each row's index. It replaces a ``torch.bmm`` over per-row matrix copies
-  (each row streaming its own 16 KB ``Zb`` on IEEE 37) and keeps its property: every output
-  element is one sum over the branches in a fixed order (explicit FMAs, vectorised across the
-  output columns only), so a row's bits depend on its own inputs, not on the other rows or on
-  the batch size. Against ``bmm`` it differs by rounding: on IEEE 37 node voltages within
-  ~5e-16 relative in float64; in float32 (tolerance 1e-6) the slowest row's iteration count
-  can differ by one.
+* :meth:`FusedStep.gather_mm`: ``base[r] + J[r] @ M[sel[r]]`` for every row, ``M`` the stacked
+  matrices of the distinct tap settings (``-Zb^T`` or ``X^T``), ``sel`` each row's index: the
+  product inside the compiled tap-controlled solve (:mod:`derbench.grid.fused_solve`), which
+  replaces a ``torch.bmm`` over per-row matrix copies (each row streaming its own 16 KB ``Zb``
+  on IEEE 37). Every output element is one sum over the branches in a fixed order (explicit
+  FMAs, vectorised across the output columns only), so a row's bits depend on its own inputs,
+  not on the other rows or on the batch size.
 
-The shared matrix products, the table refreshes and the compaction stay in torch. The loops evaluate
-the eager ops' expressions in the same order (``addcmul`` as a fused multiply-add, as torch's
-vectorised kernel does; no other contraction, ``-ffp-contract=off``). Where the eager kernels
-take their scalar tail loops (no FMA) the last bit can differ: on the recorded IEEE 37 workload
-the iterates are bit for bit the eager ones, on IEEE 123 (95 branches, tap corrections) the node
-voltages differ by up to ~4e-13 relative, with the same iteration counts and flags
-(tests/grid/test_fused.py). Non-finite (diverged) rows may spell their NaNs differently.
+The shared matrix products, the table refreshes and the compaction stay in torch. The loops
+evaluate the eager ops' expressions in C's own order and rounding, so they agree with the
+torch engine to rounding, not bit for bit (tests/grid/test_fused.py), and both engines with
+OpenDSS within the engines' contract (tests/envs/test_engines.py). Non-finite (diverged) rows
+may spell their NaNs differently.
 CPU only, float64 and float32, contiguous tensors.
 """
 
@@ -62,7 +58,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.sel_in_range.argtypes, lib.sel_in_range.restype = [i64, p, i64], i64
 
 
-_LIBRARY = native.Library("fused_step", "TorchBackend(fuse=True)'s fused step", _declare)
+_LIBRARY = native.Library("fused_step", "the compiled engine's power-flow iteration", _declare)
 available = _LIBRARY.available
 
 

@@ -1,4 +1,4 @@
-"""A whole dense Z-bus solve under tap control as one compiled C call (``TorchBackend(fuse=True)``).
+"""A whole dense Z-bus solve under tap control as one C call: the compiled engine's tap-controlled solve.
 
 Why: with a regulator under tap control (IEEE 37) every fused iteration of
 :meth:`derbench.grid.torch_backend.TorchBackend._iterate` is three C calls
@@ -10,12 +10,12 @@ iteration, and the ~20-30 us of ctypes, tensor allocation and dispatch per call 
 (``LoadModels.weights``), the whole loop and the node voltages ``V = V0 - J X`` of one solve
 in C instead: one call, its buffers allocated by the caller (~0.2 ms per solve at B = 16).
 
-It replays the per-iteration fused path bit for bit (tests/grid/test_fused_solve.py), NaNs
-included. The per-row arithmetic is :mod:`derbench.grid.fused`'s kernels themselves, compiled
-into its library from their source (``derbench/native/src/fused_solve.c`` includes
-``fused_step_body.h``) and called one row at a time (``noipa``: compiled as there, not inlined
-into the loop, where another operand order could spell a NaN otherwise); the rest follows the
-torch ops it replaces (``-ffp-contract=off``), with the same lockstep semantics:
+It is the compiled engine's only tap-controlled solve (the torch engine's is the eager
+:meth:`~derbench.grid.fixed_point.FixedPoint._iterate`); the two agree within the solver's
+tolerance, row for row (tests/grid/test_fused_solve.py). The per-row arithmetic is
+:mod:`derbench.grid.fused`'s kernels themselves, compiled into its library from their source
+(``derbench/native/src/fused_solve.c`` includes ``fused_step_body.h``) and called one row at
+a time; the rest follows the eager loop, with the same lockstep semantics:
 
 * every iterating row takes iteration ``it`` before any takes ``it + 1``; a row keeps its first
   accepted iterate (``new`` and the currents it came from) but goes on iterating, refreshing
@@ -24,8 +24,7 @@ torch ops it replaces (``-ffp-contract=off``), with the same lockstep semantics:
   ``tables``, ``lo``, ``hi`` are updated in place, so a row's are those of the iterate at which
   it left; the "every row diverged" stop (every 8th iteration, no row accepted, no finite step);
 * region refreshes as ``TorchBackend._refresh``, ``LoadModels.branch_tables`` and
-  ``LoadModels.coefficients`` compute them (torch's ``addcmul`` rounds as a fused multiply-add,
-  in its vectorised and in its scalar loops: ``A = fma(T_1, w_1, T_0 w_0)``); a refreshed row
+  ``LoadModels.coefficients`` compute them (``A = fma(T_1, w_1, T_0 w_0)``); a refreshed row
   restarts its growth test (``prev = inf``) and does not count as growing;
 * :class:`derbench.grid.damping.Damping` with ``per_branch=False``: per-row growth and region
   change counts, ``beta`` halved (down to 1/8) and doubled back after ``UNDAMP_AFTER`` calm
@@ -34,8 +33,7 @@ torch ops it replaces (``-ffp-contract=off``), with the same lockstep semantics:
   iterate at which the first row was accepted; zero after a compaction; the last iterate when
   no row was ever accepted).
 
-Only ``|U|^2`` of the starting point stays in torch (``u * conj(u)``: its scalar tail loop
-rounds otherwise than its vectorised one). CPU only, float64 and float32.
+CPU only, float64 and float32.
 """
 
 from __future__ import annotations
@@ -57,10 +55,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     p, i64 = ctypes.c_void_p, ctypes.c_int64
     for suffix, real in (("", ctypes.c_double), ("f", ctypes.c_float)):
         fn = getattr(lib, f"solve_{suffix}")
-        fn.argtypes, fn.restype = [i64] * 7 + [real] + [p] * 23, i64
+        fn.argtypes, fn.restype = [i64] * 7 + [real] + [p] * 22, i64
 
 
-_LIBRARY = native.Library("fused_solve", "TorchBackend(fuse=True)'s fused solve", _declare)
+_LIBRARY = native.Library("fused_solve", "the compiled engine's tap-controlled solve", _declare)
 available = _LIBRARY.available
 
 
@@ -89,8 +87,6 @@ class FusedSolve:
         # The kernel's scratch, grown to the largest solve so far (its layout follows b).
         self._real, self._ints = torch.empty(0, dtype=dtype), torch.zeros(4, dtype=torch.int64)
         self._checked = None  # (b, the persistent arguments) last checked
-        # complex entries per step of torch's vectorised loop (two vectors): its doubles per vector
-        self._lanes = 8 if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else 4
 
     @property
     def counts(self) -> torch.Tensor:
@@ -125,15 +121,11 @@ class FusedSolve:
             self._real = torch.empty(size, dtype=real)
         if self._ints.numel() < 4 + 6 * b + (nb + 7) // 8:
             self._ints = torch.empty(4 + 6 * b + (nb + 7) // 8, dtype=torch.int64)
-        # The start's |U|^2 as the Python loop computes it: torch's vectorised complex product
-        # gives a^2 + b^2, which the kernel computes itself (uu None) when every entry is in a
-        # full vector step; its scalar tail loop rounds otherwise, so then torch's product.
-        uu = None if real == torch.float64 and (b * nb) % self._lanes == 0 else u * u.conj()
         conv, out = torch.empty(b, dtype=torch.bool), torch.empty(2, b, nb, dtype=self.cdtype)
         v = torch.empty(b, nc, dtype=torch.complex128)
         ptr = out.data_ptr()
         ret = self._solve(b, nb, ns, zbt.shape[0], nc, power.shape[1], max_iterations, tol2, power.data_ptr(),
-                          *self._ptrs[:2], u.data_ptr(), None if uu is None else uu.data_ptr(), u0.data_ptr(),
+                          *self._ptrs[:2], u.data_ptr(), u0.data_ptr(),
                           v0.data_ptr(), zbt.data_ptr(), xt.data_ptr(), sel.data_ptr(), *self._ptrs[2:],
                           tables.data_ptr(), lo.data_ptr(), hi.data_ptr(), conv.data_ptr(), ptr,
                           ptr + b * nb * out.element_size(), v.data_ptr(), self._real.data_ptr(), self._ints.data_ptr())

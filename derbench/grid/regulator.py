@@ -11,7 +11,7 @@ again and samples once more; :meth:`TapControl.sample` is called again for those
 
 Rows are independent: each has its own clock (the simulator's second), tap and action.
 
-``fuse=True`` (the env's ``fuse`` option, CPU) runs :meth:`TapControl.sample` and
+``compiled=True`` (the compiled engine, CPU) runs :meth:`TapControl.sample` and
 :meth:`TapControl.act` as one C loop each (``derbench/native/src/tap_control.c``) instead of
 ~25 eager ops, updating the state tensors in place: the same expressions in the same order, so
 the same bits (tests/grid/test_regulator.py).
@@ -43,18 +43,18 @@ class TapControl:
     """One controlled (ganged) regulator per row; see the module docstring."""
 
     def __init__(self, spec: RegControlSpec, n: int, *, base_v: float, device: torch.device | str = "cpu",
-                 fuse: bool = False):
+                 compiled: bool = False):
         self.spec = spec
         self.base_v = float(base_v)
         dev = torch.device(device)
-        if fuse and dev.type != "cpu":
+        if compiled and dev.type != "cpu":
             raise ValueError(f"fused tap control runs on the CPU, not on {dev}")
-        self._lib = _LIBRARY.get() if fuse else None
+        self._lib = _LIBRARY.get() if compiled else None
         self.tap = torch.full((n,), spec.tap, dtype=torch.long, device=dev)
         self.pending = torch.zeros(n, dtype=torch.long, device=dev)  # taps still wanted
         self.armed = torch.zeros(n, dtype=torch.bool, device=dev)
         self.due = torch.zeros(n, dtype=torch.long, device=dev)  # second the armed action runs
-        self._seen = None  # fuse=True: the state tensors last checked
+        self._seen = None  # compiled=True: the state tensors last checked
 
     def reset(self, rows: torch.Tensor, taps: torch.Tensor) -> None:
         self.tap[rows] = taps.to(self.tap.device)
@@ -115,7 +115,7 @@ class TapControl:
         self.armed = torch.where(due, more, self.armed)
         return moved, bool(moved.any())
 
-    # -- fuse=True: the same updates as one C loop each, in place -------------------------
+    # -- compiled=True: the same updates as one C loop each, in place -------------------------
     # (The eager updates rebind the state tensors; nothing holds the old ones, and the C loops
     # read each row's old values before writing them.)
     def _checked(self, t, v, *masks) -> None:

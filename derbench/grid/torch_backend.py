@@ -26,7 +26,7 @@ instead: IEEE 37's near-ideal regulator (XHL 0.01 %) makes the Woodbury system t
 ill-conditioned (condition ~1e12, errors up to 2e-6 pu). Each row then carries its setting's
 ``Zb`` and ``X`` (``[n, Nb, Nb]``, ``[n, Nb, N]``; IEEE 37: Nb = 32) and iterates with a
 batched matrix product, so a row's bits never depend on the settings of the other rows
-(with ``fuse=True``: one compiled product over a table of the distinct settings' matrices and
+(with ``compiled=True``: one compiled product over a table of the distinct settings' matrices and
 a per-row index into it, :meth:`derbench.grid.fused.FusedStep.gather_mm`, the same property
 without streaming a matrix copy per row; the whole solve, iteration loop included, is then one
 C call, :mod:`derbench.grid.fused_solve`).
@@ -77,15 +77,14 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
             solved for all rows at every iteration; CPU, fixed taps) or ``"auto"``: sparse on
             the CPU for feeders with at least ``SPARSE_MIN_BRANCHES`` load branches and no
             regulator under tap control, dense otherwise.
-        fuse: run the elementwise part of every iteration (load currents, step size, damping,
-            region check) as two fused C loops (:mod:`derbench.grid.fused`, built when the
-            package is installed) instead of ~16 eager ops; CPU only. The same
-            iterates up to rounding (tests/grid/test_fused.py); pays where the eager ops'
-            dispatch dominates (small batches), not where the matrix products do. Under tap
-            control it also replaces the per-row ``bmm`` products by ``gather_mm`` (a fixed
-            summation order per row over the table of distinct settings) and runs the whole
-            solve as one C call (:mod:`derbench.grid.fused_solve`: the same bits as those
-            loops driven from Python, tests/grid/test_fused_solve.py). With
+        compiled: the compiled engine's power flow (CPU only): the elementwise part of every
+            iteration (load currents, step size, damping, region check) as two C loops
+            (:mod:`derbench.grid.fused`, built when the package is installed) instead of ~16
+            eager ops, the same iterates up to rounding (tests/grid/test_fused.py); pays
+            where the eager ops' dispatch dominates (small batches), not where the matrix
+            products do. Under tap control the whole solve is one C call
+            (:mod:`derbench.grid.fused_solve`, within the solver's tolerance of the eager
+            one, tests/grid/test_fused_solve.py). With
             ``solver="sparse"`` it also solves the factors with a compiled batch-vectorised
             substitution (:mod:`derbench.grid.sparse_solve`) instead of SuperLU's solve; the
             same results up to rounding (tests/grid/test_sparse_solve.py).
@@ -103,7 +102,7 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
         max_iterations: int = 100,
         dtype: torch.dtype | str = torch.float64,
         solver: str = "auto",
-        fuse: bool = False,
+        compiled: bool = False,
     ):
         super().__init__(feeder, n)
         dtype = _DTYPES.get(dtype, dtype) if isinstance(dtype, str) else dtype
@@ -127,10 +126,10 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
                 f"feeder {feeder.name}: solver='sparse' does not support a regulator under tap control "
                 "(one factorisation per tap setting and row); use solver='dense'"
             )
-        if fuse and dev.type != "cpu":
-            raise ValueError(f"fuse=True runs on the CPU (C loops on the tensors' storage), not on {dev}")
+        if compiled and dev.type != "cpu":
+            raise ValueError(f"compiled=True runs on the CPU (C loops on the tensors' storage), not on {dev}")
         self.dtype, self.cdtype = dtype, _COMPLEX[dtype]
-        self._fused = FusedStep(dtype) if fuse else None
+        self._fused = FusedStep(dtype) if compiled else None
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
         self.iterations = 0  # iterations of the last solve
 
@@ -148,24 +147,23 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
             kvar = np.concatenate([feeder.load_kvar, np.zeros(feeder.n_inverters)])
             y_ref = reference_admittances(loads, kw, kvar)
         reduced = reduce_network(y, v0, loads, ex.regulator_nodes, dense=solver == "dense", y_ref=y_ref)
-        self._net = Network(reduced, loads, device=dev, cdtype=self.cdtype, batch_solve=fuse and solver == "sparse")
+        self._net = Network(reduced, loads, device=dev, cdtype=self.cdtype, batch_solve=compiled and solver == "sparse")
         self._updates: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._row_taps = None  # per-row (K^T, U0, V0) once some row leaves the default taps
         # Tap control: one exact network per setting, and each row's copy of its matrices.
         self._nets = None
-        # fuse=True: instead of per-row matrix copies, the stacked tables of the distinct
+        # compiled=True: instead of per-row matrix copies, the stacked tables of the distinct
         # settings' -Zb^T and X^T (FusedStep.table, in the order the settings were first met)
         # and each row's index into them (FusedStep.gather_mm reads only those S matrices).
         self._sel = self._slots = self._zbt_table = self._xt_table = None
-        # ... and the whole iteration of a dense solve there as one C call (FusedSolve, the same
-        # bits as the per-iteration fused loop; False: that loop, for the tests' comparisons).
-        self._whole_solve, self._fused_solve = True, None
+        # ... and the whole dense solve there is one C call (FusedSolve).
+        self._fused_solve = None
         if feeder.regulator_control is not None:
             self._nets = {ex.default_taps: self._net}
             net = self._net
-            keys = ("u0", "neg_zbt", "xt", "v0_64") if not fuse else ("u0", "v0_64")
+            keys = ("u0", "neg_zbt", "xt", "v0_64") if not compiled else ("u0", "v0_64")
             self._row_net = {k: getattr(net, k).expand(n, *getattr(net, k).shape).clone() for k in keys}
-            if fuse:
+            if compiled:
                 self._slots = {ex.default_taps: 0}
                 self._zbt_table, self._xt_table = FusedStep.table([net.neg_zbt]), FusedStep.table([net.xt])
                 self._sel = torch.zeros(n, dtype=torch.int64, device=dev)
@@ -282,7 +280,7 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
         if not whole:
             state = [x.index_select(0, rows) for x in state]
         u, tables, lo, hi = state[:4]
-        k_t, zbt, xt, sel = None, None, None, None
+        k_t = zbt = xt = sel = None
         if taps is not None:
             k_t, u0, v0 = state[4:]
         elif self._sel is not None:
@@ -291,14 +289,14 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
             u0, zbt, xt, v0 = state[4:]
         else:
             u0, v0 = net.u0, net.v0_64
-        kernel = sel is not None and k_t is None and not net.sparse and self._whole_solve
+        kernel = sel is not None  # (tap control, compiled: never with k_t or a sparse network)
         if kernel:  # (tap control, fused: the weights, the whole iteration and V in one C call)
             ok, u, _, v, changed, self.iterations, all_ok = self._fused_solve.solve(
                 power, u, tables, lo, hi, u0, v0, sel, self._zbt_table, self._xt_table, self.tolerance**2,
                 self.max_iterations)
         else:
-            ok, u, j, changed = self._iterate(u, self.models.weights(power), tables, lo, hi, u0, k_t, zbt, sel)
-            v = v0 - self._drop(j, k_t, xt, sel).to(torch.complex128)
+            ok, u, j, changed = self._iterate(u, self.models.weights(power), tables, lo, hi, u0, k_t, zbt)
+            v = v0 - self._drop(j, k_t, xt).to(torch.complex128)
             all_ok = bool(ok.all())
         if whole and all_ok:
             self._u, self._v = u, v  # (tables were updated in place)

@@ -7,14 +7,16 @@ without torch and without importing derbench.
 
 No ``-march=native``: a library must run on any CPU of its platform. The vectorised ones
 (``v3``) are built twice on x86-64, for the baseline and for x86-64-v3 (AVX2, FMA, ...), and
-the loader picks the latter on a CPU that has it. The x86-64-v3 builds give the bits of the
-``-march=native`` builds they replace (the kernels at 43 branch counts, the fused env's hashes on
-IEEE 13 / 37 / 123, an AVX2 machine). The baseline builds round as written (``-ffp-contract=off``;
-the explicit ``fma`` calls are libm's, correctly rounded), and so do the x86-64-v3 ones with one
-exception that FMA machines had before as well: GCC 12 fuses the scalar tail of
-``fused_step``'s ``current`` (an odd branch count, float64) into one ``vfmaddsub`` despite
-``-ffp-contract=off``, so there the last bit differs between the two builds. ``sparse_lu``
-allows contractions: its results agree with SuperLU's to rounding only.
+the loader picks the latter on a CPU that has it.
+
+Every library is built with the same flags: ``-O3 -ffp-contract=off -fno-math-errno``. The
+kernels are held to the torch engine and to OpenDSS by a tolerance (tests/envs/test_engines.py),
+not bit for bit; no contraction keeps each expression rounding as written, so a row's bits do
+not depend on whether a loop's vector body or its scalar tail computed it (batch size), and
+the two builds agree (with one exception: GCC 12 fuses the scalar tail of ``fused_step``'s
+``current``, an odd branch count in float64, into one ``vfmaddsub`` despite the flag, so there
+the last bit differs between the baseline and the x86-64-v3 build; one machine loads one of
+them).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ SRC = Path(__file__).resolve().parent / "src"
 
 V3 = "_v3"  # the x86-64-v3 build's name suffix
 V3_FLAGS = ("-march=x86-64-v3",)
-_STRICT = ("-O3", "-ffp-contract=off", "-fno-math-errno")
+FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno")
 
 
 @dataclass(frozen=True)
@@ -42,12 +44,12 @@ class Spec:
 
 
 LIBRARIES = {spec.name: spec for spec in (
-    Spec("fused_second", "fused_second.c", _STRICT, True),  # derbench.der.fused
-    Spec("fused_step", "fused_step.c", _STRICT, True),  # derbench.grid.fused
-    Spec("fused_solve", "fused_solve.c", _STRICT, True),  # derbench.grid.fused_solve
-    Spec("sparse_lu", "sparse_lu.c", ("-O3", "-fno-math-errno"), True),  # derbench.grid.sparse_solve
-    Spec("tap_control", "tap_control.c", ("-O2", "-ffp-contract=off"), False),  # derbench.grid.regulator
-    Spec("attack_record", "attack_record.c", ("-O2",), False),  # derbench.der.attacks
+    Spec("fused_second", "fused_second.c", FLAGS, True),  # derbench.der.fused
+    Spec("fused_step", "fused_step.c", FLAGS, True),  # derbench.grid.fused
+    Spec("fused_solve", "fused_solve.c", FLAGS, True),  # derbench.grid.fused_solve
+    Spec("sparse_lu", "sparse_lu.c", FLAGS, True),  # derbench.grid.sparse_solve
+    Spec("tap_control", "tap_control.c", FLAGS, False),  # derbench.grid.regulator
+    Spec("attack_record", "attack_record.c", FLAGS, False),  # derbench.der.attacks
 )}
 
 

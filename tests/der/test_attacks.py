@@ -73,12 +73,12 @@ def test_attack_ends_at_its_end_time_and_does_not_come_back():
 
 
 def test_fused_record_equals_eager():
-    """``fuse=True``: the C record / launch test gives the eager state and the same changed
+    """``compiled=True``: the C record / launch test gives the eager state and the same changed
     rows and curves at every second (rows on their own clocks, warm-up seconds, masked rows,
     both attack kinds and none, launches and stops)."""
     n, n_inv = 12, 4
     g = torch.Generator().manual_seed(0)
-    atts = [AttackState(n, PHASE, ETA.expand(4, 5).clone(), fuse=f) for f in (False, True)]
+    atts = [AttackState(n, PHASE, ETA.expand(4, 5).clone(), compiled=f) for f in (False, True)]
     assert atts[0]._lib is None and atts[1]._lib is not None
     kind = torch.arange(n) % 3
     for att in atts:
@@ -99,4 +99,4 @@ def test_fused_record_equals_eager():
         for name in ("v_hist", "launched"):
             assert torch.equal(getattr(atts[0], name), getattr(atts[1], name)), (second, name)
     assert changes >= 2 * 8  # every attacked row launched and stopped
-    assert AttackState(n, PHASE, ETA.expand(4, 5), rearm=True, fuse=True)._lib is None  # (eager)
+    assert AttackState(n, PHASE, ETA.expand(4, 5), rearm=True, compiled=True)._lib is None  # (eager)

@@ -1,4 +1,6 @@
-"""The fused simulator second (derbench.der.fused, ``EnvConfig.fuse``) against the eager ops, bit for bit."""
+"""The compiled engine's simulator second (derbench.der.fused) against the torch engine's eager
+ops: within rounding (C's sums and square root are not torch's), and bit for bit within the
+compiled engine whatever the batch a row is in."""
 
 from types import SimpleNamespace
 
@@ -44,7 +46,7 @@ def _run_observer(cls, n, u, steps=70, masked=True, fused_=True, seed=0, rows=No
     the inputs (a smaller batch of the same rows)."""
     g = _gen(seed)
     inputs = [(_voltages(n, u, k, g), m) for k, m in enumerate(_masks(n, steps, g))]
-    obs = cls(len(rows) if rows is not None else n, u, fuse=fused_)
+    obs = cls(len(rows) if rows is not None else n, u, compiled=fused_)
     pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
     obs.reset(torch.arange(obs.psi.shape[0]), pick(inputs[0][0]))
     names = ("window", "rejected") if cls is DeviceOscillationObserver else ("x",)
@@ -63,6 +65,27 @@ def _assert_equal_runs(a, b):
             assert torch.equal(p, q), (k, i, (p.double() - q.double()).abs().max())
 
 
+# compiled against eager: a few roundings per op, carried by stable filters for 70 seconds
+RTOL, ATOL = 1e-12, 1e-15
+
+
+def _close(p, q, rtol=RTOL, atol=ATOL):
+    """Exact for flags and integers, within rounding for floats."""
+    if p.dtype.is_floating_point or p.is_complex():
+        torch.testing.assert_close(p, q, rtol=rtol, atol=atol, equal_nan=True)
+    else:
+        assert torch.equal(p, q)
+
+
+def _assert_close_runs(a, b):
+    for k, (x, y) in enumerate(zip(a, b, strict=True)):
+        for i, (p, q) in enumerate(zip(x, y, strict=True)):
+            try:
+                _close(p, q)
+            except AssertionError as e:
+                raise AssertionError(f"second {k}, output {i}: {e}") from None
+
+
 @pytest.mark.parametrize("masked", [False, True])
 @pytest.mark.parametrize("n,u", [(16, 30), (3, 7), (1, 33)])
 def test_device_observer_is_the_eager_one(n, u, masked):
@@ -71,7 +94,7 @@ def test_device_observer_is_the_eager_one(n, u, masked):
     eager, rejected = _run_observer(DeviceOscillationObserver, n, u, masked=masked, fused_=False)
     fast, rejected_fast = _run_observer(DeviceOscillationObserver, n, u, masked=masked)
     assert rejected > 0 and rejected == rejected_fast
-    _assert_equal_runs(eager, fast)
+    _assert_close_runs(eager, fast)
     if n > 1:  # row 0 is flat: span 0, never a step, no energy
         assert not fast[-1][5][0].any()
         assert torch.equal(fast[-1][0][0], torch.zeros(u, dtype=F64))
@@ -85,7 +108,7 @@ def test_step_mask_sees_steps_and_flat_windows():
     want = DeviceOscillationObserver.step_mask(windows, kern)
     assert want.tolist() == [True, False, False]
     for fused_ in (False, True):
-        obs = DeviceOscillationObserver(1, 3, fuse=fused_)
+        obs = DeviceOscillationObserver(1, 3, compiled=fused_)
         obs.window = torch.cat([windows[:, :1], windows[:, :-1]], -1).unsqueeze(0).contiguous()
         obs.step(windows[:, -1].unsqueeze(0))
         assert torch.equal(obs.window[0], windows)
@@ -97,7 +120,7 @@ def test_step_mask_sees_steps_and_flat_windows():
 def test_channel_observer_is_the_eager_one(n, u, masked):
     eager, _ = _run_observer(OscillationObserver, n, u, masked=masked, fused_=False)
     fast, _ = _run_observer(OscillationObserver, n, u, masked=masked)
-    _assert_equal_runs(eager, fast)
+    _assert_close_runs(eager, fast)
 
 
 def test_observers_rows_do_not_depend_on_the_batch():
@@ -127,7 +150,7 @@ def _run_bank(n, u, masked, fused_, rows=None):
     eta, s_rated, p_avail, w, share, vs, masks = _bank_case(n, u)
     pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows].contiguous())
     nb = n if rows is None else len(rows)
-    bank = InverterBank(nb, u, fuse=fused_)
+    bank = InverterBank(nb, u, compiled=fused_)
     bank.reset(torch.arange(nb), attacked_share=pick(share), eta=pick(eta), v=torch.ones(nb, u, dtype=F64),
                p_avail=pick(p_avail), s_rated=pick(s_rated), w_out=pick(w))
     seen = []
@@ -143,8 +166,8 @@ def _run_bank(n, u, masked, fused_, rows=None):
 @pytest.mark.parametrize("n,u", [(16, 30), (1, 7), (3, 33)])
 def test_inverter_bank_is_the_eager_one(n, u, masked):
     """Measurement filter, curves (no sun, equal breakpoints, every region), output filters
-    per (row, part, inverter); q_avail's square root by torch.sqrt itself."""
-    _assert_equal_runs(_run_bank(n, u, masked, False), _run_bank(n, u, masked, True))
+    per (row, part, inverter)."""
+    _assert_close_runs(_run_bank(n, u, masked, False), _run_bank(n, u, masked, True))
 
 
 def test_inverter_bank_rows_do_not_depend_on_the_batch():
@@ -174,7 +197,8 @@ def test_stats_are_the_eager_ones():
     vmag, n_mon, imb, vo = _stats_case(7)
     want, got = _eager_stats(vmag, n_mon, imb, vo), fused.kernels().stats(vmag, n_mon, imb, vo)
     for a, b in zip(want, got, strict=True):
-        assert a.dtype == b.dtype and torch.equal(a, b)
+        assert a.dtype == b.dtype
+        _close(a, b)
     assert want[2][0] == 0 and want[1][0] == 0.0
     # batch independence
     alone = fused.kernels().stats(vmag[2:3], n_mon, imb, vo[2:3].contiguous())
@@ -208,12 +232,12 @@ def test_accumulators_are_the_eager_ones(u):
                  _where(m, acc_e[2] + vo.mean(dim=-1), acc_e[2]), _where(m, acc_e[3] + ratio, acc_e[3])]
         k.accumulate(vo, vo_worst, vi_worst, p_avail, bank.share, bank.u_p, coef, *acc_f, m)
         for a, b in zip(acc_e, acc_f, strict=True):
-            assert torch.equal(a, b)
+            _close(a, b)
     assert acc_f[3][0] == row0  # no sun: ratio 1 each second
 
 
 def test_wrappers_reject_wrong_inputs():
-    obs = DeviceOscillationObserver(2, 4, fuse=True)
+    obs = DeviceOscillationObserver(2, 4, compiled=True)
     with pytest.raises(ValueError, match="v must be a contiguous torch.float64"):
         obs.step(torch.ones(2, 4, dtype=torch.float32))
     with pytest.raises(ValueError, match=r"shape \(2, 4\)"):
@@ -221,64 +245,70 @@ def test_wrappers_reject_wrong_inputs():
     with pytest.raises(ValueError, match="active"):
         obs.step(torch.ones(2, 4, dtype=F64), torch.ones(2))
     with pytest.raises(ValueError, match="float64 CPU tensors only"):
-        OscillationObserver(2, 4, dtype=torch.float32, fuse=True)
-    bank = InverterBank(2, 4, fuse=True)
+        OscillationObserver(2, 4, dtype=torch.float32, compiled=True)
+    bank = InverterBank(2, 4, compiled=True)
     with pytest.raises(ValueError, match="not contiguous"):
         bank.step(torch.ones(4, 2, dtype=F64).T, torch.ones(2, 4, dtype=F64), torch.ones(2, 4, dtype=F64))
 
 
-@pytest.mark.parametrize("task", ["oscillation", "imbalance"])
-def test_env_option_fuse_runs_the_fused_second_with_the_same_episode(task):
-    """``make_env(..., fuse=True)``: the power flow's and the simulator's kernels on (IEEE 37,
-    its regulator under tap control), observations and rewards the eager ones bit for bit over
-    the attack's launch (tests/grid/test_fused.py checks the option's plumbing)."""
+# Env outputs of the two engines at solver tolerance 1e-9: the power flows' accepted iterates
+# differ by ~1e-9 relative, which the observers and rewards carry over a few decisions.
+ENV_TOL = dict(rtol=1e-6, atol=1e-8)
+
+
+def _env(backend, **kw):
     from derbench import make_env
 
+    return make_env("ieee37", batch_size=4, seed=0, backend=backend, scenarios="train", tolerance=1e-9, **kw)
+
+
+@pytest.mark.parametrize("task", ["oscillation", "imbalance"])
+def test_compiled_engine_runs_the_episode_of_the_torch_engine(task):
+    """The compiled engine (the power flow's and the simulator's kernels on; IEEE 37, its
+    regulator under tap control): observations and rewards the torch engine's within rounding
+    over the attack's launch (the limit cycle has not had time to amplify the difference)."""
     out = []
-    for fuse in (False, True):
-        env = make_env("ieee37", task, batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
+    for backend in ("torch", "compiled"):
+        env = _env(backend, task=task)
         sim = env.sim
         on = [sim.backend._fused, sim._fused, sim.bank.fused, sim.vo_obs.fused]
-        assert all(x is not None for x in on) if fuse else all(x is None for x in on)
+        assert all(x is not None for x in on) if backend == "compiled" else all(x is None for x in on)
         td, seen = env.reset(), []
         for _ in range(12):
             td = env.step(td.set("action", torch.full((4, 3), 0.01)))["next"]
             seen.append(torch.cat([td["observation"].flatten(), td["reward"].flatten().double()]))
         out.append(torch.stack(seen))
-    assert torch.equal(out[0], out[1])
+    torch.testing.assert_close(out[1], out[0], **ENV_TOL)
 
 
-def test_rows_whose_power_flow_fails_are_the_eager_ones():
+def test_rows_whose_power_flow_fails_are_the_torch_engines():
     """Two of four rows overloaded mid-episode until their power flow fails: the same rows
-    fail at the same second (the fused solve's all-converged flag, the tap control's masks)
-    and every observation, reward and flag is the eager one."""
-    from derbench import make_env
-
+    fail at the same second on both engines (the compiled solve's all-converged flag, the tap
+    control's masks), and the observations, rewards and flags agree."""
     out = []
-    for fuse in (False, True):
-        env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=fuse)
+    for backend in ("torch", "compiled"):
+        env = _env(backend)
         td, seen = env.reset(), []
         for k in range(6):
             if k == 2:
                 env.sim.load_base[1::2] *= 40.0
             td = env.step(td.set("action", torch.full((4, 3), 0.01)))["next"]
-            seen.append(torch.cat([td["observation"].flatten(), td["reward"].flatten().double(),
-                                   td["done"].flatten().double(), env.sim.failed.double()]))
-        out.append(torch.stack(seen))
+            seen.append((torch.cat([td["observation"].flatten(), td["reward"].flatten().double()]),
+                         torch.cat([td["done"].flatten(), env.sim.failed])))
+        out.append(seen)
         assert env.sim.failed.tolist() == [False, True, False, True]
-    assert torch.equal(out[0].view(torch.int64), out[1].view(torch.int64))
+    for (xe, fe), (xc, fc) in zip(*out, strict=True):
+        assert torch.equal(fe, fc)
+        torch.testing.assert_close(xc, xe, **ENV_TOL, equal_nan=True)
 
 
-def test_simulator_run_with_masked_rows_is_the_eager_one():
+def test_simulator_run_with_masked_rows_is_the_torch_engines():
     """``FeederSimulator.run`` on two of four rows (the others keep their state), every
-    second kept: the step statistics and the per-second record bit for bit. Both runs use the
-    fused power flow (its subset solves differ from the eager backend's by rounding), one with
-    the simulator's kernels switched off by attribute."""
-    from derbench import make_env
-
+    second kept: the step statistics and the per-second record within rounding. Both runs use
+    the compiled power flow, one with the simulator's kernels switched off by attribute."""
     out = []
     for kernels_on in (False, True):
-        env = make_env("ieee37", batch_size=4, seed=0, backend="torch", scenarios="train", fuse=True)
+        env = _env("compiled")
         sim = env.sim
         if not kernels_on:
             sim._fused = sim.bank.fused = sim.vo_obs.fused = None
@@ -290,14 +320,15 @@ def test_simulator_run_with_masked_rows_is_the_eager_one():
         flat += [v.double().flatten() for v in st.per_second.values(include_nested=True, leaves_only=True)]
         flat += [sim.bank.p.flatten(), sim.bank.q.flatten(), sim.vo_obs.window.flatten(), sim.vo_obs.lp.flatten()]
         out.append(torch.cat(flat))
-    assert torch.equal(out[0], out[1])
+    torch.testing.assert_close(out[1], out[0], rtol=1e-10, atol=1e-13)
 
 
 @pytest.mark.parametrize("width", [1, 3, 5, 9])
 def test_sparse_rows_are_the_eager_ones(width):
     """The channel magnitudes' products (both parts of the complex node voltages) and the
-    inverter averages as :class:`derbench.rowwise.SparseRows` computes them, bit for bit, for
-    widths below and above torch's vector lanes (its inner sums change order there)."""
+    inverter averages as :class:`derbench.rowwise.SparseRows` computes them, for widths below
+    and above torch's vector lanes (its inner sums change order there); a row alone has the
+    bits it has in the batch."""
     from derbench.rowwise import SparseRows
 
     g = _gen(7)
@@ -310,10 +341,10 @@ def test_sparse_rows_are_the_eager_ones(width):
     v = torch.complex(torch.randn(n, nodes, dtype=F64, generator=g), torch.randn(n, nodes, dtype=F64, generator=g))
     kern = fused.kernels()
     eager = rows_m(torch.view_as_real(v).transpose(1, 2).reshape(2 * n, -1)).view(n, 2, -1)
-    assert torch.equal(kern.channels(v, rows_m), eager)
+    _close(kern.channels(v, rows_m), eager)
     wide = torch.randn(n, nodes + 5, dtype=F64, generator=g)  # (more columns than the matrix reads)
-    assert torch.equal(kern.rows(wide, rows_m), rows_m(wide[:, :nodes]))
-    assert torch.equal(kern.rows(wide[2:3], rows_m), rows_m(wide[2:3, :nodes]))  # a row alone
+    _close(kern.rows(wide, rows_m), rows_m(wide[:, :nodes]))
+    assert torch.equal(kern.rows(wide[2:3], rows_m), kern.rows(wide, rows_m)[2:3])  # a row alone
     with pytest.raises(ValueError, match=r"\[n, >= 40\]"):
         kern.rows(wide[:, : nodes // 4], rows_m)
 
@@ -330,7 +361,8 @@ def test_kernels_keep_no_tables_of_matrices_gone():
     g, kern = _gen(5), fused.kernels()
     m = SparseRows(torch.randn(12, 4, dtype=F64, generator=g) * (torch.rand(12, 4, generator=g) < 0.3))
     x = torch.randn(3, 12, dtype=F64, generator=g)
-    assert torch.equal(kern.rows(x, m), m(x)) and torch.equal(kern.rows(x, m), m(x))  # (checked, then cached)
+    _close(kern.rows(x, m), m(x))
+    _close(kern.rows(x, m), m(x))  # (checked, then cached)
     tables = weakref.ref(m.index), weakref.ref(m.weight)
     del m
     gc.collect()
@@ -387,8 +419,8 @@ def test_power_rows_are_the_eager_ones(freeze):
     want = torch.cat([kw, p.sum(1), kvar, q.sum(1)], dim=-1)
     got, got_pav = k.power(sim.start, None if freeze else t, 10, 40, sim.load_base, sim.load_shape, sim.load_q_ratio,
                            sim.pv_base, sim.pv_shape, p, q)
-    assert torch.equal(got.view(torch.int64), want.view(torch.int64)) and torch.equal(got_pav, pav)
-    assert got[0, 9:11].tolist() == [0.0, 0.0] and not got[0, 9:11].signbit().any()  # (-0 + -0 as torch: +0)
+    _close(got, want, rtol=0.0, atol=0.0)  # (two-term sums: exact, up to the sign of a zero)
+    assert torch.equal(got_pav, pav) and got[2, 9 + 1] == 0.0  # (cancelling parts)
     # a non-contiguous bank output is read as its contiguous copy
     got2, _ = k.power(sim.start, None if freeze else t, 10, 40, sim.load_base, sim.load_shape, sim.load_q_ratio,
                       sim.pv_base, sim.pv_shape, p.transpose(0, 1).contiguous().transpose(0, 1), q)
@@ -440,9 +472,9 @@ def test_persistent_tensors_are_checked_again_when_they_change():
         k.stats(vmag, n_mon, imb.T.contiguous().T, vo)
     want = _eager_stats(vmag, n_mon, imb[:2], vo)
     for a, b in zip(want, k.stats(vmag, n_mon, imb[:2].contiguous(), vo), strict=True):
-        assert torch.equal(a, b)
+        _close(a, b)
     # state passed back as returned skips its checks; any other tensor is checked
-    obs, bank = DeviceOscillationObserver(2, 4, fuse=True), InverterBank(2, 4, fuse=True)
+    obs, bank = DeviceOscillationObserver(2, 4, compiled=True), InverterBank(2, 4, compiled=True)
     v = torch.ones(2, 4, dtype=F64)
     for _ in range(2):
         obs.step(v)

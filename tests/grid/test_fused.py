@@ -1,4 +1,4 @@
-"""``TorchBackend(fuse=True)`` (the fused C loops of :mod:`derbench.grid.fused`) against the
+"""``TorchBackend(compiled=True)`` (the fused C loops of :mod:`derbench.grid.fused`) against the
 eager iteration: the same convergence flags, the same iteration counts and the same node
 voltages up to rounding, solve after solve (warm starts, region refreshes, damping,
 compaction of finished rows, per-row taps, rows that cannot be solved, partial batches)."""
@@ -44,7 +44,7 @@ def compare(feeder, n, solves, *, taps=None, rel=REL, iterations=0, **kw):
     """Solve the same sequence on an eager and a fused backend; returns the largest relative
     voltage difference. ``solves``: ``(inputs, rows)`` pairs; ``iterations``: how many
     iterations the two may differ by (0: equal)."""
-    eager, fast = TorchBackend(feeder, n, **kw), TorchBackend(feeder, n, fuse=True, **kw)
+    eager, fast = TorchBackend(feeder, n, **kw), TorchBackend(feeder, n, compiled=True, **kw)
     if taps is not None:
         for tb in (eager, fast):
             tb.set_taps(torch.arange(n), taps)
@@ -86,7 +86,7 @@ def test_fused_equals_eager_tap_control(halvings):
     f = load_feeder("ieee37")
     assert f.regulator_control is not None
     n = 96
-    eager, fast = (TorchBackend(f, n, solver="dense", tolerance=1e-9, fuse=fuse) for fuse in (False, True))
+    eager, fast = (TorchBackend(f, n, solver="dense", tolerance=1e-9, compiled=compiled) for compiled in (False, True))
     worst = 0.0
     for k, seed in enumerate(range(5)):
         if k in (0, 3):  # new settings for all rows, then for a third of them
@@ -118,18 +118,18 @@ def test_fused_tap_control_row_is_batch_independent(dtype):
     taps = control_taps(f, n, seed=3)
     assert len({tuple(t) for t in taps.tolist()}) >= 4
     inputs = points(f, n, seed=7, lo=0.1, hi=2.5)
-    batch = TorchBackend(f, n, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+    batch = TorchBackend(f, n, solver="dense", tolerance=tol, compiled=True, dtype=dtype)
     batch.set_taps(torch.arange(n), taps)
     v_batch, ok_batch = batch.solve(*inputs)
     assert bool(ok_batch.all())
     for r in (0, 5, 11, 23):
-        alone = TorchBackend(f, 1, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+        alone = TorchBackend(f, 1, solver="dense", tolerance=tol, compiled=True, dtype=dtype)
         alone.set_taps(torch.arange(1), taps[r:r + 1])
         v, ok = alone.solve(*(x[r:r + 1] for x in inputs))
         assert bool(ok.all())
         assert torch.equal(v[0], v_batch[r]), f"row {r}: alone and in the batch differ"
     # The same row in a bigger batch with other settings before it in the tables.
-    big = TorchBackend(f, 2 * n, solver="dense", tolerance=tol, fuse=True, dtype=dtype)
+    big = TorchBackend(f, 2 * n, solver="dense", tolerance=tol, compiled=True, dtype=dtype)
     big.set_taps(torch.arange(2 * n), torch.cat([taps.flip(0), taps]))
     v_big, _ = big.solve(*(torch.cat([x.flip(0), x]) for x in inputs))
     assert torch.equal(v_big[n:], v_batch) and torch.equal(v_big[:n], v_batch.flip(0))
@@ -217,12 +217,12 @@ def test_kernels_match_eager_ops():
 
 def test_fuse_is_cpu_only():
     with pytest.raises(ValueError, match="CPU"):
-        TorchBackend(load_feeder("ieee13"), 1, device="cuda", fuse=True)
+        TorchBackend(load_feeder("ieee13"), 1, device="cuda", compiled=True)
 
 
 def test_the_compiled_engine_turns_the_backend_kernels_on():
     """``make_env(backend="compiled")`` turns the torch backend's kernels on, ``"torch"`` keeps
-    them off; an old ``fuse=True`` maps to "compiled" and is refused beside OpenDSS. (The
+    them off; an old ``compiled=True`` maps to "compiled" and is refused beside OpenDSS. (The
     episode it gives, bit for bit the eager one on both tasks: tests/der/test_fused_second.py.)"""
     from derbench import make_env
     from derbench.algos.config import paper_config

@@ -101,12 +101,12 @@ def test_tap_control_state_is_per_row():
 
 
 def test_fused_tap_control_equals_eager():
-    """``fuse=True``: the C loops of sample / act give the eager updates bit for bit, over a
+    """``compiled=True``: the C loops of sample / act give the eager updates bit for bit, over a
     long random run of many rows (in and out of band, masked rows, taps at their limits, NaN
     voltages of failed rows)."""
     rc = load_feeder("ieee37", "control").regulator_control
     n, g = 64, torch.Generator().manual_seed(0)
-    eager, fused = TapControl(rc, n, base_v=1600.0), TapControl(rc, n, base_v=1600.0, fuse=True)
+    eager, fused = TapControl(rc, n, base_v=1600.0), TapControl(rc, n, base_v=1600.0, compiled=True)
     start = torch.randint(-16, 17, (n,), generator=g)
     start[:4] = torch.tensor([16, -16, 16, -16])
     for ctl in (eager, fused):
@@ -128,7 +128,7 @@ def test_fused_tap_control_equals_eager():
             assert torch.equal(getattr(eager, name), getattr(fused, name)), (second, name)
     assert moves > 100 and bool((eager.tap.abs() == 16).any())
     with pytest.raises(ValueError, match="CPU"):
-        TapControl(rc, 1, base_v=1600.0, device="meta", fuse=True)
+        TapControl(rc, 1, base_v=1600.0, device="meta", compiled=True)
     with pytest.raises(ValueError, match="mask"):  # (the C loops read one byte per row)
         fused.sample(t, v, rows.long())
     with pytest.raises(ValueError, match="voltage"):

@@ -1,5 +1,5 @@
 """The batch-vectorised solve of SuperLU's factors (:mod:`derbench.grid.sparse_solve`, used by
-``TorchBackend(solver="sparse", fuse=True)``) against ``SuperLU.solve``: the same solutions up to
+``TorchBackend(solver="sparse", compiled=True)``) against ``SuperLU.solve``: the same solutions up to
 rounding on the feeders' sparse networks, and the same power flows through the backend."""
 
 from __future__ import annotations
@@ -94,14 +94,14 @@ def test_backend_batch_solve_only():
 
 
 def test_fused_backend_ieee123():
-    """``TorchBackend(solver="sparse", fuse=True)`` (BatchLU and the fused loops) against the
+    """``TorchBackend(solver="sparse", compiled=True)`` (BatchLU and the fused loops) against the
     default sparse backend: three warm-started solves of 48 rows and one of a subset."""
     f = load_feeder("ieee123", regulator="fixed")
     n = 48
-    assert TorchBackend(f, 1, solver="sparse", fuse=True)._net.batch_lu is not None
+    assert TorchBackend(f, 1, solver="sparse", compiled=True)._net.batch_lu is not None
     assert TorchBackend(f, 1, solver="sparse")._net.batch_lu is None
     solves = [(points(f, n, seed), None) for seed in range(3)] + [(points(f, n, 3, 0.2, 1.5), torch.arange(0, n, 5))]
-    ref, fast = (TorchBackend(f, n, solver="sparse", tolerance=1e-9, fuse=fuse) for fuse in (False, True))
+    ref, fast = (TorchBackend(f, n, solver="sparse", tolerance=1e-9, compiled=compiled) for compiled in (False, True))
     worst = compare(ref, fast, solves)
     print(f"\nieee123 sparse: fused (BatchLU) vs default, max relative |dV| {worst:.1e}")
 

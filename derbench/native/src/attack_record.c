@@ -1,4 +1,4 @@
-/* The attacks' per-second record and launch / stop test (derbench/der/attacks.py, fuse=True). */
+/* The attacks' per-second record and launch / stop test (derbench/der/attacks.py, the compiled engine). */
 #include <stdint.h>
 /* Record the active rows' voltages in their history slot; whether any active row launches or
    stops its attack at this second (the eager test, row by row). */

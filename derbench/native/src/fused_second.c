@@ -1,54 +1,19 @@
-/* The simulator's per-second work outside the power flow (derbench/der/fused.py, EnvConfig.fuse):
-   the observers, the inverter bank, VI and the worst values, the run loop's accumulators and
-   clock, the channel products, the profile inputs and power rows. float64 only. Built with
-   -ffp-contract=off: every expression rounds as the eager torch op it replaces. */
+/* The simulator's per-second work outside the power flow (derbench/der/fused.py, the compiled
+   engine): the observers, the inverter bank, VI and the worst values, the run loop's
+   accumulators and clock, the channel products, the profile inputs and power rows. float64
+   only. The torch engine's expressions, in C's own order and rounding: they agree with it to a
+   tolerance, not bit for bit (tests/der/test_fused_second.py). Each row is computed alone in
+   one fixed order, so a row's result does not depend on the batch. */
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
 
-/* torch's cascade sum (SumKernel.cpp, multi_row_sum): nrows sums over `size` steps, element
-   (i, k) at x[i * rs + k * cs]; each level holds 16 steps (level_power = 4 below 2^20 steps). */
-static void multi_row_sum(const double *x, int64_t rs, int64_t cs, int64_t size, int nrows, double *out) {
-    double acc[4][4] = {{0.0}};
-    int64_t i = 0;
-    while (i + 16 <= size) {
-        for (int64_t j = 0; j < 16; j++)
-            for (int k = 0; k < nrows; k++) acc[0][k] += x[(i + j) * rs + k * cs];
-        for (int j = 1; j < 4; j++) {
-            for (int k = 0; k < nrows; k++) { acc[j][k] += acc[j - 1][k]; acc[j - 1][k] = 0.0; }
-            if (i & ((int64_t)15 << (4 * j))) break;
-        }
-        i += 16;
-    }
-    for (; i < size; i++)
-        for (int k = 0; k < nrows; k++) acc[0][k] += x[i * rs + k * cs];
-    for (int j = 1; j < 4; j++)
-        for (int k = 0; k < nrows; k++) acc[0][k] += acc[j][k];
-    for (int k = 0; k < nrows; k++) out[k] = acc[0][k];
-}
-
-/* row_sum: four interleaved partial sums, the tail into the first, then combined */
-static double row_sum(const double *x, int64_t stride, int64_t size) {
-    double p[4];
-    int64_t m = size / 4;
-    multi_row_sum(x, 4 * stride, stride, m, 4, p);
-    for (int64_t i = 4 * m; i < size; i++) p[0] += x[i * stride];
-    p[0] += p[1]; p[0] += p[2]; p[0] += p[3];
-    return p[0];
-}
-
-/* x.sum(-1) of a contiguous row: vectorized_inner_sum (L lanes of row_sum, the scalar tail,
-   then the lanes; L doubles per torch vector: 4 for AVX2, 8 for AVX512) from L elements on,
-   scalar_inner_sum below */
-static double inner_sum(const double *x, int64_t size, int64_t L) {
-    if (size < L) return row_sum(x, 1, size);
-    int64_t nv = size / L;
-    double lane[8], f = 0.0;
-    for (int64_t l = 0; l < L; l++) lane[l] = row_sum(x + l, L, nv);
-    for (int64_t k = L * nv; k < size; k++) f += x[k];
-    for (int64_t l = 0; l < L; l++) f += lane[l];
-    return f;
+/* x[0] + x[stride] + ... in sequence: one fixed order per row, whatever the batch */
+static double sum(const double *x, int64_t stride, int64_t size) {
+    double acc = 0.0;
+    for (int64_t i = 0; i < size; i++) acc += x[i * stride];
+    return acc;
 }
 
 /* amax / amin / maximum as torch's: a NaN wins */
@@ -86,27 +51,18 @@ void device_vo(int64_t n, int64_t u, const double *win, const uint8_t *rej, cons
             int reject = 0;
             if (big && span > 0.0) {  /* (otherwise no step whatever the correlation: skip it) */
                 for (int i = 0; i < 15; i++) x[i] = 2.0 * (w[i] - lo) / sc + -1.0;
-                /* y_j = sum_i x_i K_ij in row_sum's order for 15 terms (partials over i = k, k + 4,
-                   k + 8, the tail 12..14 into the first, then the four combined), across j at once */
+                /* the template correlation y = x K, K row-major [15, 15] */
                 for (int j = 0; j < 15; j++) {
-                    const double *c = K + j;
-                    double p0 = 0.0 + x[0] * c[0], p1 = 0.0 + x[1] * c[15];
-                    double p2 = 0.0 + x[2] * c[30], p3 = 0.0 + x[3] * c[45];
-                    p0 += x[4] * c[60]; p1 += x[5] * c[75]; p2 += x[6] * c[90]; p3 += x[7] * c[105];
-                    p0 += x[8] * c[120]; p1 += x[9] * c[135]; p2 += x[10] * c[150]; p3 += x[11] * c[165];
-                    p0 += x[12] * c[180]; p0 += x[13] * c[195]; p0 += x[14] * c[210];
-                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;  /* the empty upper levels */
-                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
-                    p0 += 0.0; p1 += 0.0; p2 += 0.0; p3 += 0.0;
-                    p0 += p1; p0 += p2; p0 += p3;
-                    y[j] = p0;
+                    double acc = 0.0;
+                    for (int i = 0; i < 15; i++) acc += x[i] * K[15 * i + j];
+                    y[j] = acc;
                 }
                 double corr = fabs(y[0]);
                 for (int j = 1; j < 15; j++) corr = nmax(corr, fabs(y[j]));
                 reject = corr > co[7];
             }
             double d = reject ? 0.0 : w[10] - w[9];
-            double ps = fma(psi[e], hb, (d - 0.0) * ha);   /* add_(y, alpha=b): one rounding */
+            double ps = psi[e] * hb + d * ha;
             double sq = ps * ps * c;
             double l = (sq + s[e]) * la + lp[e] * lb;
             rej_o[e] = (uint8_t)reject; psi_o[e] = ps; s_o[e] = sq; lp_o[e] = l;
@@ -128,7 +84,7 @@ void channel_vo(int64_t n, int64_t u, const double *x, const double *psi, const 
                 vo[e] = g * lp[e];
                 continue;
             }
-            double ps = fma(psi[e], hb, (v[e] - x[e]) * ha);
+            double ps = psi[e] * hb + (v[e] - x[e]) * ha;
             double sq = ps * ps * c;
             double l = (sq + s[e]) * la + lp[e] * lb;
             if (x_o) x_o[e] = v[e];
@@ -148,21 +104,22 @@ static inline double ramp(double v, double lo, double hi) {
 }
 
 /* InverterBank.step over [n, 2, u]; co: measurement low-pass a, b; no-sun share.
-   v_in_o NULL: no mask, the caller keeps v as the filter memory. Two passes around torch's
-   own square root of q_avail^2 (torch.sqrt is MKL's vmdSqrt in torch's x86 builds, not
-   always correctly rounded, so the caller takes it with torch): pass 1, the measurement
-   filter, the Volt-Watt powers and q_avail^2 (in qa); pass 2, the rest. */
+   v_in_o NULL: no mask, the caller keeps v as the filter memory. */
 void bank(int64_t n, int64_t u, const double *v, const double *pav, const double *srat,
           const double *share, const double *eta, const double *fa, const double *fb,
           const double *co, const double *v_in, const double *v_hat, const double *u_p,
           const double *u_q, const double *p, const double *q, const uint8_t *active,
-          double *v_in_o, double *v_hat_o, double *u_p_o, double *u_q_o, double *p_o, double *q_o,
-          double *qa, int64_t pass) {
+          double *v_in_o, double *v_hat_o, double *u_p_o, double *u_q_o, double *p_o, double *q_o) {
     const double ma = co[0], mb = co[1], nosun = co[2];
-    for (int64_t r = 0; pass == 1 && r < n; r++) {
+    for (int64_t r = 0; r < n; r++) {
         const int64_t o1 = r * u, o2 = 2 * r * u;
         if (!(active == 0 || active[r])) {
-            for (int64_t e = o2; e < o2 + 2 * u; e++) qa[e] = 0.0;
+            memcpy(v_in_o + o1, v_in + o1, u * sizeof(double));
+            memcpy(v_hat_o + o1, v_hat + o1, u * sizeof(double));
+            memcpy(u_p_o + o2, u_p + o2, 2 * u * sizeof(double));
+            memcpy(u_q_o + o2, u_q + o2, 2 * u * sizeof(double));
+            memcpy(p_o + o2, p + o2, 2 * u * sizeof(double));
+            memcpy(q_o + o2, q + o2, 2 * u * sizeof(double));
             continue;
         }
         for (int64_t k = o1; k < o1 + u; k++) {
@@ -175,33 +132,13 @@ void bank(int64_t n, int64_t u, const double *v, const double *pav, const double
                 const int64_t e = o2 + j * u + k;
                 const double vh = v_hat_o[o1 + k], pa = pav[o1 + k] * sh, sr = srat[o1 + k] * sh;
                 const double *et = eta + 5 * e;
+                /* Volt-Watt first, Volt-VAR within what it leaves of the rating */
                 double pp = -pa * (1.0 - ramp(vh, et[3], et[4]));
                 double q2 = sr * sr - pp * pp;
-                u_p_o[e] = pp;
-                qa[e] = q2 < 0.0 ? 0.0 : q2;
-            }
-        }
-    }
-    for (int64_t r = 0; pass == 2 && r < n; r++) {
-        const int64_t o1 = r * u, o2 = 2 * r * u;
-        if (!(active == 0 || active[r])) {
-            memcpy(v_in_o + o1, v_in + o1, u * sizeof(double));
-            memcpy(v_hat_o + o1, v_hat + o1, u * sizeof(double));
-            memcpy(u_p_o + o2, u_p + o2, 2 * u * sizeof(double));
-            memcpy(u_q_o + o2, u_q + o2, 2 * u * sizeof(double));
-            memcpy(p_o + o2, p + o2, 2 * u * sizeof(double));
-            memcpy(q_o + o2, q + o2, 2 * u * sizeof(double));
-            continue;
-        }
-        for (int j = 0; j < 2; j++) {
-            const double sh = share[2 * r + j];
-            for (int64_t k = 0; k < u; k++) {
-                const int64_t e = o2 + j * u + k;
-                const double vh = v_hat_o[o1 + k], pa = pav[o1 + k] * sh, sr = srat[o1 + k] * sh;
-                const double *et = eta + 5 * e;
-                double qq = qa[e] * (ramp(vh, et[2], et[3]) - (1.0 - ramp(vh, et[0], et[1])));
+                double qa = sqrt(q2 < 0.0 ? 0.0 : q2);
+                double qq = qa * (ramp(vh, et[2], et[3]) - (1.0 - ramp(vh, et[0], et[1])));
                 int sun = pa > nosun * sr;
-                double up = sun ? u_p_o[e] : 0.0, uq = sun ? qq : 0.0;
+                double up = sun ? pp : 0.0, uq = sun ? qq : 0.0;
                 u_p_o[e] = up; u_q_o[e] = uq;
                 p_o[e] = (up + u_p[e]) * fa[e] + p[e] * fb[e];
                 q_o[e] = (uq + u_q[e]) * fa[e] + q[e] * fb[e];
@@ -223,7 +160,7 @@ void stats(int64_t n, int64_t nvo, const double *vo, int64_t ld, const double *v
         int64_t at = 0;
         for (int64_t b = 0; b < nb; b++) {
             double a0 = x[imb[3 * b]], a1 = x[imb[3 * b + 1]], a2 = x[imb[3 * b + 2]];
-            double mean = row_sum((const double[]){a0, a1, a2}, 1, 3) / 3.0;
+            double mean = (a0 + a1 + a2) / 3.0;
             double dev = nmax(nmax(fabs(a0 - mean), fabs(a1 - mean)), fabs(a2 - mean));
             double vi = dev / mean;
             vi = vi != vi ? 0.0 : vi > DBL_MAX ? DBL_MAX : vi < -DBL_MAX ? -DBL_MAX : vi;  /* nan_to_num */
@@ -235,32 +172,26 @@ void stats(int64_t n, int64_t nvo, const double *vo, int64_t ld, const double *v
     }
 }
 
-/* derbench.rowwise.SparseRows: out[r, c] = sum_w x[r, index[c, w]] w[c, w], the sum as torch's
-   inner sum over the products; x[r, j] at x[r * rs + j * es], out[r, c] at out[r * ors + c]
-   (es = 2 reads one part of a complex tensor's storage) */
+/* derbench.rowwise.SparseRows: out[r, c] = sum_w x[r, index[c, w]] w[c, w], summed in w's
+   order; x[r, j] at x[r * rs + j * es], out[r, c] at out[r * ors + c] (es = 2 reads one part of
+   a complex tensor's storage) */
 void sparse_rows(int64_t n, const double *x, int64_t rs, int64_t es, int64_t k, int64_t width,
-                 const int64_t *index, const double *weight, int64_t lanes, double *out, int64_t ors) {
-    double prod[64];
+                 const int64_t *index, const double *weight, double *out, int64_t ors) {
     for (int64_t r = 0; r < n; r++) {
         const double *xr = x + r * rs;
         for (int64_t c = 0; c < k; c++) {
             const int64_t *ix = index + c * width;
             const double *wc = weight + c * width;
-            if (width < 4) {  /* (below a vector: row_sum's order, from 0 in sequence) */
-                double acc = 0.0;
-                for (int64_t w = 0; w < width; w++) acc += xr[ix[w] * es] * wc[w];
-                out[r * ors + c] = acc;
-                continue;
-            }
-            for (int64_t w = 0; w < width; w++) prod[w] = xr[ix[w] * es] * wc[w];
-            out[r * ors + c] = inner_sum(prod, width, lanes);
+            double acc = 0.0;
+            for (int64_t w = 0; w < width; w++) acc += xr[ix[w] * es] * wc[w];
+            out[r * ors + c] = acc;
         }
     }
 }
 
 /* the run loop's accumulators, in place: vo_max, vi_max, vo_sum (+ vo.mean(-1)), ratio_sum
    (+ _p_ratio: |u_p| / p_max over the sunny defending parts); co: sun threshold, clamp */
-void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *vo, const double *vo_worst,
+void accumulate(int64_t n, int64_t nvo, int64_t u, const double *vo, const double *vo_worst,
                 const double *vi_worst, const double *pav, const double *share, const double *u_p,
                 const uint8_t *active, const double *co, double *vo_max, double *vi_max,
                 double *vo_sum, double *ratio_sum, double *tmp) {
@@ -268,7 +199,7 @@ void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *
         if (!(active == 0 || active[r])) continue;
         vo_max[r] = maximum(vo_max[r], vo_worst[r]);
         vi_max[r] = maximum(vi_max[r], vi_worst[r]);
-        vo_sum[r] = vo_sum[r] + inner_sum(vo + r * nvo, nvo, lanes) / (double)nvo;
+        vo_sum[r] = vo_sum[r] + sum(vo + r * nvo, 1, nvo) / (double)nvo;
         const double sh = share[2 * r];
         int64_t n_sun = 0;
         for (int64_t k = 0; k < u; k++) {
@@ -277,7 +208,7 @@ void accumulate(int64_t n, int64_t nvo, int64_t u, int64_t lanes, const double *
             n_sun += sun;
             tmp[k] = fabs(u_p[2 * r * u + k]) / (pm < co[1] ? co[1] : pm) * (sun ? 1.0 : 0.0);
         }
-        double ratio = n_sun > 0 ? inner_sum(tmp, u, lanes) / (double)n_sun : 1.0;
+        double ratio = n_sun > 0 ? sum(tmp, 1, u) / (double)n_sun : 1.0;
         ratio_sum[r] = ratio_sum[r] + ratio;
     }
 }
@@ -307,8 +238,8 @@ void inputs(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, 
 }
 
 /* inputs as TorchBackend.solve's power rows: [kW of the loads | of the inverters | kvar of the
-   loads | of the inverters] (row stride 2 (nl + nu)), the inverters' from their parts [n, 2, nu]
-   as torch's sum over the parts ((0 + a) + b: its cascade sum's start and levels add zeros) */
+   loads | of the inverters] (row stride 2 (nl + nu)), the inverters' the sums of their parts
+   [n, 2, nu] */
 void power(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, const int64_t *t,
            int64_t warm, const double *load_base, const double *load_shape, const double *q_ratio,
            const double *pv_base, const double *pv_shape, const double *bp, const double *bq,
@@ -319,8 +250,8 @@ void power(int64_t n, int64_t nl, int64_t nu, int64_t T, const int64_t *start, c
         inputs_row(r, nl, nu, T, start, t, warm, load_base, load_shape, q_ratio, pv_base, pv_shape,
                    kw, kvar, pav + r * nu);
         for (int64_t k = 0; k < nu; k++) {
-            ip[k] = (0.0 + bp[2 * r * nu + k]) + bp[(2 * r + 1) * nu + k];
-            iq[k] = (0.0 + bq[2 * r * nu + k]) + bq[(2 * r + 1) * nu + k];
+            ip[k] = bp[2 * r * nu + k] + bp[(2 * r + 1) * nu + k];
+            iq[k] = bq[2 * r * nu + k] + bq[(2 * r + 1) * nu + k];
         }
     }
 }

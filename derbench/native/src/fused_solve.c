@@ -1,5 +1,5 @@
-/* TorchBackend(fuse=True)'s whole dense solve under tap control (derbench/grid/fused_solve.py),
-   in float64 and float32. Built with -ffp-contract=off, as fused_step.c. */
+/* The compiled engine's whole dense solve under tap control (derbench/grid/fused_solve.py),
+   in float64 and float32. */
 #include <math.h>
 #include <stdint.h>
 #include "constants.h"

@@ -23,8 +23,7 @@ static void FN(refresh)(int64_t nb, int64_t ns, int64_t k, T q, const T *mtab, c
     for (int c = 0; c < 6; c++) abc[c * nb + k] = a[c];
 }
 /* The solve (see the module docstring): the slot weights w = power[owner2] scale2
-   (LoadModels.weights), the iteration from u_in (uu = u_in * conj(u_in), its real parts the
-   start's |U|^2; NULL: computed here), then V = v0 - J @ X[sel] (xt: the settings' X^T,
+   (LoadModels.weights), the iteration from u_in, then V = v0 - J @ X[sel] (xt: the settings' X^T,
    [S, nb, 2, nc]; v0, V complex128). Returns 4 * iterations + 2 * (every row converged) +
    (any table refreshed), or -1 for a setting index outside the tables. Real scratch rs: u,
    vm2, abc, lo2, hi2, new, j, w, drop per row, err2, prev, beta per row, check's nxt and
@@ -32,7 +31,7 @@ static void FN(refresh)(int64_t nb, int64_t ns, int64_t k, T q, const T *mtab, c
    n_refresh, calm, done, grow per row, check's stale flags for one row (bytes). */
 int64_t FN(solve)(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc, int64_t np2,
                   int64_t max_it, T tol2, const T *power, const int64_t *owner2, const T *scale2,
-                  const T *u_in, const T *uu, const T *u0, const double *v0, const T *zbt,
+                  const T *u_in, const T *u0, const double *v0, const T *zbt,
                   const T *xt, const int64_t *sel, const T *mtab, const T *t_low, const T *t_min,
                   const T *t_max, T *tables, T *lo, T *hi, uint8_t *conv, T *u_out, T *j_out,
                   double *v_out, T *rs, int64_t *is) {
@@ -62,8 +61,8 @@ int64_t FN(solve)(int64_t b, int64_t nb, int64_t ns, int64_t n_set, int64_t nc, 
                 ar[c * nb + k] = a;
             }
         for (int64_t k = 0; k < nb; k++) {
-            const T *ui = u_in + 2 * (r * nb + k);  /* (uu NULL: torch's vectorised product, a^2 + b^2) */
-            T l = lo[r * nb + k], h = hi[r * nb + k], q = uu ? uu[2 * (r * nb + k)] : ui[0] * ui[0] + ui[1] * ui[1];
+            const T *ui = u_in + 2 * (r * nb + k);
+            T l = lo[r * nb + k], h = hi[r * nb + k], q = ui[0] * ui[0] + ui[1] * ui[1];
             vm2[r * nb + k] = q;
             lo2[r * nb + k] = l * FABS(l);
             hi2[r * nb + k] = h * h;

@@ -1,7 +1,6 @@
-/* TorchBackend(fuse=True)'s per-iteration kernels (derbench/grid/fused.py): the load currents,
+/* The compiled engine's per-iteration kernels (derbench/grid/fused.py): the load currents,
    an iterate's check and damping mix, and the per-row product with a table of tap settings'
-   matrices, in float64 and float32. Built with -ffp-contract=off: the only fused multiply-adds
-   are the explicit ones (where torch's vectorised kernels round as one). */
+   matrices, in float64 and float32. The only fused multiply-adds are the explicit ones. */
 #include <math.h>
 #include <stdint.h>
 /* 0 when every sel[r] indexes one of the n_set matrices, else -1 (gather_mm reads sel blind) */

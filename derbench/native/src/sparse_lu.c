@@ -1,6 +1,6 @@
 /* SuperLU's factors solved for a batch of right-hand sides, rows innermost
-   (derbench/grid/sparse_solve.py). Contractions to fused multiply-adds allowed: the results
-   agree with SuperLU's to rounding, not bit for bit. */
+   (derbench/grid/sparse_solve.py). The results agree with SuperLU's to rounding, not bit for
+   bit; each right-hand side is computed in one fixed order, whatever m. */
 #include <stdint.h>
 
 /* z -= a y on one unknown's planes (real zr, zi; ar + i ai times yr + i yi), m values. */

@@ -1,5 +1,5 @@
 /* Time-mode regulator tap control over a batch of rows (derbench/grid/regulator.py,
-   TapControl with fuse=True). Built with -ffp-contract=off: the eager ops' roundings. */
+   TapControl on the compiled engine). */
 #include <math.h>
 #include <stdint.h>
 /* rows2: NULL, or a second mask the rows must also be in */
