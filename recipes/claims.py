@@ -52,6 +52,7 @@ from derbench.leaderboard import (
     train_and_evaluate,
     write_csv,
 )
+from derbench.leaderboard.records import load_record
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -111,7 +112,7 @@ def _records(out: Path) -> dict[tuple[str, str, str], list[RunRecord]]:
     groups: dict[tuple[str, str, str], list[RunRecord]] = {}
     for path in sorted((out / "runs").glob("*/record.json")):
         preset = path.parent.name.split("_", 1)[0]
-        rec = RunRecord.from_json(json.loads(path.read_text()))
+        rec = load_record(path)  # sealed: an edited or torn record is refused in one line
         groups.setdefault((preset, rec.algo, rec.task), []).append(rec)
     return groups
 

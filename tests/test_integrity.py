@@ -13,7 +13,7 @@ from functools import partial
 from pathlib import Path
 
 import pytest
-from algos._standin import make_lqr_env
+from algos._standin import crash_after_epoch, make_lqr_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -103,8 +103,41 @@ def test_a_damaged_run_file_is_one_line_naming_it(folders, tmp_path, capsys, nam
     assert err.splitlines() == [err.splitlines()[0]] and err.startswith(f"{run / name}: ") and said in err
 
 
+def test_a_run_killed_between_checkpoints_verifies(folders, tmp_path, monkeypatch, capsys):
+    """Resumed with more epochs (config.toml rewritten) and killed after epoch 4's row, before
+    its checkpoint: the folder is what the manifest says, and its extra row is allowed."""
+    run = tmp_path / "run"
+    shutil.copytree(folders[0], run)
+    crash_after_epoch(monkeypatch, 4)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(epochs=5), out_dir=run, resume=True, env_factory=FACTORY, progress=False)
+    monkeypatch.undo()
+    assert json.loads((run / MANIFEST_NAME).read_text())["complete"] is False
+    assert _verify(run, capsys)[0] == 0
+    with (run / "metrics.csv").open("ab") as f:
+        f.write(b"5,x\r\n")  # not a whole row of a later epoch
+    code, _, err = _verify(run, capsys)
+    assert code == 1 and err.startswith(f"{run / 'metrics.csv'}: line 6 has 2 of")
+
+
 def test_verify_checks_a_scorecard_and_refuses_what_is_none(tmp_path, capsys):
+    from derbench.protocol.scorecard import FORMAT, SCHEMA_VERSION, save_scorecard
+
     card = tmp_path / "card.json"
+    save_scorecard({
+        "format": FORMAT, "schema_version": SCHEMA_VERSION, "derbench_version": "0.1.0",
+        "task": {"id": "t", "feeder": "ieee37", "attack": "a", "version": 1, "env": {}},
+        "split": {"name": "test", "file": "f", "sha256": "0" * 64, "episodes": 1, "complete": True},
+        "engine": "opendss", "hardware": {"cpu": "c", "torch": "t", "threads": 1}, "feeder_files": {},
+        "seeds": {"scenario_seeds_sha256": "0" * 64, "bootstrap": 0}, "agents": [{"spec": "none", "kind": "none"}],
+        "score": {"metric": "m", "runs": [1.0], "iqm": 1.0, "ci": None, "per_episode": []},
+        "kpis": {"runs": [], "none": {}},
+    }, card)
+    code, out, _ = _verify(card, capsys)
+    assert code == 0 and out == f"{card}: scorecard ok (1 file(s) verified)\n"
+    card.write_text(card.read_text().replace('"iqm": 1.0', '"iqm": 2.0'))
+    code, _, err = _verify(card, capsys)
+    assert code == 1 and err == f"{card}: was edited after it was written: its content does not match its sha256\n"
     card.write_text(json.dumps({"format": "derbench.scorecard", "schema_version": 1}))
     code, _, err = _verify(card, capsys)
     assert code == 1 and err.startswith(f"{card}: ") and "lacks" in err
@@ -231,3 +264,26 @@ def test_any_damage_to_a_leaderboard_folder_is_refused(folders, capsys, data):
 @given(data=st.data(), which=st.sampled_from([0, 1]))
 def test_any_damage_many_examples(folders, capsys, data, which):
     _damage_is_caught(folders[which], data, capsys)
+
+
+# ------------------------------------------------------------- the real leaderboard, slow
+@pytest.mark.slow  # ~7 min under load: a tiny leaderboard (one cell) and its rescoring
+def test_a_real_leaderboard_verifies_and_rescore_catches_a_resealed_edit(tmp_path, capsys):
+    from leaderboard.test_cli import TINY
+
+    out = tmp_path / "lb"
+    assert main(["leaderboard", *TINY, "--out", str(out)]) == 0
+    capsys.readouterr()
+    code, stdout, _ = _verify(out, capsys)
+    assert code == 0 and "leaderboard folder ok" in stdout
+    cell = out / "runs" / "adam-ars_oscillation_s0"
+    reward = json.loads((cell / "record.json").read_text())["final"]["reward"]
+    _edit_record(cell, lambda d: d["final"].update(reward=-1.0))
+    assert main(["leaderboard", *TINY, "--out", str(out)]) == 2  # refused: never in a table
+    err = capsys.readouterr().err
+    assert "final.reward does not match the record's seal" in err and len(err.splitlines()) == 1
+    _edit_record(cell, lambda d: None, reseal=True)  # the digests recomputed over the edit
+    write_manifest(cell, RUN_MANIFEST, complete=True)
+    assert _verify(out, capsys)[0] == 0  # the seals cannot tell...
+    code, _, err = _verify(out, capsys, "--rescore")  # ...the scoring can
+    assert code == 1 and f"final.reward is -1.0 in the record, {reward!r} rescored" in err

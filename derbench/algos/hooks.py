@@ -25,10 +25,9 @@ from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.trainers import TrainerHookBase
 
 from derbench.algos.checkpoint import save_checkpoint, save_policy
-from derbench.algos.metricsfile import keep_rows_up_to, repair_metrics
+from derbench.algos.metricsfile import keep_rows_up_to, repair_metrics, trim_scalar_files
 from derbench.algos.normalizer import RunningNorm
 from derbench.algos.trainer import EpochTrainer
-from derbench.files import write_text_atomic
 from derbench.manifest import RUN_MANIFEST, write_manifest
 
 __all__ = [
@@ -235,7 +234,7 @@ class LogHook(_Hook):
         that is not the checkpoint's rows is rebuilt from them (:mod:`~derbench.algos.metricsfile`)."""
         epoch = self.trainer.epoch
         if isinstance(self.logger, CSVLogger):  # before it opens its files (it appends)
-            _trim_scalar_files(Path(self.logger.experiment.log_dir) / "scalars", epoch)
+            trim_scalar_files(Path(self.logger.experiment.log_dir) / "scalars", epoch)
         if self.csv is None:
             return
         if epoch == 0:
@@ -314,6 +313,16 @@ class CheckpointHook(_Hook):
     def policy_path(self) -> Path:
         return self.directory / "policy.pt"
 
+    def register(self, trainer: EpochTrainer, name: str | None = None) -> None:
+        super().register(trainer, name)
+        trainer.register_op("setup", self.setup)
+
+    def setup(self) -> None:
+        """A resumed run: list the folder as it now is (its config may have grown, its metrics
+        been rebuilt), not yet complete."""
+        if self.trainer.epoch > 0:
+            write_manifest(self.directory, RUN_MANIFEST, complete=False)
+
     def post_steps_log(self, batch: TensorDictBase) -> None:
         if not (self.trainer.due(self.every) or self.trainer.is_last_epoch):
             return
@@ -363,29 +372,6 @@ class ProgressHook(_Hook):
         if self.bar is not None:
             self.bar.close()
             self.bar = None
-
-
-def _int(text: Any) -> int | None:
-    try:
-        return int(float(text))
-    except (TypeError, ValueError, OverflowError):
-        return None
-
-
-def _trim_scalar_files(folder: Path, epoch: int) -> None:
-    """Drop the ``step,value`` lines after ``epoch`` (all of them at epoch 0), once per step."""
-    if not folder.is_dir():
-        return
-    for path in sorted(folder.rglob("*.csv")):
-        if epoch == 0:
-            path.unlink()
-            continue
-        kept: dict[int, str] = {}
-        for line in path.read_text().splitlines():
-            step = _int(line.split(",", 1)[0])
-            if step is not None and step <= epoch:
-                kept[step] = line
-        write_text_atomic(path, "".join(kept[k] + "\n" for k in sorted(kept)))
 
 
 def _finite_number(value: Any) -> bool:

@@ -21,7 +21,7 @@ from typing import Any
 from derbench.files import write_text_atomic
 
 __all__ = ["keep_rows_up_to", "metrics_problem", "metrics_state", "render_metrics", "repair_from_checkpoint",
-           "repair_metrics"]
+           "repair_metrics", "trim_scalar_files"]
 
 
 def render_metrics(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -125,10 +125,27 @@ def keep_rows_up_to(path: Path, epoch: int) -> tuple[list[str], list[list[str]]]
     return columns, kept
 
 
+def trim_scalar_files(folder: Path, epoch: int) -> None:
+    """A ``CSVLogger``'s scalar files: drop the ``step,value`` lines after ``epoch`` (all of them
+    at epoch 0), once per step."""
+    if not folder.is_dir():
+        return
+    for path in sorted(folder.rglob("*.csv")):
+        if epoch == 0:
+            path.unlink()
+            continue
+        kept: dict[int, str] = {}
+        for line in path.read_text().splitlines():
+            step = _int(line.split(",", 1)[0])
+            if step is not None and step <= epoch:
+                kept[step] = line
+        write_text_atomic(path, "".join(kept[k] + "\n" for k in sorted(kept)))
+
+
 def _int(text: str) -> int | None:
     try:
         return int(float(text))
-    except (ValueError, OverflowError):
+    except (TypeError, ValueError, OverflowError):
         return None
 
 
