@@ -4,7 +4,9 @@ Contract (docs/performance.md, "Engines"): at solver tolerance 1e-9 and with the
 events, every engine's monitored node voltages agree with OpenDSS's within 1e-6 pu over every
 node and second of an imbalance episode, undefended and under a state-feedback policy; on the
 oscillation task's limit cycle they agree by statistics over a batch (test marked slow).
-Within one engine, results are bitwise the same whatever the batch size.
+Within one engine, results are bitwise the same whatever the batch size. Where a policy parks
+a load on the kink of OpenDSS's load model the power flow has two solutions, and engines may
+take different ones (the last test).
 """
 
 import pytest
@@ -35,7 +37,8 @@ def _episodes(engine: str, policy, n: int, task="imbalance", **overrides):
 
 def _feedback(obs: torch.Tensor) -> torch.Tensor:
     """A state-feedback policy: offsets that follow the worst bus' phase voltages (a gain of
-    -0.5 saturating at the 0.1 pu box instead: 1.1e-3 pu, docs/performance.md "Engines")."""
+    -0.5 saturating at the 0.1 pu box instead parts the engines by 1.1e-3 pu where the power
+    flow has two solutions: the last test here)."""
     return (-0.25 * obs[..., 6:9].to(torch.float32)).clamp(-0.05, 0.05)
 
 
@@ -120,3 +123,81 @@ def test_the_env_emits_a_safety_cost_beside_the_reward():
         td = env.step(td.set("action", torch.full((2, 3), 0.1)))["next"]
         got += td["cost"].squeeze(-1)
     assert float(want.sum()) > 0 and torch.equal(got, want)
+
+
+def _saturating(obs: torch.Tensor) -> torch.Tensor:
+    """Offsets following the worst bus' phase voltages with gain -0.5, saturating at the box."""
+    return (-0.5 * obs[..., 6:9].to(torch.float32)).clamp(-0.1, 0.1)
+
+
+def test_where_the_engines_part_the_power_flow_has_two_solutions():
+    """The contract's exception (docs/performance.md, "Engines"). Under a strong saturating
+    policy, IEEE 37's first evaluation episode drives two loads to OpenDSS's ``vminpu`` kink
+    (constant power above, a line to ``vlowpu`` below: the load current peaks there), where the
+    power flow has two solutions. OpenDSS, iterating from its last second, reaches one; the
+    torch engine the other; then they part. Both are solutions of both models: the torch
+    engine started at OpenDSS's stays there, OpenDSS started from its base case reaches the
+    torch engine's, and the loads sit on either side of the kink."""
+    from derbench.grid.torch_backend import TorchBackend
+
+    one = TensorDict({"scenario_seed": torch.arange(1)}, batch_size=[1])
+    runs, solves = {}, {}
+    for engine in ("opendss", "torch"):
+        env = make_env(feeder="ieee37", task="imbalance", batch_size=(1,), seed=0, backend=engine,
+                       record_seconds=True, tolerance=1e-9, scenarios="eval", **SHORT)
+        if engine == "opendss":
+            ctx = env.sim.backend._contexts[0]
+            solve = ctx.solve
+
+            def kept(kw, kvar, _env=env, _solve=solve):
+                out = _solve(kw, kvar)
+                solves[int(_env.sim.t[0])] = (kw.copy(), kvar.copy(), out[0].copy())
+                return out
+
+            ctx.solve = kept
+        td, seconds = env.reset(one), []
+        for _ in range(2):  # (0-60 s)
+            td = env.step(td.set("action", _saturating(td["observation"])))["next"]
+            seconds.append(td["seconds"])
+        runs[engine] = (env, torch.cat(seconds, dim=1))
+    (dss_env, ref), (_, got) = runs["opendss"], runs["torch"]
+    gap = (got["v"][0] - ref["v"][0]).abs().amax(-1)
+    parted = (gap > V_TOL).nonzero().flatten()
+    assert len(parted) > 0 and float(gap.max()) > 1e-4, "the episode no longer reaches the kink"
+    s = int(parted[0])
+    t = int(ref["sim_time"][0, s])
+    kw, kvar, v_a = solves[t]
+    f = dss_env.sim.feeder
+    nl, nu = len(f.load_names), f.n_inverters
+    kw, kvar = torch.as_tensor(kw).view(1, -1), torch.as_tensor(kvar).view(1, -1)
+    taps = ref["reg_tap"][0, s].view(1, -1).long()
+
+    def torch_solve(start=None):
+        tb = TorchBackend(f, 1, tolerance=1e-12, max_iterations=500, solver="dense")
+        tb.set_taps(torch.arange(1), taps)
+        if start is not None:
+            tb.warm_start(start.view(1, -1))
+        v, ok = tb.solve(kw[:, :nl], kvar[:, :nl], kw[:, nl:nl + nu], kvar[:, nl:nl + nu])
+        assert bool(ok.all())
+        return v[0], tb
+
+    v_a = torch.as_tensor(v_a)
+    rel = lambda x, y: float(((x.abs() - y.abs()).abs() / y.abs()).max())  # noqa: E731
+    stay, tb_a = torch_solve(v_a)  # OpenDSS's solution is one of the torch engine's
+    assert rel(stay, v_a) < 1e-8
+    v_b, tb_b = torch_solve()  # from the base case: the other one, 1e-4 away
+    assert rel(v_b, v_a) > 1e-4
+    from derbench.grid.opendss import OpenDSSBackend
+
+    cold = OpenDSSBackend(f, 1, tolerance=1e-9)  # OpenDSS from its base case reaches it too
+    cold.set_taps(torch.arange(1), taps)
+    v_cold = cold.solve(kw[:, :nl], kvar[:, :nl], kw[:, nl:nl + nu], kvar[:, nl:nl + nu])[0][0]
+    assert rel(v_cold, v_b) < 1e-8
+    cold.close()
+    # the loads that switch: on either side of vminpu V_base, within 0.5 % of it
+    kink = (tb_a._lo[0] != tb_b._lo[0]).nonzero().flatten()
+    assert len(kink) > 0
+    edge = torch.minimum(tb_a._hi[0, kink], tb_b._hi[0, kink])
+    ua, ub = tb_a._u[0, kink].abs(), tb_b._u[0, kink].abs()
+    assert bool(((ua <= edge) & (ub > edge)).all() | ((ub <= edge) & (ua > edge)).all())
+    assert float(((ua - edge).abs() / edge).max()) < 5e-3 and float(((ub - edge).abs() / edge).max()) < 5e-3
