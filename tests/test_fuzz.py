@@ -205,7 +205,7 @@ def train_argv(draw, folders, files):
         (folders["resumable"] / "checkpoint.pt").write_bytes(ckpt)
     else:
         argv += ["--out", str(draw(st.sampled_from([folders["busy"], folders["file"]])))]
-        argv += ["--algo", draw(st.sampled_from([*ALGOS, "sac"]))]
+        argv += ["--algo", draw(st.sampled_from([*ALGOS, "dqn"]))]
     for opt in draw(st.lists(st.sampled_from(["--task", "--seed", "--epochs", "--feeder", "--set",
                                                "--config", "--logger"]), max_size=5)):
         if opt == "--task":

@@ -1,4 +1,4 @@
-"""The written-out recipes (recipes/adam_ars.py, ars.py, ppo.py) give ``derbench train``'s numbers.
+"""The written-out recipes (recipes/adam_ars.py, ars.py, ppo.py, sac.py) give ``derbench train``'s numbers.
 
 Each recipe runs as ``__main__`` (runpy, as ``python recipes/X.py`` would; in this process to
 save the imports' seconds) for two small epochs on the torch backend (the second epoch
@@ -28,6 +28,8 @@ CASES = [
     ("adam_ars.py", "adam-ars", ARS_SMALL),
     ("ars.py", "ars", ARS_SMALL),
     ("ppo.py", "ppo", ["episodes_per_epoch=2", "minibatch_size=16", "update_epochs=2"]),
+    ("sac.py", "sac", ["episodes_per_epoch=2", "updates_per_epoch=3", "batch_size=16",
+                       "buffer_size=200", "hidden=16,16"]),
 ]
 IDS = [c[1] for c in CASES]
 

@@ -1,11 +1,12 @@
-"""Training algorithms: Adam-ARS, ARS and PPO, the trainer and its hooks, policy files.
+"""Training algorithms: Adam-ARS, ARS, PPO and SAC, the trainer and its hooks, policy files.
 
 Modules (one idea each): ``normalizer`` (running state statistics), ``policies`` (linear/MLP
 policies and the batched population), ``population`` (ARS's data source: directions and the
 population rollout), ``ars`` (ARS's update as a TorchRL objective), ``ppo`` (TorchRL PPO's
 pieces), ``trainer`` (TorchRL's Trainer counted in epochs), ``hooks``, ``checkpoint`` (atomic
 files, ``load_policy``), ``config`` (typed configs), ``resume``
-(new run or resume?) and ``run`` (config -> finished run).
+(new run or resume?), ``run`` (config -> finished run), ``registry`` (the algorithms by name:
+every list of them reads it) and ``sac`` (TorchRL SAC's pieces, config and trainer).
 Batched episodes and their evaluation are :mod:`derbench.rollout`, shared with the rest of
 derbench.
 
@@ -39,6 +40,7 @@ if TYPE_CHECKING:
     from derbench.algos.population import PopulationCollector
     from derbench.algos.ppo import PPO
     from derbench.algos.run import make_trainer, train
+    from derbench.algos.sac import SAC, SACConfig
     from derbench.algos.trainer import EpochTrainer
 
 __all__ = [
@@ -49,6 +51,8 @@ __all__ = [
     "AdamARSConfig",
     "DeterministicPolicy",
     "PPOConfig",
+    "SAC",
+    "SACConfig",
     "PopulationCollector",
     "PopulationPolicy",
     "RunningNorm",
@@ -73,6 +77,7 @@ __getattr__, __dir__ = lazy_exports(globals(), {
     **dict.fromkeys(('DeterministicPolicy', 'PopulationPolicy', 'make_policy', 'policy_arch'), 'derbench.algos.policies'),
     **dict.fromkeys(('PopulationCollector',), 'derbench.algos.population'),
     **dict.fromkeys(('PPO',), 'derbench.algos.ppo'),
+    **dict.fromkeys(('SAC', 'SACConfig'), 'derbench.algos.sac'),
     **dict.fromkeys(('make_trainer', 'train'), 'derbench.algos.run'),
     **dict.fromkeys(('EpochTrainer',), 'derbench.algos.trainer'),
 })

@@ -1,5 +1,6 @@
-"""The builders of a run's pieces: the env factory, each algorithm's TorchRL trainer (ARS's
-population, PPO's parts), the Ray worker count and the evaluator. :mod:`derbench.algos.run`
+"""The builders of a run's pieces: the env factory, the TorchRL trainer of a config's
+algorithm (by its registry entry; ARS's and PPO's builders are here), the Ray worker count
+and the evaluator. :mod:`derbench.algos.run`
 puts them together into a run; the recipes take them one by one."""
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 from torchrl.trainers import ReplayBufferTrainer
 
+from derbench.algos import registry
 from derbench.algos.ars import ARSLoss
 from derbench.algos.config import AdamARSConfig, ARSConfig, PPOConfig, TrainConfig
 from derbench.algos.hooks import LossMetricsHook, NoiseHook, NormalizerHook, TrainMetricsHook
@@ -27,8 +29,9 @@ from derbench.errors import DerbenchError
 from derbench.rollout import evaluate_policy
 
 __all__ = [
-    "EnvFactory", "ars_batch_metrics", "ars_policy", "check_workers", "feeder_env_factory",
-    "make_evaluator", "make_trainer", "population_collector", "ppo_parts", "resolve_workers",
+    "EnvFactory", "ars_batch_metrics", "ars_policy", "ars_trainer", "ars_units", "check_workers",
+    "feeder_env_factory", "make_evaluator", "make_trainer", "population_collector", "ppo_parts",
+    "ppo_trainer", "ppo_units", "resolve_workers",
 ]
 
 EnvFactory = Callable[..., EnvBase]
@@ -56,43 +59,54 @@ def feeder_env_factory(cfg: TrainConfig, device: torch.device | str = "cpu") -> 
 def make_trainer(
     cfg: TrainConfig, env_factory: EnvFactory, ray: RaySettings | None = None
 ) -> EpochTrainer:
-    """The training env (batch ``[2 N S]`` for ARS, ``[episodes_per_epoch]`` for PPO) and the
-    TorchRL trainer of ``cfg``'s algorithm, with the algorithm's own hooks registered (the
+    """The training env and the TorchRL trainer of ``cfg``'s algorithm (its registry entry's
+    ``build``, :mod:`derbench.algos.registry`), with the algorithm's own hooks registered (the
     run's evaluation, logging and checkpoint hooks are :func:`add_run_hooks`).
 
     With ``ray`` (Ray connected, :func:`derbench.cluster.connect`) the rollouts run on
     ``ray.workers`` actors: ARS's population (bitwise the same run) or PPO's episodes
-    (TorchRL's ``RayCollector``)."""
+    (TorchRL's ``RayCollector``); an algorithm without Ray support is refused."""
+    algo = registry.get(cfg.algo)
     if ray is not None:
         ray = resolve_workers(cfg, ray)
-    if isinstance(cfg, ARSConfig):
-        return _ars_trainer(cfg, env_factory, ray)
-    if isinstance(cfg, PPOConfig):
-        return _ppo_trainer(cfg, env_factory, ray)
-    raise ValueError(f"no algorithm for config {type(cfg).__name__}")
+    return algo.builder()(cfg, env_factory, ray)
 
 
 def resolve_workers(cfg: TrainConfig, ray: RaySettings) -> RaySettings:
     """``ray`` with its worker count checked (:func:`check_workers`), or chosen when it is
     ``None``: this machine's CPU count, at most the rollout's units."""
     if ray.workers is None:
-        units = 2 * cfg.directions if isinstance(cfg, ARSConfig) else cfg.episodes_per_epoch
+        units, _ = _ray_units(cfg)
         ray = dataclasses.replace(ray, workers=max(1, min(os.cpu_count() or 1, units)))
     check_workers(cfg, ray.workers)
     return ray
 
 
 def check_workers(cfg: TrainConfig, workers: int) -> None:
-    """``1 <= workers <=`` the rollout's units: ARS's ``2N`` members, PPO's episodes."""
-    if isinstance(cfg, ARSConfig):
-        units = 2 * cfg.directions
-        what = (f"ARS splits its population by member (2N = {units} members of "
-                f"S = {cfg.scenarios_per_direction} rows each)")
-    else:
-        units = cfg.episodes_per_epoch
-        what = f"PPO splits its {units} episodes per epoch"
+    """``1 <= workers <=`` the rollout's units (ARS's ``2N`` members, PPO's episodes)."""
+    units, what = _ray_units(cfg)
     if not 1 <= workers <= units:
         raise DerbenchError(f"--workers {workers}: {what}, so use 1 <= --workers <= {units}")
+
+
+def _ray_units(cfg: TrainConfig) -> tuple[int, str]:
+    algo = registry.get(cfg.algo)
+    if not algo.ray:
+        with_ray = ", ".join(a.name for a in registry.algorithms() if a.ray)
+        raise DerbenchError(f"{algo.name} trains in this process only; --ray is for {with_ray}")
+    return registry.load(algo.ray_units)(cfg)
+
+
+def ars_units(cfg: ARSConfig) -> tuple[int, str]:
+    """ARS's Ray units: the ``2N`` population members."""
+    units = 2 * cfg.directions
+    return units, (f"ARS splits its population by member (2N = {units} members of "
+                   f"S = {cfg.scenarios_per_direction} rows each)")
+
+
+def ppo_units(cfg: PPOConfig) -> tuple[int, str]:
+    """PPO's Ray units: the episodes of an epoch."""
+    return cfg.episodes_per_epoch, f"PPO splits its {cfg.episodes_per_epoch} episodes per epoch"
 
 
 def population_collector(
@@ -122,7 +136,8 @@ def population_collector(
     return env, policy, collector
 
 
-def _ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
+def ars_trainer(cfg: ARSConfig, env_factory: EnvFactory, ray: RaySettings | None = None) -> EpochTrainer:
+    """ARS's / Adam-ARS's trainer (their registry entries' ``build``)."""
     env, policy, collector = population_collector(cfg, env_factory, ray)
     params = policy.net.parameters()
     if isinstance(cfg, AdamARSConfig):
@@ -177,7 +192,8 @@ def ars_batch_metrics(batch) -> dict[str, float]:
     return {"train/reward": float(returns.mean()), "train/reward_max": float(returns.mean(1).max())}
 
 
-def _ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory, ray: RaySettings | None) -> EpochTrainer:
+def ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory, ray: RaySettings | None = None) -> EpochTrainer:
+    """PPO's trainer (its registry entry's ``build``)."""
     env = env_factory((cfg.episodes_per_epoch,), seed=cfg.seed)
     ppo = ppo_parts(cfg, env)
     collector = ppo.collector

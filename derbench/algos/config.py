@@ -2,7 +2,9 @@
 
 * :class:`ARSConfig` (``algo = "ars"``) and :class:`AdamARSConfig` (``algo = "adam-ars"``) and
   :class:`PPOConfig` (``algo = "ppo"``) share :class:`TrainConfig`'s fields (the dataclasses
-  live in :mod:`derbench.algos.trainconfig`; import them from here).
+  live in :mod:`derbench.algos.trainconfig`; import them from here); SAC's lives in its module,
+  :mod:`derbench.algos.sac`. :func:`config_class` finds each by name in the registry
+  (:mod:`derbench.algos.registry`); ``ALGOS`` is the registry's names.
 * :func:`paper_config` reads the paper's values for an algorithm and a task (Tables 1 and 2 of
   the appendix) from ``derbench/configs/<task>.toml``, the only copy; :func:`preset_config`
   adds a named configuration's (``derbench/configs/derbench.toml``).
@@ -27,6 +29,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from derbench.algos import registry
 from derbench.algos.trainconfig import (
     ENV_FIELDS,
     SEED_MAX,
@@ -42,8 +45,7 @@ from derbench.errors import DerbenchError
 from derbench.tomlfile import dumps, read_toml
 from derbench.typed import coerce_value, did_you_mean, parse_string
 
-__all__ = [
-    "ALGOS",
+__all__ = [  # and ALGOS, the registry's names when read (module __getattr__)
     "TASKS",
     "CONFIG_DIR",
     "ENV_FIELDS",
@@ -69,20 +71,17 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 """The package's config files: ``<task>.toml`` (the paper's values, one ``[<algo>]`` table
 each) and ``<preset>.toml`` (a named configuration's fields, ``[<task>.<algo>]`` tables)."""
-_CLASSES: dict[str, type[TrainConfig]] = {
-    "adam-ars": AdamARSConfig,
-    "ars": ARSConfig,
-    "ppo": PPOConfig,
-}
-ALGOS = tuple(_CLASSES)
+
+
+def __getattr__(name: str):
+    if name == "ALGOS":  # read when asked: an algorithm registered later is among them
+        return registry.names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def config_class(algo: str) -> type[TrainConfig]:
-    """The config dataclass of ``algo`` ('adam-ars', 'ars' or 'ppo')."""
-    try:
-        return _CLASSES[algo]
-    except KeyError:
-        raise DerbenchError(f"unknown algorithm {algo!r}: expected one of {sorted(ALGOS)}") from None
+    """The config dataclass of ``algo`` (a name in :mod:`derbench.algos.registry`)."""
+    return registry.get(algo).config_class()
 
 
 def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
@@ -93,6 +92,8 @@ def paper_config(algo: str, task: str, **overrides: Any) -> TrainConfig:
         raise DerbenchError(f"unknown task {task!r}: expected one of {TASKS}")
     path = CONFIG_DIR / f"{task}.toml"
     table = read_toml(path).get(algo)
+    if table is None and not registry.get(algo).tables:
+        table = {}  # an algorithm without task tables: its class's defaults
     if not isinstance(table, dict):
         raise DerbenchError(f"{path} has no [{algo}] table")
     return from_dict(cls, {**table, "task": task, **overrides})

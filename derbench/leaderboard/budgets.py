@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
+from derbench.algos import registry
 from derbench.algos.config import TrainConfig, apply_overrides, preset_config
 
 __all__ = ["BUDGETS", "Budget", "budget_config"]
@@ -13,30 +14,37 @@ __all__ = ["BUDGETS", "Budget", "budget_config"]
 
 @dataclass(frozen=True)
 class Budget:
-    """How long each algorithm trains: ``epochs[algo]``, evaluated every ``eval_every`` epochs."""
+    """How long each algorithm trains, evaluated every ``eval_every`` epochs: ``epochs_of(algo)``,
+    the algorithm's registry entry's epochs for this budget's name unless ``epochs`` names it."""
 
     name: str
-    epochs: dict[str, int]
-    eval_every: int
+    epochs: Mapping[str, int] = field(default_factory=dict)
+    """epochs per algorithm that override the registry's (a one-off budget: recipes/claims.py)"""
+    eval_every: int = 5
     description: str = ""
+
+    def epochs_of(self, algo: str) -> int:
+        if algo in self.epochs:
+            return int(self.epochs[algo])
+        return registry.get(algo).epochs(self.name)
 
 
 BUDGETS: dict[str, Budget] = {
     "small": Budget(
         "small",
-        epochs={"adam-ars": 30, "ars": 30, "ppo": 60},
         eval_every=3,
         description="a CPU-sized run: 30 epochs of ARS / Adam-ARS (16 or 32 episodes each), "
-        "60 of PPO (8 episodes each), evaluated every 3 epochs",
+        "60 of PPO and SAC (8 episodes each), evaluated every 3 epochs",
     ),
     "paper": Budget(
         "paper",
-        epochs={"adam-ars": 100, "ars": 100, "ppo": 300},
         eval_every=5,
-        description="the paper's horizon: 100 epochs of ARS / Adam-ARS, 300 of PPO (the paper: "
-        "ARS converges in ~80 epochs, PPO needs > 3x as many), evaluated every 5 epochs",
+        description="the paper's horizon: 100 epochs of ARS / Adam-ARS, 300 of PPO and SAC (the "
+        "paper: ARS converges in ~80 epochs, PPO needs > 3x as many), evaluated every 5 epochs",
     ),
 }
+"""The leaderboard's budgets; each algorithm's epochs in them are its registry entry's
+(:mod:`derbench.algos.registry`)."""
 
 
 def budget_config(
@@ -60,7 +68,7 @@ def budget_config(
         preset,
         algo,
         task,
-        epochs=budget.epochs[algo],
+        epochs=budget.epochs_of(algo),
         eval_every=budget.eval_every,
         seed=int(seed),
         feeder=feeder,

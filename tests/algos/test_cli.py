@@ -81,9 +81,9 @@ class TestTrainCommand:
 
     def test_unknown_algorithm_is_rejected_by_the_parser(self, tmp_path, capsys):
         with pytest.raises(SystemExit) as exc:
-            main(["train", "--algo", "sac", "--task", "imbalance", "--out", str(tmp_path)])
+            main(["train", "--algo", "dqn", "--task", "imbalance", "--out", str(tmp_path)])
         assert exc.value.code == 2
-        assert "invalid choice: 'sac'" in capsys.readouterr().err
+        assert "invalid choice: 'dqn'" in capsys.readouterr().err
 
     def test_missing_options_and_resume_changes(self, tmp_path, capsys):
         assert main(["train", "--algo", "ppo", "--out", str(tmp_path)]) == 2

@@ -136,8 +136,8 @@ class TestOverrides:
             PPOConfig(lr="big")
 
     def test_unknown_algorithm(self):
-        with pytest.raises(ValueError, match="unknown algorithm 'sac'"):
-            config_class("sac")
+        with pytest.raises(ValueError, match=r"unknown algorithm 'dqn': expected one of \['adam-ars', 'ars', 'ppo', 'sac'\]"):
+            config_class("dqn")
         with pytest.raises(ValueError, match="unknown algorithm"):
             paper_config("dqn", "oscillation")
         with pytest.raises(ValueError, match="unknown task"):

@@ -123,7 +123,7 @@ def test_a_record_before_the_suite_shows_n_a_and_its_old_generalisation_as_fresh
 
 def test_budget_configs_keep_the_paper_hyperparameters():
     cfg = budget_config("adam-ars", "imbalance", "small", seed=2)
-    assert (cfg.epochs, cfg.eval_every, cfg.seed) == (BUDGETS["small"].epochs["adam-ars"], 3, 2)
+    assert (cfg.epochs, cfg.eval_every, cfg.seed) == (BUDGETS["small"].epochs_of("adam-ars"), 3, 2)
     assert (cfg.policy, cfg.step_size, cfg.noise, cfg.directions) == ("mlp", 5e-2, 3e-2, 16)
     ppo = budget_config("ppo", "oscillation", "paper", overrides=["update_epochs=4"])
     assert (ppo.epochs, ppo.update_epochs, ppo.gamma) == (300, 4, 0.5)
