@@ -1,4 +1,4 @@
-"""``derbench train``: train Adam-ARS, ARS or PPO on a feeder task.
+"""``derbench train``: train an algorithm of the registry (Adam-ARS, ARS, PPO, SAC) on a feeder task.
 
     derbench train --algo adam-ars --task oscillation --feeder ieee37 --epochs 100 --seed 0 \\
         --out runs/adam_ars_osc [--set noise=0.02 --set directions=16] [--config FILE]
@@ -30,8 +30,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from derbench.algos import registry
 from derbench.algos.config import (
-    ALGOS,
     TASKS,
     TrainConfig,
     apply_overrides,
@@ -55,7 +55,7 @@ __all__ = ["add_arguments", "build_config", "register", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the training options."""
-    parser.add_argument("--algo", choices=sorted(ALGOS),
+    parser.add_argument("--algo", choices=sorted(registry.names()),
                         help="training algorithm (required unless --resume or a --config naming one)")
     parser.add_argument(
         "--task", choices=TASKS, help="attack to defend against (required unless --resume)"
@@ -158,7 +158,7 @@ def build_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, bool]:
         return cfg, args.resume, True
 
     if args.algo is None and args.config is None:
-        raise DerbenchError("--algo is required (adam-ars, ars or ppo)")
+        raise DerbenchError(f"--algo is required ({', '.join(registry.names())})")
     if args.out is None:
         raise DerbenchError("--out DIR is required")
     if args.config is not None:
@@ -255,7 +255,7 @@ def _run(args: argparse.Namespace, cfg, out_dir, resume: bool, ray) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
-        help="train Adam-ARS, ARS or PPO",
+        help="train " + ", ".join(a.title for a in registry.algorithms()),
         description=__doc__,
     )
     add_arguments(parser)

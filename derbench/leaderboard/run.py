@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from derbench.algos.config import ALGOS, TASKS, TrainConfig
+from derbench.algos import registry
+from derbench.algos.config import TASKS, TrainConfig
 from derbench.envs.engine import REFERENCE
 from derbench.files import write_json_atomic, write_text_atomic
 from derbench.leaderboard.budgets import BUDGETS, Budget, budget_config
@@ -46,7 +47,7 @@ def run_leaderboard(
     budget: Budget | str = "small",
     seeds: int | Sequence[int] = 3,
     out_dir: str | os.PathLike,
-    algos: Sequence[str] = ALGOS,
+    algos: Sequence[str] | None = None,
     tasks: Sequence[str] = TASKS,
     eval_seed: int = EVAL_SEED,
     backend: str = "auto",
@@ -73,9 +74,9 @@ def run_leaderboard(
     """
     budget = BUDGETS[budget] if isinstance(budget, str) else budget
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    algos = registry.names() if algos is None else tuple(algos)  # None: every registered one
     for a in algos:
-        if a not in ALGOS:
-            raise ValueError(f"unknown algorithm {a!r}; choose from {ALGOS}")
+        registry.get(a)  # an unknown name is one line listing the known ones
     for t in tasks:
         if t not in TASKS:
             raise ValueError(f"unknown task {t!r}; choose from {TASKS}")

@@ -11,7 +11,8 @@ import statistics
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from derbench.algos.config import ALGOS, TASKS
+from derbench.algos import registry
+from derbench.algos.config import TASKS
 from derbench.files import write_text_atomic
 from derbench.leaderboard.records import RunRecord, suite_summary
 from derbench.leaderboard.scores import FLAT_SUITES, METRIC_KEYS
@@ -84,7 +85,7 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
             row["gen_score_pct_mean"] = 0.0 if has_gen else float("nan")
             row["gen_score_pct_std"], row["gen_seeds"] = 0.0, 0
             rows.append(row)
-        for algo in ALGOS:
+        for algo in registry.names():
             group = [r for r in records if r.task == task and r.algo == algo]
             if not group:
                 continue
