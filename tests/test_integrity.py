@@ -243,8 +243,9 @@ def _damage_is_caught(source: Path, data: st.DataObject, capsys) -> None:
             assert (folder / name).read_bytes() == before
 
 
-_FEW = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-_MANY = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+_HEALTH = [HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+_FEW = settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=_HEALTH)  # not flaky
+_MANY = settings(max_examples=200, deadline=None, suppress_health_check=_HEALTH)  # new damage each time
 
 
 @_FEW

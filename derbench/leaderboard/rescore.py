@@ -3,7 +3,8 @@
 A record whose every digest was recomputed after an edit passes :func:`check_seal`; what it
 cannot fake is the scoring itself. :func:`rescore` runs the cell's final evaluation again
 (:func:`derbench.leaderboard.scores.scores` on its ``policy.pt`` and ``config.toml``, at the
-record's evaluation seed) and rebuilds its learning curve from ``metrics.csv``; every number
+record's evaluation seed), rebuilds its learning curve from ``metrics.csv`` and compares its
+initial policy's numbers with ``initial.json`` (written before training); every number
 that differs (beyond rounding, ``rel 1e-6``) is named.
 """
 
@@ -14,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from derbench.leaderboard.cells import learning_curve, read_metrics
-from derbench.leaderboard.records import load_record
+from derbench.leaderboard.records import load_record, read_json
 from derbench.leaderboard.scores import scores
 
 __all__ = ["rescore"]
@@ -33,7 +34,11 @@ def rescore(folder: str | Path) -> list[str]:
     suites = final.pop("suites")
     diffs = _compare("final", rec.final, final) + _compare("suites", rec.suites, suites)
     rows = read_metrics(folder / "metrics.csv")
-    initial = rec.curve_reward[0] if rec.curve_reward else None
+    saved = read_json(folder / "initial.json")  # the initial policy's scores, written before training
+    if isinstance(saved, dict):
+        diffs += _compare("initial", rec.initial, saved.get("final"))
+        diffs += _compare("initial_suites", rec.initial_suites, saved.get("suites", {}))
+    initial = saved.get("curve_reward") if isinstance(saved, dict) else rec.curve_reward[0] if rec.curve_reward else None
     epochs, rewards, walls, wall, env_steps = learning_curve(rows, initial, bool(rec.curve_epochs))
     again = {"curve_epochs": epochs, "curve_reward": rewards, "curve_wall_s": walls, "epochs": len(rows),
              "train_wall_s": wall, "env_steps": env_steps}

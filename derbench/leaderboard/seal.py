@@ -93,13 +93,16 @@ def check_seal(path: Path, data: dict) -> str:
         raise DerbenchError(f"{path}: its seal does not match its sha256 (edited after it was written)")
     feeder = body.get("feeder")
     now = record_inputs(path.parent, feeder if isinstance(feeder, str) else "")
-    for name, digest in seal["inputs"].items():
-        if name not in now:
-            raise DerbenchError(f"{path}: {name}, which it was computed from, is missing")
-        if now[name] != digest:
-            raise DerbenchError(f"{path}: {name} is not the file it was computed from (its sha256 differs)")
     version = seal.get("derbench_version")
-    return "" if version == _version() else f"stale: derbench {version}"
+    stale = "" if version == _version() else f"stale: derbench {version}"
+    for name, digest in seal["inputs"].items():
+        if name == "feeder_files" and stale and now.get(name) != digest:
+            stale += ", its feeder's data files since changed"  # shipped with the code
+        elif name not in now:
+            raise DerbenchError(f"{path}: {name}, which it was computed from, is missing")
+        elif now[name] != digest:
+            raise DerbenchError(f"{path}: {name} is not the file it was computed from (its sha256 differs)")
+    return stale
 
 
 def seal_json(data: dict) -> dict:
