@@ -25,11 +25,11 @@ from derbench.leaderboard.cells import train_and_evaluate
 from derbench.leaderboard.records import RECORD_VERSION, RunRecord, read_json
 from derbench.leaderboard.remote import check_out_folder, default_workers, run_cells
 from derbench.leaderboard.scores import EVAL_SEED, GEN_EPISODES, GEN_SEED, no_defense
-from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
 from derbench.leaderboard.seal import is_sealed, seal_json
+from derbench.leaderboard.table import format_markdown, summarize, write_csv, write_runs_csv
 from derbench.machine import cpu_model
-from derbench.rundir import RunFolderLock, prepare_folder
 from derbench.manifest import write_manifest
+from derbench.rundir import RunFolderLock, prepare_folder
 from derbench.suites import MEMBERS
 
 if TYPE_CHECKING:
@@ -170,8 +170,8 @@ def _run_leaderboard(
         "runs_csv": write_runs_csv(records, out_dir / "runs.csv"),
     }
     write_json_atomic(out_dir / "leaderboard.json", {"meta": meta, "rows": rows})
-    return rows, paths
     write_manifest(out_dir, [*LEADERBOARD_FILES, *(f"baseline_{t}.json" for t in tasks)], complete=True)
+    return rows, paths
 
 
 def _baseline(path: Path, cfg: TrainConfig, eval_seed: int) -> dict:

@@ -90,10 +90,10 @@ def summarize(records: Sequence[RunRecord], baselines: dict[str, dict]) -> list[
             if not group:
                 continue
             row = {"task": task, "algorithm": algo, "seeds": len(group)}
-            row["reward_mean"], row["reward_std"], _ = _mean_std(r.final_reward for r in group)
             stale = sorted({r.stale for r in group if r.stale})  # records of another derbench
             if stale:
                 row["stale"] = "; ".join(stale)
+            row["reward_mean"], row["reward_std"], _ = _mean_std(r.final_reward for r in group)
             for key in METRIC_KEYS:
                 mean, std, _ = _mean_std(r.final[key] for r in group)
                 row[f"{key}_mean"], row[f"{key}_std"] = mean, std
