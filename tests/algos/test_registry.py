@@ -132,3 +132,10 @@ def test_sac_was_added_without_touching_any_list():
     assert where == ["algos/registry.py", "algos/sac.py", "protocol/agents.py"]
     assert registry.get("sac").config_class().algo == "sac"
     assert all("[sac]" in (PACKAGE / "configs" / f"{t}.toml").read_text() for t in ("oscillation", "imbalance"))
+
+
+def test_the_docs_table_is_the_registrys():
+    text = (PACKAGE.parent / "docs" / "algorithms.md").read_text()
+    rows = re.findall(r"^\| `([\w-]+)` \| [^|]+ \| (yes|no) \| (\d+) / (\d+) \|", text, re.M)
+    assert rows == [(a.name, "yes" if a.ray else "no", str(a.epochs("small")), str(a.epochs("paper")))
+                    for a in registry.algorithms()]
