@@ -205,7 +205,7 @@ def ppo_trainer(cfg: PPOConfig, env_factory: EnvFactory, ray: RaySettings | None
             iterations=cfg.epochs, worker_cpus=ray.worker_cpus,
         )
     trainer = EpochTrainer(
-        name="ppo", collector=collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
+        name=cfg.algo, collector=collector, loss_module=ppo.loss, optimizer=ppo.optimizer,
         policy=ppo.policy, env=env, epochs=cfg.epochs, optim_steps_per_batch=ppo.optim_steps,
         clip_norm=ppo.clip_norm,
     )

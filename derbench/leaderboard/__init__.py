@@ -2,7 +2,7 @@
 
     derbench leaderboard --feeder ieee37 --budget small --seeds 3 --out runs/leaderboard
 
-For each algorithm (Adam-ARS, ARS, PPO), task (oscillation, imbalance) and seed ``0..K-1``
+For each registered algorithm (Adam-ARS, ARS, PPO, SAC), task (oscillation, imbalance) and seed ``0..K-1``
 one run is trained with the paper's hyperparameters (:func:`derbench.algos.paper_config`, or
 derbench's named configuration, :func:`derbench.algos.config.preset_config`)
 for the budget's number of epochs, into ``DIR/runs/<algo>_<task>_s<seed>/`` (the usual run
