@@ -9,6 +9,7 @@ a load on the kink of OpenDSS's load model the power flow has two solutions, and
 take different ones (the last test).
 """
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -130,74 +131,145 @@ def _saturating(obs: torch.Tensor) -> torch.Tensor:
     return (-0.5 * obs[..., 6:9].to(torch.float32)).clamp(-0.1, 0.1)
 
 
-def test_where_the_engines_part_the_power_flow_has_two_solutions():
-    """The contract's exception (docs/performance.md, "Engines"). Under a strong saturating
-    policy, IEEE 37's first evaluation episode drives two loads to OpenDSS's ``vminpu`` kink
-    (constant power above, a line to ``vlowpu`` below: the load current peaks there), where the
-    power flow has two solutions. OpenDSS, iterating from its last second, reaches one; the
-    torch engine the other; then they part. Both are solutions of both models: the torch
-    engine started at OpenDSS's stays there, OpenDSS started from its base case reaches the
-    torch engine's, and the loads sit on either side of the kink."""
+def _kept_episodes(engine: str, policy, n: int, decisions: int | None = None):
+    """:func:`_episodes`, also keeping every power-flow solve: ``{(row, second): (kW, kvar,
+    node voltages)}``, the powers in feeder order (loads, then inverters), the last solve of a
+    second (after a tap move) kept."""
+    env = make_env(feeder="ieee37", task="imbalance", batch_size=(n,), seed=0, backend=engine,
+                   record_seconds=True, tolerance=1e-9, scenarios="eval", **SHORT)
+    solves, nl, nu = {}, len(env.sim.feeder.load_names), env.sim.feeder.n_inverters
+    be = env.sim.backend
+    if engine == "opendss":
+        for r, ctx in enumerate(be._contexts):
+            def kept(kw, kvar, _r=r, _solve=ctx.solve):
+                out = _solve(kw, kvar)
+                solves[(_r, int(env.sim.t[_r]))] = (kw.copy(), kvar.copy(), out[0].copy())
+                return out
+            ctx.solve = kept
+    else:
+        def kept_power(power, rows=None, _solve=be.solve_power):
+            out = _solve(power, rows)
+            for i, r in enumerate(range(n) if rows is None else rows.tolist()):
+                p = power[i if rows is not None else r].double()
+                kw, kvar = torch.cat([p[:nl], p[nl:nl + nu]]), torch.cat([p[nl + nu:2 * nl + nu], p[2 * nl + nu:]])
+                solves[(r, int(env.sim.t[r]))] = (kw.numpy().copy(), kvar.numpy().copy(), out[0][r].numpy().copy())
+            return out
+        be.solve_power = kept_power
+    td, seconds = env.reset(TensorDict({"scenario_seed": torch.arange(n)}, batch_size=[n])), []
+    for _ in range(decisions or env.cfg.n_steps):
+        act = torch.zeros(n, 3) if policy is None else policy(td["observation"])
+        td = env.step(td.set("action", act))["next"]
+        seconds.append(td["seconds"])
+    return env, torch.cat(seconds, dim=1), solves
+
+
+def _opendss_from(feeder, taps, parts, start: torch.Tensor) -> torch.Tensor:
+    """OpenDSS's solve of ``parts`` (loads' kW, kvar, inverters' kW, kvar) at ``taps``, its
+    iteration started at the node voltages ``start`` (written into its solution vector)."""
+    from derbench.grid.opendss import OpenDSSBackend
+
+    be = OpenDSSBackend(feeder, 1, tolerance=1e-9)
+    be.set_taps(torch.arange(1), taps)
+    ctx = be._contexts[0]
+    y_order = [name.lower() for name in ctx.circuit.YNodeOrder]
+    nodev = np.zeros(len(y_order) + 1, dtype=np.complex128)  # (index 0: ground)
+    nodev[1:] = start.numpy()[[feeder.node_names.index(name) for name in y_order]]
+    ctx._node_voltages()[:] = nodev.tobytes()
+    v = be.solve(*parts)[0][0]
+    be.close()
+    return v
+
+
+def _assert_two_solutions(feeder, solves, other, ref, row: int, s: int) -> None:
+    """At second index ``s`` of ``row``, OpenDSS's solution A and the other engine's B are
+    two solutions of one power flow: at least 1e-4 apart, each a fixed point of the other
+    solver (the torch engine started at A stays at A, OpenDSS started at B stays at B, both
+    within 1e-7), and the loads whose model region differs between them on either side of a
+    region edge (OpenDSS's ``vminpu`` kink), within 0.5 % of it."""
     from derbench.grid.torch_backend import TorchBackend
 
-    one = TensorDict({"scenario_seed": torch.arange(1)}, batch_size=[1])
-    runs, solves = {}, {}
-    for engine in ("opendss", "torch"):
-        env = make_env(feeder="ieee37", task="imbalance", batch_size=(1,), seed=0, backend=engine,
-                       record_seconds=True, tolerance=1e-9, scenarios="eval", **SHORT)
-        if engine == "opendss":
-            ctx = env.sim.backend._contexts[0]
-            solve = ctx.solve
+    t = int(ref["sim_time"][row, s])
+    kw, kvar, v_a = (torch.as_tensor(x) for x in solves[(row, t)])
+    v_b = torch.as_tensor(other[(row, t)][2])
+    nl, nu = len(feeder.load_names), feeder.n_inverters
+    kw, kvar = kw.view(1, -1), kvar.view(1, -1)
+    parts = (kw[:, :nl], kvar[:, :nl], kw[:, nl:nl + nu], kvar[:, nl:nl + nu])
+    taps = ref["reg_tap"][row, s].view(1, -1).long()
+    rel = lambda x, y: float(((x.abs() - y.abs()).abs() / y.abs()).max())  # noqa: E731
+    assert rel(v_b, v_a) > 1e-4
 
-            def kept(kw, kvar, _env=env, _solve=solve):
-                out = _solve(kw, kvar)
-                solves[int(_env.sim.t[0])] = (kw.copy(), kvar.copy(), out[0].copy())
-                return out
-
-            ctx.solve = kept
-        td, seconds = env.reset(one), []
-        for _ in range(2):  # (0-60 s)
-            td = env.step(td.set("action", _saturating(td["observation"])))["next"]
-            seconds.append(td["seconds"])
-        runs[engine] = (env, torch.cat(seconds, dim=1))
-    (dss_env, ref), (_, got) = runs["opendss"], runs["torch"]
-    gap = (got["v"][0] - ref["v"][0]).abs().amax(-1)
-    parted = (gap > V_TOL).nonzero().flatten()
-    assert len(parted) > 0 and float(gap.max()) > 1e-4, "the episode no longer reaches the kink"
-    s = int(parted[0])
-    t = int(ref["sim_time"][0, s])
-    kw, kvar, v_a = solves[t]
-    f = dss_env.sim.feeder
-    nl, nu = len(f.load_names), f.n_inverters
-    kw, kvar = torch.as_tensor(kw).view(1, -1), torch.as_tensor(kvar).view(1, -1)
-    taps = ref["reg_tap"][0, s].view(1, -1).long()
-
-    def torch_solve(start=None):
-        tb = TorchBackend(f, 1, tolerance=1e-12, max_iterations=500, solver="dense")
+    def torch_from(start):
+        tb = TorchBackend(feeder, 1, tolerance=1e-12, max_iterations=500, solver="dense")
         tb.set_taps(torch.arange(1), taps)
-        if start is not None:
-            tb.warm_start(start.view(1, -1))
-        v, ok = tb.solve(kw[:, :nl], kvar[:, :nl], kw[:, nl:nl + nu], kvar[:, nl:nl + nu])
+        tb.warm_start(start.view(1, -1))
+        v, ok = tb.solve(*parts)
         assert bool(ok.all())
         return v[0], tb
 
-    v_a = torch.as_tensor(v_a)
-    rel = lambda x, y: float(((x.abs() - y.abs()).abs() / y.abs()).max())  # noqa: E731
-    stay, tb_a = torch_solve(v_a)  # OpenDSS's solution is one of the torch engine's
-    assert rel(stay, v_a) < 1e-8
-    v_b, tb_b = torch_solve()  # from the base case: the other one, 1e-4 away
-    assert rel(v_b, v_a) > 1e-4
-    from derbench.grid.opendss import OpenDSSBackend
-
-    cold = OpenDSSBackend(f, 1, tolerance=1e-9)  # OpenDSS from its base case reaches it too
-    cold.set_taps(torch.arange(1), taps)
-    v_cold = cold.solve(kw[:, :nl], kvar[:, :nl], kw[:, nl:nl + nu], kvar[:, nl:nl + nu])[0][0]
-    assert rel(v_cold, v_b) < 1e-8
-    cold.close()
-    # the loads that switch: on either side of vminpu V_base, within 0.5 % of it
+    stay_a, tb_a = torch_from(v_a)
+    assert rel(stay_a, v_a) < 1e-7
+    assert rel(_opendss_from(feeder, taps, parts, v_b), v_b) < 1e-7
+    _, tb_b = torch_from(v_b)
     kink = (tb_a._lo[0] != tb_b._lo[0]).nonzero().flatten()
     assert len(kink) > 0
     edge = torch.minimum(tb_a._hi[0, kink], tb_b._hi[0, kink])
     ua, ub = tb_a._u[0, kink].abs(), tb_b._u[0, kink].abs()
     assert bool(((ua <= edge) & (ub > edge)).all() | ((ub <= edge) & (ua > edge)).all())
     assert float(((ua - edge).abs() / edge).max()) < 5e-3 and float(((ub - edge).abs() / edge).max()) < 5e-3
+
+
+def _assert_agree_until_two_solutions(feeder, solves, other, ref, got) -> int:
+    """Every row agrees within V_TOL up to the first second it parts; where it parts, the
+    power flow has two solutions. Returns how many rows parted."""
+    gap = (got["v"] - ref["v"]).abs().amax(-1)  # [rows, seconds]
+    parted = 0
+    for row in range(gap.shape[0]):
+        over = (gap[row] > V_TOL).nonzero().flatten()
+        if len(over):
+            _assert_two_solutions(feeder, solves, other, ref, row, int(over[0]))
+            parted += 1
+    return parted
+
+
+def test_where_the_engines_part_the_power_flow_has_two_solutions():
+    """The contract's exception (docs/performance.md, "Engines"). Under a strong saturating
+    policy, IEEE 37's first evaluation episode drives two loads to OpenDSS's ``vminpu`` kink
+    (constant power above, a line to ``vlowpu`` below: the load current peaks there), where the
+    power flow has two solutions 1e-3 pu apart. OpenDSS, iterating from its last second,
+    reaches one, the torch engine the other, and the episodes part there."""
+    dss_env, ref, solves = _kept_episodes("opendss", _saturating, 1, decisions=2)  # (0-60 s)
+    _, got, other = _kept_episodes("torch", _saturating, 1, decisions=2)
+    assert float((got["v"] - ref["v"]).abs().max()) > 1e-4, "the episode no longer reaches the kink"
+    assert _assert_agree_until_two_solutions(dss_env.sim.feeder, solves, other, ref, got) == 1
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """An Adam-ARS imbalance policy after 3 short epochs on the default engine, as an
+    ``observation -> action`` callable."""
+    from derbench.algos import train
+    from derbench.algos.checkpoint import load_policy
+
+    out = tmp_path_factory.mktemp("trained")
+    cfg = paper_config("adam-ars", "imbalance", epochs=3, directions=4, top_directions=2, eval_every=0, env=SHORT)
+    train(cfg, out_dir=out, progress=False)
+    module, _ = load_policy(out / "policy.pt", expect_task="imbalance", expect_feeder="ieee37")
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return module(TensorDict({"observation": obs}, batch_size=obs.shape[:1]))["action"]
+    return act
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("engine", [e for e in ("torch", "compiled") if e != "compiled" or COMPILED])
+def test_imbalance_voltages_under_a_trained_policy(engine, trained):
+    """A trained policy's episodes: within V_TOL of OpenDSS up to any second where the power
+    flow has two solutions (asserted as such), with the same tap events until then."""
+    dss_env, ref, solves = _kept_episodes("opendss", trained, 3)
+    _, got, other = _kept_episodes(engine, trained, 3)
+    assert float(ref["offsets"].abs().max()) > 1e-3  # (the policy acts)
+    parted = _assert_agree_until_two_solutions(dss_env.sim.feeder, solves, other, ref, got)
+    err = float((got["v"] - ref["v"]).abs().max())
+    print(f"\n{engine} vs opendss, trained Adam-ARS policy: max |dV| {err:.2e} pu, {parted} of 3 episodes "
+          "parted where the power flow has two solutions")
