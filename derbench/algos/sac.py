@@ -64,14 +64,14 @@ class SACConfig(TrainConfig):
     algo: ClassVar[str] = "sac"
     RANGES: ClassVar[dict[str, str]] = {
         **TrainConfig.RANGES,
-        "hidden": "(0, inf)",
+        "hidden": "(0, 4096]",  # bounds: derbench.limits' values (HIDDEN_MAX, ROWS_MAX, MINIBATCH_MAX)
         "lr": "(0, inf)",
         "gamma": "[0, 1)",
         "tau": "(0, 1]",
-        "episodes_per_epoch": "(0, inf)",
-        "updates_per_epoch": "(0, inf)",
-        "batch_size": "(0, inf)",
-        "buffer_size": "(0, inf)",
+        "episodes_per_epoch": "(0, 100000]",
+        "updates_per_epoch": "(0, 1000000]",
+        "batch_size": "(0, 1000000]",
+        "buffer_size": "(0, 10000000]",  # the storage is allocated whole: ~1 GB at most
         "reward_scale": "(0, inf)",
         "alpha_init": "(0, inf)",
         "target_entropy": "(-inf, inf)",
