@@ -20,6 +20,7 @@ from functools import lru_cache
 import numpy as np
 import opendssdirect
 
+from derbench.grid.dsscontext import owned_context
 from derbench.grid.manifest import Manifest, feeder_name, load_manifest
 from derbench.grid.topology import nearest_nodes
 
@@ -131,7 +132,7 @@ class Feeder:
     def __init__(self, manifest: Manifest):
         self.manifest = manifest
         self.name = manifest.name
-        ctx = opendssdirect.NewContext()
+        ctx, free = owned_context(self)  # read here, then freed (free() below)
         compile_circuit(ctx, manifest)
         self.node_names: list[str] = [n.lower() for n in ctx.Circuit.AllNodeNames()]
         node_index = {n: i for i, n in enumerate(self.node_names)}
@@ -206,6 +207,7 @@ class Feeder:
             ctx.Transformers.Wdg(rc.winding)
             wye = not ctx.Transformers.IsDelta() and ctx.CktElement.NumPhases() > 1
             self.regulator_base_v = ctx.Transformers.kV() * 1000.0 / (math.sqrt(3.0) if wye else 1.0)
+        free()
 
     def _inverter_nodes(self) -> list[str]:
         """Each inverter's nearest three-phase bus (:mod:`derbench.grid.topology`); a manifest

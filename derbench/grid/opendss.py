@@ -17,11 +17,11 @@ next here (see ``docs/powerflow.md``, "History-free episodes").
 from __future__ import annotations
 
 import numpy as np
-import opendssdirect
 import torch
 from dss import SetterFlags
 
 from derbench.grid.backend import PowerFlowBackend
+from derbench.grid.dsscontext import owned_context
 from derbench.grid.feeder import PV_PREFIX, Feeder, compile_circuit, set_tap
 
 _FLAGS = SetterFlags.AvoidFullRecalc
@@ -32,7 +32,7 @@ class _Context:
     """One compiled circuit with fast handles for the hot loop."""
 
     def __init__(self, feeder: Feeder, tolerance: float, max_iterations: int):
-        self.ctx = opendssdirect.NewContext()
+        self.ctx, self.close = owned_context(self)  # freed with this object, or at close()
         compile_circuit(self.ctx, feeder.manifest)
         dsspy = self.ctx.to_dss_python()
         dsspy.AdvancedTypes = True  # voltages as one complex numpy array
@@ -153,4 +153,6 @@ class OpenDSSBackend(PowerFlowBackend):
         return torch.from_numpy(self._v.copy()), torch.from_numpy(ok | ~solved)
 
     def close(self) -> None:
+        for c in self._contexts:
+            c.close()
         self._contexts.clear()

@@ -38,10 +38,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import opendssdirect
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from derbench.grid.dsscontext import owned_context
 from derbench.grid.feeder import PV_PREFIX, Feeder, FeederError, compile_circuit, set_tap
 
 SUPPORTED_MODELS = (1, 2, 4, 5)  # constant PQ, constant Z, CVR (exponential), constant |I|
@@ -167,7 +167,8 @@ class NetworkExtractor:
 
     def __init__(self, feeder: Feeder):
         self.feeder = feeder
-        self.ctx = ctx = opendssdirect.NewContext()
+        self.ctx, self.close = owned_context(self)  # freed with this object, or at close()
+        ctx = self.ctx
         compile_circuit(ctx, feeder.manifest)
         nodes = [n.lower() for n in ctx.Circuit.AllNodeNames()]
         if nodes != feeder.node_names:
