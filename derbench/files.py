@@ -2,10 +2,12 @@
 
 ``atomic_write`` is derbench's one atomic writer: it writes to a temporary file in the target's
 folder, fsyncs it, ``os.replace``-s it over the target and fsyncs the folder, so readers see
-the old file or the new one, never a torn one. The file gets the mode a plain ``open`` would
-give it (``0o666`` less the umask). Temporary files are named ``.<name>.<pid>.<random>.tmp``:
-a process killed mid-write leaves one that :func:`clean_stale_temps` recognises (its pid is
-gone) and removes. ``check_writable`` probes an output path before long work starts.
+the old file or the new one, never a torn one (a symlink there is followed, never replaced).
+The file gets the mode a plain ``open`` would give it (``0o666`` less the umask). Temporary
+files are named ``.<name>.<pid>.<random>.tmp``: a process killed mid-write leaves one that
+:func:`clean_stale_temps` recognises (its pid is gone) and removes. ``check_writable`` probes
+an output path before long work starts. :func:`writing` wraps any write: signals wait for it,
+and a full disk names the file.
 """
 
 from __future__ import annotations
@@ -16,8 +18,11 @@ import os
 import re
 import secrets
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
+
+from derbench.interrupts import held
 
 __all__ = [
     "atomic_write",
@@ -28,6 +33,7 @@ __all__ = [
     "temp_path",
     "write_json_atomic",
     "write_text_atomic",
+    "writing",
 ]
 
 # .<target name>.<pid>.<token>.tmp; older derbench versions wrote .<name>.<token>.tmp
@@ -41,22 +47,41 @@ def temp_path(path: Path) -> Path:
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], Any], *, binary: bool = False) -> Path:
-    """Call ``write(file)`` on a temporary file, then move it over ``path`` atomically."""
+    """Call ``write(file)`` on a temporary file, then move it over ``path`` atomically, inside
+    :func:`writing` (signals wait for it; a full disk names ``path``). A symlink at ``path``
+    is followed: its target is replaced, the link stays."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)  # make the rename itself durable
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))  # (os.replace would put a file where the link was)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = temp_path(path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies
+        try:
+            with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as f:
+                write(f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        _fsync_dir(path.parent)  # make the rename itself durable
     return path
+
+
+@contextmanager
+def writing(path: str | os.PathLike):
+    """A block that writes ``path``: SIGINT and SIGTERM wait for its end
+    (:func:`derbench.interrupts.held`), and an OSError without a file name (a full disk:
+    ``write`` or ``fsync`` failing) is raised again naming ``path``."""
+    with held():
+        try:
+            yield
+        except OSError as err:
+            if err.filename is None and err.errno is not None:
+                raise OSError(err.errno, err.strerror, str(path)) from err
+            raise
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

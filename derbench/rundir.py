@@ -32,7 +32,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from derbench.errors import DerbenchError
-from derbench.files import clean_stale_temps, file_in_the_way, pid_alive
+from derbench.files import clean_stale_temps, file_in_the_way, pid_alive, writing
 
 __all__ = [
     "LOCK_NAME",
@@ -111,7 +111,12 @@ class RunFolderLock:
                 if not self.force:
                     os.close(fd)
                     raise DerbenchError(_stale(self.folder, owner))
-            _write_owner(fd)
+            try:
+                with writing(self.path):  # (a full disk names the lock file)
+                    _write_owner(fd)
+            except BaseException:
+                os.close(fd)
+                raise
             _HELD[self._key] = [fd, 1]
             clean_stale_temps(self.folder, owned=True)
             return self

@@ -155,6 +155,8 @@ class Interval(NamedTuple):
             return "positive"
         if (self.lo, self.lo_open, self.hi) == (0, False, math.inf):
             return ">= 0"
+        if (self.lo, self.lo_open, self.hi_open) == (0, True, False):  # a size with a limit
+            return f"positive and at most {self.hi:g} (the limit)"
         return f"in {self.text}"
 
 

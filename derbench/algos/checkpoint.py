@@ -27,7 +27,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from derbench.algos.policies import DeterministicPolicy, make_policy, to_module
-from derbench.errors import DerbenchError
+from derbench.errors import DerbenchError, quoted
 from derbench.files import atomic_write
 
 __all__ = [
@@ -288,5 +288,4 @@ def _equal(value: Any, expected: Any) -> bool:
 
 
 def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0][:200] if text else type(err).__name__
+    return quoted(err)  # whole sentences: torch's reason follows its first line

@@ -28,6 +28,8 @@ from derbench.algos.checkpoint import save_checkpoint, save_policy
 from derbench.algos.metricsfile import keep_rows_up_to, repair_metrics, trim_scalar_files
 from derbench.algos.normalizer import RunningNorm
 from derbench.algos.trainer import EpochTrainer
+from derbench.files import writing
+from derbench.interrupts import held
 from derbench.manifest import RUN_MANIFEST, write_manifest
 
 __all__ = [
@@ -275,7 +277,7 @@ class MetricsCSV:
             self.columns = [*METRIC_COLUMNS, *sorted(k for k in row if k not in METRIC_COLUMNS)]
         new = not self.path.exists()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self.path.open("a", newline="") as f:
+        with writing(self.path), self.path.open("a", newline="") as f:  # (signals wait)
             writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
             if new:
                 writer.writeheader()
@@ -326,10 +328,11 @@ class CheckpointHook(_Hook):
     def post_steps_log(self, batch: TensorDictBase) -> None:
         if not (self.trainer.due(self.every) or self.trainer.is_last_epoch):
             return
-        save_checkpoint(self.checkpoint_path, self.trainer.state_dict(), identity=self.identity)
-        meta = {**self.metadata, "epoch": self.trainer.epoch}
-        save_policy(self.policy_path, self.trainer.policy, meta)
-        write_manifest(self.directory, RUN_MANIFEST, complete=self.trainer.is_last_epoch)
+        with held():  # a signal waits for all three files: they describe one epoch
+            save_checkpoint(self.checkpoint_path, self.trainer.state_dict(), identity=self.identity)
+            meta = {**self.metadata, "epoch": self.trainer.epoch}
+            save_policy(self.policy_path, self.trainer.policy, meta)
+            write_manifest(self.directory, RUN_MANIFEST, complete=self.trainer.is_last_epoch)
 
 
 class ProgressHook(_Hook):

@@ -41,10 +41,11 @@ from derbench.algos.config import TrainConfig, run_identity, to_dict, to_toml
 from derbench.algos.hooks import CheckpointHook, EvaluationHook, LogHook, ProgressHook
 from derbench.algos.metricsfile import repair_from_checkpoint
 from derbench.algos.resume import run_status
+from derbench.algos.sizes import check_sizes
 from derbench.algos.trainer import EpochTrainer
 from derbench.cluster.connect import RaySettings, connect
 from derbench.devices import check_device
-from derbench.errors import DerbenchError
+from derbench.errors import DerbenchError, quoted
 from derbench.files import write_text_atomic
 from derbench.rundir import RunFolderLock, clear_results, guard_results, prepare_folder
 
@@ -130,6 +131,7 @@ def train(
     """
     device = check_device(device, ray)
     cfg = cfg.resolved(device)  # the engine the run uses, by its concrete name
+    check_sizes(cfg, ray=ray is not None)  # before anything is built or written
     if ray is None:
         return _train(cfg, out_dir=out_dir, resume=resume, force=force, env_factory=env_factory,
                       logger=logger, progress=progress, device=device)
@@ -177,8 +179,7 @@ def restore(trainer: EpochTrainer, state: dict[str, Any], path: str | Path) -> N
     try:
         trainer.load_state_dict(state)
     except Exception as err:  # whatever a foreign state makes torch or the optimiser raise
-        first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
-        raise DerbenchError(f"{path} does not fit this run ({first})") from None
+        raise DerbenchError(f"{path} does not fit this run ({quoted(err)})") from None
 
 
 def build_run(

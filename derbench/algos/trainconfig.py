@@ -16,6 +16,15 @@ from derbench.envs.engine import from_fuse, resolve
 from derbench.envs.scenario import TASKS
 from derbench.errors import DerbenchError
 from derbench.grid.manifest import feeder_name
+from derbench.limits import (
+    DIRECTIONS_MAX,
+    EPOCHS_MAX,
+    HIDDEN_MAX,
+    MINIBATCH_MAX,
+    ROWS_MAX,
+    SCENARIOS_PER_DIRECTION_MAX,
+    UPDATE_EPOCHS_MAX,
+)
 from derbench.typed import check_ranges, coerce_value, did_you_mean
 
 __all__ = [
@@ -41,11 +50,11 @@ class TrainConfig:
     algo: ClassVar[str] = ""
     #: interval of every numeric field (tuples: of each element); see derbench.typed.interval
     RANGES: ClassVar[dict[str, str]] = {
-        "epochs": "(0, inf)",
+        "epochs": f"(0, {EPOCHS_MAX}]",
         "seed": f"[0, {SEED_MAX}]",
-        "eval_every": "[0, inf)",
-        "eval_episodes": "(0, inf)",
-        "checkpoint_every": "[0, inf)",
+        "eval_every": f"[0, {EPOCHS_MAX}]",
+        "eval_episodes": f"(0, {ROWS_MAX}]",
+        "checkpoint_every": f"[0, {EPOCHS_MAX}]",
     }
 
     task: str = "oscillation"
@@ -111,12 +120,12 @@ class ARSConfig(TrainConfig):
     algo: ClassVar[str] = "ars"
     RANGES: ClassVar[dict[str, str]] = {
         **TrainConfig.RANGES,
-        "hidden": "(0, inf)",
+        "hidden": f"(0, {HIDDEN_MAX}]",
         "step_size": "(0, inf)",
         "noise": "(0, inf)",
-        "directions": "(0, inf)",
-        "top_directions": "(0, inf)",
-        "scenarios_per_direction": "(0, inf)",
+        "directions": f"(0, {DIRECTIONS_MAX}]",
+        "top_directions": f"(0, {DIRECTIONS_MAX}]",
+        "scenarios_per_direction": f"(0, {SCENARIOS_PER_DIRECTION_MAX}]",
         "std_floor": "[0, inf)",
         "std_min": "[0, inf)",
         "reward_shift": "(-inf, inf)",
@@ -225,14 +234,14 @@ class PPOConfig(TrainConfig):
     algo: ClassVar[str] = "ppo"
     RANGES: ClassVar[dict[str, str]] = {
         **TrainConfig.RANGES,
-        "hidden": "(0, inf)",
+        "hidden": f"(0, {HIDDEN_MAX}]",
         "lr": "(0, inf)",
         "gamma": "[0, 1]",
         "lmbda": "[0, 1]",
         "clip_epsilon": "(0, inf)",
-        "episodes_per_epoch": "(0, inf)",
-        "update_epochs": "(0, inf)",
-        "minibatch_size": "(0, inf)",
+        "episodes_per_epoch": f"(0, {ROWS_MAX}]",
+        "update_epochs": f"(0, {UPDATE_EPOCHS_MAX}]",
+        "minibatch_size": f"(0, {MINIBATCH_MAX}]",
         "entropy_coeff": "[0, inf)",
         "critic_coeff": "[0, inf)",
         "max_grad_norm": "[0, inf)",

@@ -6,19 +6,14 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import signal
-import sys
+import shlex
 from collections.abc import Callable
 from pathlib import Path
 
 from derbench.algos.config import SEED_MAX, TASKS
 from derbench.envs.engine import CHOICES
 from derbench.errors import DerbenchError
-
-#: Most episodes one command runs as a batch (memory runs out long before; it also keeps
-#: ``seed * episodes`` far inside int64).
-EPISODES_MAX = 100_000
-
+from derbench.limits import EPISODES_MAX, EPOCHS_MAX, REPS_MAX, SEEDS_MAX, THREADS_MAX
 
 _ROLE = re.compile(r":[a-z]+:`~?([^`<]+?)(?: <[^`]*>)?`")  # :func:`x`, :mod:`~a.b` -> x, a.b
 _LITERAL = re.compile(r"``([^`]+)``")
@@ -98,14 +93,35 @@ feeder_arg.__name__ = "feeder"
 seed_arg = int_in(0, SEED_MAX)
 positive_int = int_in(1)
 episodes_arg = int_in(1, EPISODES_MAX)
+epochs_arg = int_in(1, EPOCHS_MAX)
+reps_arg = int_in(1, REPS_MAX)
+seeds_arg = int_in(1, SEEDS_MAX)
+threads_arg = int_in(1, THREADS_MAX)
 
 
-def exit_on_sigterm() -> None:
-    """Turn SIGTERM into SystemExit so that run-folder locks and temp files are cleaned up."""
-    try:
-        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
-    except ValueError:  # not the main thread: leave the default
-        pass
+def interrupted_line(args: argparse.Namespace, argv: list[str], err) -> str:
+    """The one line a command stopped by SIGINT / SIGTERM (``err``, an
+    :class:`~derbench.interrupts.Interrupted`) prints: what is kept, and the exact command
+    that goes on from there."""
+    head = f"derbench {args.command}: stopped by {err.name}"
+    folder = getattr(args, "resume", None) or getattr(args, "out", None)
+    if args.command == "train" and folder is not None and (Path(folder) / "checkpoint.pt").is_file():
+        cmd = ["derbench", "train", "--resume", str(folder)]
+        for option, value in (("--epochs", args.epochs), ("--ray", args.ray),
+                              ("--workers", args.workers)):
+            if value is not None:
+                cmd += [option, str(value)]
+        if args.device != "cpu":
+            cmd += ["--device", args.device]
+        if args.no_progress:
+            cmd.append("--no-progress")
+        return f"{head}; its checkpoint is kept; resume with: {shlex.join(cmd)}"
+    again = shlex.join(["derbench", *argv])
+    if args.command == "train":
+        return f"{head} before its first checkpoint; start it again with: {again}"
+    if args.command == "leaderboard":
+        return f"{head}; its finished cells are kept; go on with: {again}"
+    return f"{head}; run it again with: {again}"
 
 
 def error_line(err: BaseException) -> str:

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from derbench.algos.config import TASKS
-from derbench.cli.common import feeder_arg, positive_int, seed_arg
+from derbench.cli.common import epochs_arg, feeder_arg, seed_arg
 from derbench.files import check_writable, write_json_atomic
 
 DEFAULT_EPOCHS = {"oscillation": 30, "imbalance": 15}
@@ -26,7 +26,7 @@ def register(sub) -> None:
                        description=__doc__)
     p.add_argument("--task", default="oscillation", choices=TASKS, help="the attack to defend against")
     p.add_argument("--feeder", type=feeder_arg, default="ieee37", help="feeder name, any case")
-    p.add_argument("--epochs", type=positive_int, default=None,
+    p.add_argument("--epochs", type=epochs_arg, default=None,
                    help=f"training epochs (default {DEFAULT_EPOCHS['oscillation']} for oscillation, "
                         f"{DEFAULT_EPOCHS['imbalance']} for imbalance)")
     p.add_argument("--seed", type=seed_arg, default=0, help="training seed")

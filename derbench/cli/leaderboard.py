@@ -28,7 +28,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from derbench.cli.common import add_ray_arguments, feeder_arg, ray_settings, seed_arg
+from derbench.cli.common import (
+    add_ray_arguments,
+    epochs_arg,
+    feeder_arg,
+    ray_settings,
+    seed_arg,
+    seeds_arg,
+    threads_arg,
+)
 from derbench.envs.engine import CHOICES
 
 
@@ -44,13 +52,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--feeder", type=feeder_arg, default="ieee37", help="feeder name, any case")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="small",
                    help="training budget: " + "; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()))
-    p.add_argument("--seeds", type=int, default=3, metavar="K", help="seeds 0..K-1 per algorithm and task (default 3)")
+    p.add_argument("--seeds", type=seeds_arg, default=3, metavar="K", help="seeds 0..K-1 per algorithm and task (default 3)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS), help="algorithms (default: all)")
     p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: both)")
     p.add_argument("--eval-seed", type=seed_arg, default=EVAL_SEED,
                    help=f"evaluate() seed of the final evaluations (default {EVAL_SEED})")
-    p.add_argument("--epochs", type=int, default=None, help="override the budget's epochs (every algorithm; default: the budget's)")
+    p.add_argument("--epochs", type=epochs_arg, default=None, help="override the budget's epochs (every algorithm; default: the budget's)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of every run (repeatable; default: none)")
     p.add_argument("--backend", choices=CHOICES, default="auto", metavar="ENGINE",
@@ -60,7 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="named configuration: the paper's hyperparameters, or derbench's "
                         "(derbench/configs/derbench.toml in the package, on top of them); one --out per "
                         "configuration")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=threads_arg, default=None,
                    help="torch intra-op threads (default: derbench's, 1 or $DERBENCH_THREADS)")
     p.add_argument("--progress", action="store_true", help="a progress bar per run")
     p.add_argument("--force", action="store_true",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from derbench.cli.common import add_device_argument, positive_int, seed_arg
+from derbench.cli.common import add_device_argument, episodes_arg, reps_arg, seed_arg
 
 
 def register(sub) -> None:
@@ -25,10 +25,10 @@ def register(sub) -> None:
     p.add_argument("--split", default="test", help="test (default) or validation")
     p.add_argument("--backend", default="opendss",
                    help="power-flow engine (default: opendss, the reference every score is comparable on)")
-    p.add_argument("--episodes", type=positive_int, default=None, metavar="N",
+    p.add_argument("--episodes", type=episodes_arg, default=None, metavar="N",
                    help="only the split's first N episodes (a smoke run; the scorecard says so)")
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the bootstrap CIs (default 0)")
-    p.add_argument("--reps", type=positive_int, default=2000, help="bootstrap replications (default 2000)")
+    p.add_argument("--reps", type=reps_arg, default=2000, help="bootstrap replications (default 2000)")
     p.add_argument("--check", default=None, metavar="CARD",
                    help="verify a scorecard instead (schema version and its sha256) and print its score")
     add_device_argument(p, what="the env and the agent")

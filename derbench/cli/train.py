@@ -42,8 +42,8 @@ from derbench.algos.config import (
 from derbench.cli.common import (
     add_device_argument,
     add_ray_arguments,
+    epochs_arg,
     feeder_arg,
-    positive_int,
     ray_settings,
     seed_arg,
 )
@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feeder", type=feeder_arg,
                         help="feeder name, any case (default: the config's, ieee37)")
     parser.add_argument(
-        "--epochs", type=positive_int,
+        "--epochs", type=epochs_arg,
         help="number of epochs (a resumed run may raise it; default: the config's)"
     )
     parser.add_argument("--seed", type=seed_arg, help="random seed, 0..2**32-1 (default 0)")
@@ -198,12 +198,14 @@ def make_logger(args: argparse.Namespace, out_dir: Path, resume: bool = False):
 
 def run(args: argparse.Namespace) -> int:
     from derbench.algos.run import resolve_workers
+    from derbench.algos.sizes import check_sizes
     from derbench.cluster import connect
     from derbench.devices import check_device
 
     cfg, out_dir, resume = build_config(args)
     ray = ray_settings(args)
     check_device(args.device, ray)  # before anything is written or joined
+    check_sizes(cfg.resolved(args.device), ray=ray is not None)  # limits: before --out exists
     if getattr(args, "logger", "csv") not in ("csv", "rerun"):
         from derbench.algos.tracking import require_extra
 

@@ -13,14 +13,15 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
+from derbench.limits import EPISODE_S_MAX, ITERATIONS_MAX
 from derbench.typed import check_ranges, coerce_value, did_you_mean
 
 # Interval of each numeric field (tuples: of each element), checked by check_ranges at the end
 # of __post_init__; a field left out is still checked to be finite.
 RANGES = {
     "step_s": "[1, inf)",
-    "episode_s": "[1, inf)",
-    "warmup_s": "[0, inf)",
+    "episode_s": f"(0, {EPISODE_S_MAX}]",
+    "warmup_s": f"[0, {EPISODE_S_MAX}]",
     "delay_max_s": "[0, inf)",
     "attack_start_s": "[0, inf)",
     "attack_end_s": "[0, inf)",
@@ -45,7 +46,7 @@ RANGES = {
     "w_out_std": "[0, inf)",
     "osc_w_out": "(0, inf)",
     "action_max": "(0, inf)",
-    "vo_frames": "[1, inf)",
+    "vo_frames": f"(0, {EPISODE_S_MAX}]",
     "vo_h": "(0, inf)",
     "vo_c": "(0, inf)",
     "vo_l": "(0, inf)",
@@ -57,7 +58,7 @@ RANGES = {
     "s_p": "[0, inf)",
     "failure_penalty": "[0, inf)",
     "tolerance": "(0, inf)",
-    "max_iterations": "[1, inf)",
+    "max_iterations": f"(0, {ITERATIONS_MAX}]",
 }
 
 

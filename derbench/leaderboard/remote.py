@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from derbench.errors import DerbenchError
+from derbench.errors import DerbenchError, quoted
 from derbench.files import write_text_atomic
 from derbench.leaderboard.cells import train_and_evaluate
 from derbench.leaderboard.records import RunRecord
@@ -101,7 +101,7 @@ def _result(ray, ref, run_dir: Path) -> RunRecord:
         raise
     except ray.exceptions.RayError as err:  # its worker died RETRIES + 1 times, or its node
         raise DerbenchError(f"{run_dir.name}: the Ray task failed ({type(err).__name__}: "
-                            f"{' '.join(str(err).split())[:300]})") from err
+                            f"{quoted(err)})") from err
 
 
 def _cancel(ray, refs: list) -> None:

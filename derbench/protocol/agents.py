@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from derbench.envs.feeder_env import ACT_DIM, OBS_DIM
-from derbench.errors import DerbenchError
+from derbench.errors import DerbenchError, quoted
 
 __all__ = ["Agent", "as_agent", "load_agent"]
 
@@ -187,7 +187,7 @@ def _torch_file(path: Path, task: str, **common) -> Agent:
         obj = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # noqa: BLE001
         raise DerbenchError(f"{path} is neither a derbench policy nor a saved TorchRL module "
-                            f"({type(err).__name__}: {str(err).splitlines()[0][:160] if str(err) else ''})") from None
+                            f"({type(err).__name__}: {quoted(err)})") from None
     if isinstance(obj, TensorDictModuleBase):
         obj.eval()
         return Agent(obj, "tensordict", description={"format": "torchrl.TensorDictModule"}, **common)
