@@ -110,8 +110,8 @@ def test_a_signalled_train_keeps_its_checkpoint_says_how_to_resume_and_resumes(t
 def test_a_signalled_feeder_run_prints_one_line_not_the_regulator_traceback(tmp_path):
     out = tmp_path / "run"
     proc = _derbench("feeder", "train", "--algo", "adam-ars", "--task", "imbalance",
-                     "--feeder", "ieee13", "--backend", "opendss", "--epochs", "50",
-                     "--out", str(out), "--no-progress", "--set", "directions=1",
+                     "--feeder", "ieee13", "--set", "backend=opendss", "--epochs", "50",
+                     "--out", str(out), "--no-progress", "--set", "directions=1", "--set", "top_directions=1",
                      "--set", "env.episode_s=120", "--set", "eval_every=0")
     _stdout, stderr = _signal_after_a_checkpoint(proc, out, signal.SIGINT, timeout=600)
     epoch, command = _check_stopped(proc, out, signal.SIGINT, stderr)
