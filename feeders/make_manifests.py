@@ -6,8 +6,11 @@ phase and its nearest three-phase bus (``node``, from the feeder graph,
 ``derbench.grid.topology``; ``--nodes`` rewrites only these in the existing manifests). Regulators with an active RegControl are solved once with controls on, at a
 representative operating point — every PV producing ``PV_SHARE`` of its load's nominal kW,
 the derived profiles' mean sun — then their taps are frozen (``set ControlMode=OFF``) at the
-solved positions, which the manifest records. (Solved without PV, the IEEE 8500 regulators
-boost by up to 10 % and the feeder goes beyond 1.2 pu once the PV is on.)
+solved positions, which the manifest records, with the states the solve left the switched
+capacitors in (IEEE 8500's CapControls). (Solved without PV, the IEEE 8500 regulators
+boost by up to 10 % and the feeder goes beyond 1.2 pu once the PV is on.) A feeder's
+``pv_size`` (peak PV per unit of load kW, default 1) scales that PV and is written to its
+manifest: IEEE 8500 has 0.35, docs/model.md section 2 says why.
 """
 
 from __future__ import annotations
@@ -55,6 +58,8 @@ FEEDERS = {
         voltage="ln",
         exclude=["sourcebus"],
         source_pu=None,
+        # At 1 its Volt-VAR loop oscillates with no attack (docs/model.md, section 2, IEEE 8500).
+        pv_size=0.35,
     ),
 }
 
@@ -109,6 +114,8 @@ def manifest_text(name: str, spec: dict) -> str:
     ctx.Basic.AllowChangeDir(False)
     ctx.Text.Command(f'compile "{HERE / spec["master"]}"')
     taps = dict(spec.get("taps", {}))
+    pv_size = spec.get("pv_size", 1.0)
+    cap_states = []
     if taps:
         for tr, steps in taps.items():
             ctx.Transformers.Name(tr)
@@ -123,7 +130,7 @@ def manifest_text(name: str, spec: dict) -> str:
             conn = "delta" if ctx.Loads.IsDelta() else "wye"
             ctx.Text.Command(
                 f"New Load.tmp_pv_{n} Bus1={ctx.CktElement.BusNames()[0]} Phases={ctx.Loads.Phases()} "
-                f"Conn={conn} Model=1 kV={ctx.Loads.kV()} kW={-PV_SHARE * ctx.Loads.kW()} kvar=0"
+                f"Conn={conn} Model=1 kV={ctx.Loads.kV()} kW={-PV_SHARE * pv_size * ctx.Loads.kW()} kvar=0"
             )
         ctx.Solution.Solve()  # controls act: regulators and capacitors settle
         if not ctx.Solution.Converged():
@@ -135,6 +142,14 @@ def manifest_text(name: str, spec: dict) -> str:
             ctx.Transformers.Wdg(ctx.RegControls.Winding())
             taps[tr] = round((ctx.Transformers.Tap() - 1.0) / TAP_STEP)
             i = ctx.RegControls.Next()
+        # ControlMode=OFF would leave every capacitor at its file's state (all in), not the
+        # state the taps were solved with: record the switched ones.
+        i = ctx.CapControls.First()
+        while i:
+            cap = ctx.CapControls.Capacitor().lower()
+            ctx.Capacitors.Name(cap)
+            cap_states.append(f"Capacitor.{cap}.states=[{ctx.Capacitors.States()[0]}]")
+            i = ctx.CapControls.Next()
     regs = []
     for tr, steps in taps.items():
         ctx.Transformers.Name(tr)
@@ -154,8 +169,10 @@ def manifest_text(name: str, spec: dict) -> str:
     ]
     if spec["source_pu"] is not None:
         lines.append(f"source_pu = {spec['source_pu']}")
-    # Freeze regulator and capacitor controls: taps are fixed inside an episode.
-    lines.append('commands = ["set ControlMode=OFF"]')
+    if pv_size != 1.0:
+        lines.append(f"pv_size = {pv_size}  # peak PV per unit of the load's nominal kW (docs/model.md, section 2)")
+    # Freeze regulator and capacitor controls: taps and capacitors are fixed inside an episode.
+    lines.append("commands = [" + ", ".join(f'"{c}"' for c in ["set ControlMode=OFF", *cap_states]) + "]")
     lines.append("")
     if name in REGULATOR_CONTROL:
         lines += [

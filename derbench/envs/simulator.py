@@ -80,7 +80,8 @@ class FeederSimulator(EpisodeStart, Readout):
         self.load_kw_nom = torch.as_tensor(feeder.load_kw, **f64)
         # each load keeps its nominal power factor (IEEE 37: kvar/kW 0.47-0.5, pf ~0.9)
         self.load_q_ratio = torch.as_tensor(feeder.load_kvar, **f64) / self.load_kw_nom.clamp_min(1e-9)
-        self.pv_peak = self.load_kw_nom[inv_load]  # peak PV = 100 % of the load's nominal kW
+        # peak PV = the manifest's pv_size (1 but on IEEE 8500, docs/model.md) x the load's nominal kW
+        self.pv_peak = self.load_kw_nom[inv_load] * feeder.manifest.pv_size
 
         self.phase = torch.as_tensor(feeder.inverter_phase, device=device)
         onehot = torch.zeros(n_inv, 4, **f64)

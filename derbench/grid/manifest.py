@@ -2,8 +2,9 @@
 
 A manifest (``feeders/<name>.toml``) names the master DSS file, the commands run after it
 compiles (fixed regulator taps, control mode), which loads get a PV inverter, on which
-phase and with which nearest three-phase bus (its deployed agent's node), which voltages are
-monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading, on every feeder;
+phase and with which nearest three-phase bus (its deployed agent's node), the inverters' size
+(``pv_size``: peak PV per unit of the load's nominal kW; 1 unless a feeder says otherwise),
+which voltages are monitored and sensed (node-to-ground magnitudes, PyCIGAR's reading, on every feeder;
 line-to-line is a variant), the bus-coordinate file, the regulators whose tap a scenario may move
 and, where the feeder has one, a regulator under time-mode tap control (``[regulator_control]``).
 """
@@ -139,6 +140,7 @@ class Manifest:
     regulators: tuple[RegulatorSpec, ...] = field(default=())
     regulator_control: RegControlSpec | None = None
     regulator: str = "fixed"  # "control": the [regulator_control] regulator; "fixed": ``regulators``
+    pv_size: float = 1.0  # each inverter's peak PV in units of its load's nominal kW
 
     def with_regulator(self, mode: str | None) -> Manifest:
         """This feeder with its regulator under time-mode control or with fixed taps (None:
@@ -232,6 +234,9 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
     for reg in regulators:
         if reg.phase not in PHASES:
             raise ValueError(f"manifest {path}: regulator {reg.transformer!r} has phase {reg.phase!r}")
+    pv_size = float(raw.get("pv_size", 1.0))
+    if not 0.0 < pv_size <= 10.0:
+        raise ValueError(f"manifest {path}: pv_size must be in (0, 10], got {pv_size}")
     control = _regulator_control(raw.get("regulator_control"), path)
     mode = str(raw.get("regulator", "control" if control else "fixed"))
     if mode not in REGULATOR_MODES or (mode == "control" and control is None):
@@ -250,6 +255,7 @@ def load_manifest(name_or_path: str | os.PathLike) -> Manifest:
         regulators=regulators,
         regulator_control=control,
         regulator=mode,
+        pv_size=pv_size,
     )
 
 
