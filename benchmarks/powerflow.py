@@ -204,12 +204,15 @@ def part_ars(args) -> None:
     cfg = paper_config("adam-ars", "oscillation", seed=0)
     runs = {}
     settings = {"torch": {"backend": "torch"}, "opendss": {"backend": "opendss"}}
-    if args.fuse:  # (CPU only)
+    if args.fuse:  # (CPU only; "per-call": without the run loop, derbench.envs.run_loop)
         settings["compiled"] = {"backend": "compiled"}
+        settings["compiled per-call"] = {"backend": "compiled"}
     for backend_name, overrides in settings.items():
         run_cfg = apply_overrides(cfg, overrides)
         device = args.device if backend_name == "torch" else "cpu"  # (compiled, OpenDSS: the CPU)
         algo = make_trainer(run_cfg, feeder_env_factory(run_cfg, device))
+        if backend_name == "compiled per-call":
+            algo.env.sim._loop_in_c = False
         backend = algo.env.sim.backend
         # (the torch backend's solve goes through solve_power, which the fused simulator calls)
         entry = "solve_power" if hasattr(backend, "solve_power") else "solve"
@@ -242,7 +245,8 @@ def part_ars(args) -> None:
               f"simulator and the policy {walls[k] - pf[k]:.3f} s")
     print(f"epoch ratio OpenDSS / torch: {best['opendss'] / best['torch']:.2f}"
           + (f", torch / compiled: {best['torch'] / best['compiled']:.2f}, OpenDSS / compiled: "
-             f"{best['opendss'] / best['compiled']:.2f}" if args.fuse else "")
+             f"{best['opendss'] / best['compiled']:.2f}, compiled per-call / compiled: "
+             f"{best['compiled per-call'] / best['compiled']:.2f}" if args.fuse else "")
           + f" (load average {os.getloadavg()[0]:.2f})")
 
 

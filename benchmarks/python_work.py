@@ -90,7 +90,13 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--engine", default="compiled", choices=("torch", "compiled", "opendss"))
     ap.add_argument("--top", type=int, default=12, help="list the most frequent calls of each kind")
+    ap.add_argument("--per-call", action="store_true",
+                    help="the compiled engine without its run loop (FeederSimulator._loop_in_c = False)")
     args = ap.parse_args()
+    if args.per_call:
+        from derbench.envs.simulator import FeederSimulator
+
+        FeederSimulator._loop_in_c = False
     env = derbench.make_env(feeder=args.feeder, task=args.task, batch_size=(args.batch,), seed=0,
                             backend=args.engine)
     td = env.reset()
@@ -103,7 +109,8 @@ def main() -> None:
             td = env.step(td.set("action", action))["next"]
     seconds, steps = env.cfg.episode_s, env.cfg.n_steps
     nc, nt = sum(c_calls.values()), sum(torch_calls.values())
-    print(f"{args.feeder} {args.task}, {args.engine} engine, B = {args.batch}, {steps} decisions over {seconds} "
+    engine = args.engine + (" (per-call)" if args.per_call else "")
+    print(f"{args.feeder} {args.task}, {engine} engine, B = {args.batch}, {steps} decisions over {seconds} "
           f"simulated s ({wrapped} ctypes entry points wrapped):")
     print(f"  C calls     {nc / seconds:8.1f} per simulated s  ({nc / steps:.0f} per decision)")
     print(f"  torch calls {nt / seconds:8.1f} per simulated s  ({nt / steps:.0f} per decision)")

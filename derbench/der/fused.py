@@ -23,6 +23,8 @@ power flow; ``torch.compile`` was slower than eager here. So they are written on
 * :meth:`FusedSecond.inputs`: the second's loads and available PV (``FeederSimulator._inputs``),
   and :meth:`FusedSecond.power`: the same as the torch backend's power rows, with the
   inverters' totals;
+* :meth:`FusedSecond.magnitudes`: the channel magnitudes of the node voltages with C's
+  ``hypot``, and :meth:`FusedSecond.pick_abs`: the regulator's sensed voltage of each row;
 * :meth:`FusedSecond.pick`: the regulator's sensed node of each row (a complex gather);
 * :meth:`FusedSecond.tick` and :meth:`FusedSecond.advance`: the run loop's active mask and clock.
 
@@ -72,6 +74,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn.argtypes, fn.restype = args, None
     lib.tick.argtypes, lib.tick.restype = [i64, p, p, p, p], i64
     lib.pick.argtypes, lib.pick.restype = [i64, i64, p, p, p], i64
+    lib.pick_abs.argtypes, lib.pick_abs.restype = [i64, i64, p, p, p], i64
+    lib.magnitudes.argtypes, lib.magnitudes.restype = [i64, i64, p, i64, i64, p, p, p], None
 
 
 _LIBRARY = native.Library("fused_second", "the compiled engine's simulator second", _declare)
@@ -106,7 +110,7 @@ class FusedSecond:
         self._device_vo, self._channel_vo, self._bank = lib.device_vo, lib.channel_vo, lib.bank
         self._stats, self._accumulate, self._sparse_rows = lib.stats, lib.accumulate, lib.sparse_rows
         self._inputs, self._power, self._tick, self._advance = lib.inputs, lib.power, lib.tick, lib.advance
-        self._pick = lib.pick
+        self._pick, self._pick_abs, self._magnitudes = lib.pick, lib.pick_abs, lib.magnitudes
         self._seen: dict[str, tuple] = {}  # _fixed: site -> (sizes, tensors, data pointers) last checked
         self._last: dict[str, tuple] = {}  # _returned: site -> (state tensors returned, their pointers)
 
@@ -227,6 +231,28 @@ class FusedSecond:
             self._call_rows(base.data_ptr() + 8 * part, n, 2 * nn, 2, nn, m, out.data_ptr() + 8 * part * m.k, 2 * m.k)
         return out
 
+    def magnitudes(self, v_nodes: torch.Tensor, m) -> torch.Tensor:
+        """``hypot`` of :meth:`channels`' two parts, ``[n, k]``, with C's ``hypot`` (torch's
+        rounds an element by where its vectorised loop puts it; the run loop computes these)."""
+        n, nn = v_nodes.shape
+        if v_nodes.dtype != torch.complex128 or not v_nodes.is_cpu or not v_nodes.is_contiguous():
+            raise ValueError(f"fused second: node voltages must be contiguous complex128 on the CPU, "
+                             f"got {v_nodes.dtype} on {v_nodes.device}")
+        out = torch.empty(n, m.k, dtype=_F64)
+        hit = self.rows_tables(m, nn)
+        self._magnitudes(n, nn, v_nodes.data_ptr(), m.k, m.index.shape[1], hit[3], hit[4], out.data_ptr())
+        return out
+
+    def pick_abs(self, v: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``|v.gather(1, index.view(-1, 1))|`` with C's ``hypot``, a new ``[n]`` float64 tensor."""
+        n, m = v.shape
+        if v.dtype != torch.complex128 or not v.is_cpu or not v.is_contiguous():
+            raise ValueError(f"fused second: v must be contiguous complex128 on the CPU, got {v.dtype} on {v.device}")
+        out = torch.empty(n, dtype=_F64)
+        if self._pick_abs(n, m, v.data_ptr(), _ptr("index", index, (n,), torch.long), out.data_ptr()) < 0:
+            raise IndexError(f"fused second: an index outside [0, {m})")
+        return out
+
     def pick(self, v: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``v.gather(1, index.view(-1, 1)).squeeze(1)``: each row's entry ``index[r]`` of the
         complex128 ``v`` (``[n, m]``), a new ``[n]`` tensor."""
@@ -248,7 +274,10 @@ class FusedSecond:
         self._call_rows(x.data_ptr(), n, x.stride(0), 1, x.shape[1], m, out.data_ptr(), m.k)
         return out
 
-    def _call_rows(self, x_ptr, n, rs, es, cols, m, out_ptr, ors) -> None:
+    @staticmethod
+    def rows_tables(m, cols: int) -> tuple:
+        """``(index, weight, cols, index pointer, weight pointer)`` of a SparseRows ``m`` applied to
+        ``cols`` columns, checked once per matrix and ``cols``."""
         index, weight = m.index, m.weight
         width = index.shape[1]
         hit = m.fused_check  # (kept on the matrix: a cache here would keep dead simulators' tables)
@@ -258,7 +287,11 @@ class FusedSecond:
             hit = (index, weight, cols, _ptr("index", index, (m.k, width), torch.long),
                    _ptr("weight", weight, (m.k, width)))
             m.fused_check = hit
-        self._sparse_rows(n, x_ptr, rs, es, m.k, width, hit[3], hit[4], out_ptr, ors)
+        return hit
+
+    def _call_rows(self, x_ptr, n, rs, es, cols, m, out_ptr, ors) -> None:
+        hit = self.rows_tables(m, cols)
+        self._sparse_rows(n, x_ptr, rs, es, m.k, m.index.shape[1], hit[3], hit[4], out_ptr, ors)
 
     def accumulate(self, vo, vo_worst, vi_worst, p_avail, share, u_p, coef, vo_max, vi_max, vo_sum, ratio_sum,
                    active=None) -> None:

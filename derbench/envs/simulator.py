@@ -22,14 +22,15 @@ keeps the per-second tensor work small next to the power flow.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
 
 from derbench.der import fused
 from derbench.der.attacks import OSCILLATION, AttackState
 from derbench.der.inverter import ATTACK, DEFEND, InverterBank
 from derbench.der.observers import DeviceOscillationObserver, OscillationObserver, imbalance
+from derbench.envs import run_loop
 from derbench.envs.config import EnvConfig
 from derbench.envs.readout import V_RANGE_A, LocalStats, Readout, StepStats, _where  # noqa: F401 (re-exported)
+from derbench.envs.run_loop import RunAccumulators
 from derbench.envs.scenario import Scenario
 from derbench.envs.start import EpisodeStart
 from derbench.grid.backend import PowerFlowBackend
@@ -54,6 +55,8 @@ def _hash_delay(seed: torch.Tensor, decision: torch.Tensor, n_inv: int, high: in
 class FeederSimulator(EpisodeStart, Readout):
     """``n`` scenarios of one feeder; see the module docstring (starting rows:
     :class:`~derbench.envs.start.EpisodeStart`; reports: :class:`~derbench.envs.readout.Readout`)."""
+
+    _loop_in_c = True  # the compiled engine's run loop where it applies (False: the per-call path)
 
     def __init__(
         self,
@@ -181,13 +184,13 @@ class FeederSimulator(EpisodeStart, Readout):
             vmag = torch.hypot(re_im[:, 0], re_im[:, 1])
             self._v_sensed = v_nodes.gather(1, self.sense_node.view(-1, 1)).abs().squeeze(1) if sensed else None
         else:  # the torch backend's power rows in one call; the same views and gathered entries
-            # as above, with torch's own hypot and abs (their bits)
+            # as above, their magnitudes with C's hypot (as the run loop's, derbench.envs.run_loop)
             power, p_avail = self._fused.power(
                 self.start, None if self.cfg.freeze_profile else t, self.cfg.warmup_s, self.profile_length,
                 self.load_base, self.load_shape, self.load_q_ratio, self.pv_base, self.pv_shape, self.bank.p, self.bank.q)
             v_nodes, ok, all_ok = self.backend.solve_power(power, rows)
-            vmag = torch.hypot(*self._fused.channels(v_nodes, self.channels).unbind(1))
-            self._v_sensed = self._fused.pick(v_nodes, self.sense_node).abs() if sensed else None
+            vmag = self._fused.magnitudes(v_nodes, self.channels)
+            self._v_sensed = self._fused.pick_abs(v_nodes, self.sense_node) if sensed else None
         return vmag, ok.to(self.device), p_avail, all_ok
 
     def _regulate(self, active: torch.Tensor, vmag: torch.Tensor, ok: torch.Tensor, all_ok: bool):
@@ -242,90 +245,105 @@ class FeederSimulator(EpisodeStart, Readout):
         """
         limit = (self.cfg.episode_s - self.t) if record else -self.t
         remaining = torch.where(rows_mask & ~self.failed, limit.clamp(0, seconds), 0)
-        vo_max = torch.zeros(self.n, dtype=torch.float64, device=self.device)
-        vi_max, vo_sum, ratio_sum = torch.zeros_like(vo_max), torch.zeros_like(vo_max), torch.zeros_like(vo_max)
-        converged = torch.ones(self.n, dtype=torch.bool, device=self.device)
-        done_s = torch.zeros_like(remaining)
-        local_sum = None if self.local_vo is None else vo_max.new_zeros(self.n, len(self.local_nodes))
-        cost = torch.zeros_like(vo_max)  # node-seconds outside ANSI C84.1 range A
-        kept: list[TensorDict] = []
-        for _ in range(int(remaining.max())):
-            if self._fused is None:
-                active = (done_s < remaining) & ~self.failed
-                all_on = bool(active.all())
-                if not all_on and not bool(active.any()):
+        a = RunAccumulators(self, remaining)
+        # the compiled engine on the training configuration: stretches of seconds in one C call
+        # (derbench.envs.run_loop), the seconds it returns at on the per-call path below
+        loop = None if keep_seconds or not self._loop_in_c else run_loop.RunLoop.get(self)
+        steps, i = int(remaining.max()), 0
+        while i < steps:
+            if loop is not None:
+                done, event = loop.run(a, steps - i)
+                i += done
+                if event == run_loop.NONE_ACTIVE or i >= steps:
                     break
-            else:  # the mask and its count in one call
-                active, on = self._fused.tick(done_s, remaining, self.failed)
-                all_on = on == self.n
-                if on == 0:
-                    break
-            if self._switch_seconds > 0:  # a delayed defending setting may be due
-                due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
-                self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
-                self._switch_seconds -= 1
-            vmag, ok, p_avail, all_ok = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
-            solved = active
-            if self.tap_control is not None:
-                vmag, ok, all_ok = self._regulate(active, vmag, ok, all_ok)
-            if not all_ok:
-                newly_failed = active & ~ok
-                converged &= ~newly_failed
-                self.failed |= newly_failed
-                active = active & ok
-                all_on = False
-            every = None if all_on else active  # None: no masking needed
-            v_mon = vmag[:, : self.n_monitored]
-            v_inv = self.inverter_average(vmag) if self._fused is None else self._fused.rows(vmag, self.inverter_average)
-            vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
-            vo_local = None
-            if self.local_vo is not None:  # a node's VO: its worst phase's
-                vo_local = self._node_vo(self.local_vo.step(self._node_voltage(v_mon), every))
-                local_sum = _where(every, local_sum + vo_local, local_sum)
-            if self._fused is None:
-                vi_bus = imbalance(v_mon[:, self.imb_index])
-                vo_worst = vo.amax(dim=-1)
-                vi_worst, worst_bus = vi_bus.max(dim=-1)
-            else:
-                vi_bus, vi_worst, worst_bus, vo_worst = self._fused.stats(vmag, self.n_monitored, self.imb_index, vo)
-            changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
-            if eta_att is not None:
-                self.bank.eta[changed, ATTACK] = eta_att
-                if self.cfg.osc_w_out is not None:  # the oscillation attacker's response time
-                    osc = changed[self.attack.kind[changed] == OSCILLATION]
-                    on = self.attack.launched[osc]
-                    self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
-                    self.bank.set_output_filter(osc[~on], ATTACK, None)
-            self.bank.step(v_inv, p_avail, self.s_rated, every)
-            self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local,
-                           None if self._fused is None else vo_worst)
-            if self._fused is None:
-                vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
-                vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
-                vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
-                ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
-            else:  # in place: the four are this loop's own tensors, read only after it
-                self._fused.accumulate(vo, vo_worst, vi_worst, p_avail, self.bank.share, self.bank.u_p,
-                                       self._ratio_coef, vo_max, vi_max, vo_sum, ratio_sum, every)
-            outside = ((v_mon < V_RANGE_A[0]) | (v_mon > V_RANGE_A[1])).sum(-1)
-            cost = _where(every, cost + outside, cost)
-            if keep_seconds:
-                kept.append(self.second(solved, active).clone())  # state may change in place later
-            if self._fused is None:
-                step = active.long()
-                self.t += step
-                done_s += step
-            else:
-                self._fused.advance(active, self.t, done_s)
-        per_s = done_s.clamp_min(1).to(torch.float64)
-        stats = self._stats(vo_max, vi_max, converged, done_s, vo_sum / per_s, ratio_sum / per_s,
-                            None if local_sum is None else local_sum / per_s.view(-1, 1), cost=cost)
+                if event == run_loop.MASK:  # (rows done or failed: masked seconds from here)
+                    loop = None
+            if not self._second(a, keep_seconds):
+                break
+            i += 1
+        per_s = a.done_s.clamp_min(1).to(torch.float64)
+        stats = self._stats(a.vo_max, a.vi_max, a.converged, a.done_s, a.vo_sum / per_s, a.ratio_sum / per_s,
+                            None if a.local_sum is None else a.local_sum / per_s.view(-1, 1), cost=a.cost)
         if keep_seconds:
+            kept = a.kept
             if len(kept) < seconds:  # the episode's last step, or rows already done
                 none = torch.zeros(self.n, dtype=torch.bool, device=self.device)
                 kept += [torch.zeros_like(self.second(none, none))] * (seconds - len(kept))
             stats.per_second = torch.stack(kept, dim=1)
         return stats
+
+    def _second(self, a: RunAccumulators, keep_seconds: bool) -> bool:
+        """One second of :meth:`run` on the per-call path (False: no row is active)."""
+        remaining, done_s, converged = a.remaining, a.done_s, a.converged
+        vo_max, vi_max, vo_sum, ratio_sum = a.vo_max, a.vi_max, a.vo_sum, a.ratio_sum
+        if self._fused is None:
+            active = (done_s < remaining) & ~self.failed
+            all_on = bool(active.all())
+            if not all_on and not bool(active.any()):
+                return False
+        else:  # the mask and its count in one call
+            active, on = self._fused.tick(done_s, remaining, self.failed)
+            all_on = on == self.n
+            if on == 0:
+                return False
+        if self._switch_seconds > 0:  # a delayed defending setting may be due
+            due = active.view(-1, 1) & (self.t.view(-1, 1) >= self.switch_at)
+            self.bank.eta[:, DEFEND] = torch.where(due.unsqueeze(-1), self.eta_pending, self.bank.eta[:, DEFEND])
+            self._switch_seconds -= 1
+        vmag, ok, p_avail, all_ok = self._solve(self.t, None if all_on else active.nonzero().flatten().cpu())
+        solved = active
+        if self.tap_control is not None:
+            vmag, ok, all_ok = self._regulate(active, vmag, ok, all_ok)
+        if not all_ok:
+            newly_failed = active & ~ok
+            converged &= ~newly_failed
+            self.failed |= newly_failed
+            active = active & ok
+            all_on = False
+        every = None if all_on else active  # None: no masking needed
+        v_mon = vmag[:, : self.n_monitored]
+        v_inv = self.inverter_average(vmag) if self._fused is None else self._fused.rows(vmag, self.inverter_average)
+        vo = self.vo_obs.step(v_inv if self.per_device_vo else v_mon, every)
+        vo_local = None
+        if self.local_vo is not None:  # a node's VO: its worst phase's
+            vo_local = self._node_vo(self.local_vo.step(self._node_voltage(v_mon), every))
+            a.local_sum = _where(every, a.local_sum + vo_local, a.local_sum)
+        if self._fused is None:
+            vi_bus = imbalance(v_mon[:, self.imb_index])
+            vo_worst = vo.amax(dim=-1)
+            vi_worst, worst_bus = vi_bus.max(dim=-1)
+        else:
+            vi_bus, vi_worst, worst_bus, vo_worst = self._fused.stats(vmag, self.n_monitored, self.imb_index, vo)
+        changed, eta_att = self.attack.step(self.t, v_inv, vo_worst, vi_worst, active)
+        if eta_att is not None:
+            self.bank.eta[changed, ATTACK] = eta_att
+            if self.cfg.osc_w_out is not None:  # the oscillation attacker's response time
+                osc = changed[self.attack.kind[changed] == OSCILLATION]
+                on = self.attack.launched[osc]
+                self.bank.set_output_filter(osc[on], ATTACK, self.cfg.osc_w_out)
+                self.bank.set_output_filter(osc[~on], ATTACK, None)
+        self.bank.step(v_inv, p_avail, self.s_rated, every)
+        self._snapshot(every, v_mon, v_inv, vo, vi_bus, vi_worst, worst_bus, p_avail, vo_local,
+                       None if self._fused is None else vo_worst)
+        if self._fused is None:
+            a.vo_max = _where(every, torch.maximum(vo_max, vo_worst), vo_max)
+            a.vi_max = _where(every, torch.maximum(vi_max, vi_worst), vi_max)
+            a.vo_sum = _where(every, vo_sum + vo.mean(dim=-1), vo_sum)
+            a.ratio_sum = _where(every, ratio_sum + self._p_ratio(p_avail), ratio_sum)
+        else:  # in place: the four are this loop's own tensors, read only after it
+            self._fused.accumulate(vo, vo_worst, vi_worst, p_avail, self.bank.share, self.bank.u_p,
+                                   self._ratio_coef, vo_max, vi_max, vo_sum, ratio_sum, every)
+        outside = ((v_mon < V_RANGE_A[0]) | (v_mon > V_RANGE_A[1])).sum(-1)
+        a.cost = _where(every, a.cost + outside, a.cost)
+        if keep_seconds:
+            a.kept.append(self.second(solved, active).clone())  # state may change in place later
+        if self._fused is None:
+            step = active.long()
+            self.t += step
+            done_s += step
+        else:
+            self._fused.advance(active, self.t, done_s)
+        return True
 
     def _p_ratio(self, p_avail: torch.Tensor) -> torch.Tensor:
         """Mean over sunny defending inverters of |p_set| / p_max (1 when none has sun)."""

@@ -35,12 +35,14 @@ FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno")
 @dataclass(frozen=True)
 class Spec:
     """A library ``derbench/native/_<name>[_v3]<extension suffix>`` built from ``src/<source>``
-    (and the headers it includes) with ``flags``; ``v3``: also built for x86-64-v3."""
+    (and the headers it includes) with ``flags``; ``v3``: also built for x86-64-v3;
+    ``includes``: the other libraries' sources it compiles in (included by its source)."""
 
     name: str
     source: str
     flags: tuple[str, ...]
     v3: bool
+    includes: tuple[str, ...] = ()
 
 
 LIBRARIES = {spec.name: spec for spec in (
@@ -50,6 +52,9 @@ LIBRARIES = {spec.name: spec for spec in (
     Spec("sparse_lu", "sparse_lu.c", FLAGS, True),  # derbench.grid.sparse_solve
     Spec("tap_control", "tap_control.c", FLAGS, False),  # derbench.grid.regulator
     Spec("attack_record", "attack_record.c", FLAGS, False),  # derbench.der.attacks
+    # derbench.envs.run_loop: the kernels above, compiled in (v3: fused_solve's and fused_second's build)
+    Spec("run_loop", "run_loop.c", FLAGS, True,
+         ("fused_second.c", "tap_control.c", "attack_record.c", "fused_solve.c")),
 )}
 
 
@@ -67,8 +72,9 @@ def variants(spec: Spec, machine: str) -> list[tuple[str, tuple[str, ...]]]:
 
 
 def source_files(spec: Spec, src: Path = SRC) -> list[Path]:
-    """The files a build of ``spec`` reads: its source and every header beside it."""
-    return [src / spec.source, *sorted(src.glob("*.h"))]
+    """The files a build of ``spec`` reads: its source, the sources it includes and every header
+    beside it."""
+    return [src / spec.source, *(src / name for name in spec.includes), *sorted(src.glob("*.h"))]
 
 
 def source_key(spec: Spec, flags: tuple[str, ...], src: Path = SRC) -> str:

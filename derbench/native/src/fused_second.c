@@ -282,4 +282,29 @@ int64_t tick(int64_t n, const int64_t *done_s, const int64_t *remaining, const u
 void advance(int64_t n, const uint8_t *active, int64_t *t, int64_t *done_s) {
     for (int64_t r = 0; r < n; r++) { t[r] += active[r]; done_s[r] += active[r]; }
 }
+/* |m V| per channel of complex node voltages [n, nn]: sparse_rows' sums of the real and the
+   imaginary parts, then C's hypot (torch.hypot's bits depend on an element's position in its
+   vectorised loop, so a C loop could not match them) */
+void magnitudes(int64_t n, int64_t nn, const double *v, int64_t k, int64_t width, const int64_t *index,
+                const double *weight, double *out) {
+    for (int64_t r = 0; r < n; r++) {
+        const double *vr = v + 2 * r * nn;
+        for (int64_t c = 0; c < k; c++) {
+            const int64_t *ix = index + c * width;
+            const double *wc = weight + c * width;
+            double re = 0.0, im = 0.0;
+            for (int64_t w = 0; w < width; w++) re += vr[2 * ix[w]] * wc[w];
+            for (int64_t w = 0; w < width; w++) im += vr[2 * ix[w] + 1] * wc[w];
+            out[r * k + c] = hypot(re, im);
+        }
+    }
+}
+
+/* |v[r, index[r]]| of a complex [n, m] with C's hypot; -1 for an index outside [0, m) */
+int64_t pick_abs(int64_t n, int64_t m, const double *v, const int64_t *index, double *out) {
+    for (int64_t r = 0; r < n; r++)
+        if (index[r] < 0 || index[r] >= m) return -1;
+    for (int64_t r = 0; r < n; r++) out[r] = hypot(v[2 * (r * m + index[r])], v[2 * (r * m + index[r]) + 1]);
+    return 0;
+}
 #include "source_key.h"
