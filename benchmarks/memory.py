@@ -56,7 +56,7 @@ def training_cells(cells: int) -> list[float]:
     from derbench.algos.config import paper_config
     from derbench.algos.run import train
 
-    cfg = paper_config("adam-ars", "imbalance", feeder="ieee13", epochs=1, directions=2,
+    cfg = paper_config("adam-ars", "imbalance", feeder="ieee13", epochs=1, directions=2, top_directions=2,
                        eval_episodes=2, env={"episode_s": 90}, backend="auto")
     rss = []
     with tempfile.TemporaryDirectory() as tmp:
