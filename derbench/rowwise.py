@@ -24,14 +24,18 @@ class SparseRows:
 
     def __init__(self, m: torch.Tensor) -> None:
         self.n, self.k = m.shape
-        nz = m != 0
-        width = max(int(nz.sum(0).max()), 1)
-        # column j: its nonzero rows (padded with row 0 at weight 0), in increasing row order
-        order = torch.sort((~nz).to(torch.int8), dim=0, stable=True).indices[:width]  # [width, k]
-        # (a copy: a view, even a contiguous one such as [k, 1], keeps the whole [n, k] sort alive,
-        # 555 MiB on IEEE 8500)
-        self.index = order.T.clone(memory_format=torch.contiguous_format)  # [k, width]
-        self.weight = m.gather(0, order).T.contiguous() * nz.gather(0, order).T  # [k, width]
+        nz = (m != 0).T  # [k, n]
+        cols, rows = nz.nonzero(as_tuple=True)  # (by column, then by increasing row)
+        counts = nz.sum(1)
+        width = max(int(counts.max()), 1) if self.k else 1
+        # column j: its nonzero rows in increasing order, padded with row 0 at weight 0 (a
+        # scatter of the nonzeros: IEEE 8500's [n, k] column sort took minutes)
+        pos = torch.arange(len(cols)) - (torch.cumsum(counts, 0) - counts)[cols]
+        self.index = torch.zeros(self.k, width, dtype=torch.long)
+        self.index[cols, pos] = rows
+        self.weight = torch.zeros(self.k, width, dtype=m.dtype)
+        self.weight[cols, pos] = m[rows, cols]
+        self.index, self.weight = self.index.to(m.device), self.weight.to(m.device)
         self.fused_check: tuple | None = None  # derbench.der.fused's check of these tables, once made
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
