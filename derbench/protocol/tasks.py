@@ -8,7 +8,8 @@ and the split files their scores are computed on.
 A task id is ``<feeder>-<task>-v<version>``. The version changes whenever the physics a score
 depends on (the model, its defaults, the task's env fields) or the split files change, so two
 scores of one id are comparable; ``docs/protocol.md`` keeps the changelog. IEEE 8500 has no
-task yet: its undefended oscillation task is not well posed (docs/leaderboard.md).
+task yet: its base case is well posed since its PV was sized to 35 % of its loads (docs/model.md
+section 2), but no rows have been computed on it at the protocol's budget.
 """
 
 from __future__ import annotations
