@@ -8,11 +8,13 @@ kernels (compiled into its library from their sources) in the per-call order, so
 are the per-call path's bit for bit (tests/envs/test_run_loop.py). Python's work is one call per
 stretch (one decision) plus one per event second.
 
-It returns at a second Python must handle, rolled back: a row whose power flow fails, a tap
-move (:meth:`TorchBackend.set_taps <derbench.grid.torch_backend.TorchBackend.set_taps>` and
-the re-solve), an attack launch or stop, or a second where not every row is active (from
-there the run stays on the per-call path); :meth:`FeederSimulator._second` runs it and the
-loop is called again. The state lives in the same tensors as on the per-call path (rebound to
+A tap move to a setting the backend has met before is made in C as the per-call path makes it
+(:meth:`TorchBackend.set_taps <derbench.grid.torch_backend.TorchBackend.set_taps>` from the
+settings' tables of :meth:`RunLoop._slot_tables`, the moved rows solved again at the same
+second, sampled once more). It returns at a second Python must handle, rolled back: a tap move
+to a new setting (Python builds its network), a row whose power flow fails, an attack launch or
+stop, or a second where not every row is active (from there the run stays on the per-call
+path); :meth:`FeederSimulator._second` runs it and the loop is called again. The state lives in the same tensors as on the per-call path (rebound to
 the stretch's outputs, fresh tensors), so the two paths alternate within an episode.
 
 Scope: the compiled engine with tap control on the whole dense solve (IEEE 37), float64,
@@ -50,7 +52,8 @@ _POINTERS = (
     "scale2", "mtab", "t_low", "t_min", "t_max", "real", "ints", "ch_index", "ch_weight", "av_index", "av_weight",
     "sense", "tap", "pending", "armed", "due", "kind", "launched", "a_start", "a_end", "v_hist", "imb",
     "switch_at", "eta_pending", "vo_max", "vi_max", "vo_sum", "ratio_sum", "cost", "remaining", "done_s",
-    "failed", "ratio_coef", "pw", "conv", "j", "backup", "tapsave", "vsensed", "tmp", "moved", "ones")
+    "failed", "ratio_coef", "pw", "conv", "j", "backup", "tapsave", "vsensed", "tmp", "moved", "ones", "slot_of",
+    "slot_u0", "slot_v0", "gather")
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -132,7 +135,9 @@ class RunLoop:
         self.own = {"pw": torch.empty(n, 2 * fs.n_power, dtype=_F64), "conv": torch.empty(n, dtype=_B),
                     "j": torch.empty(n, nb, dtype=_C128), "backup": torch.empty(n * ns * 6 * nb + 2 * n * nb, dtype=_F64),
                     "tapsave": torch.empty(4 * n, dtype=_I64), "vsensed": torch.empty(n, dtype=_F64),
-                    "tmp": torch.empty(u, dtype=_F64), "moved": torch.empty(n, dtype=_B), "ones": torch.empty(n, dtype=_B)}
+                    "tmp": torch.empty(u, dtype=_F64), "moved": torch.empty(n, dtype=_B), "ones": torch.empty(n, dtype=_B),
+                    "gather": torch.empty(n * (4 + 2 * fs.n_power + 6 * ns * nb + 12 * nb + 6 * nc), dtype=_F64)}
+        self._slots = (None, None, None, None)  # (the backend's settings, slot_of, slot_u0, slot_v0) last made
         self._trusted: dict = {}  # set field -> the output tensor the last stretch returned
 
     def _set_shapes(self) -> dict:
@@ -162,7 +167,7 @@ class RunLoop:
                 ctl.armed, ctl.due, at.kind, at.launched, at.start, at.end, at.v_hist, sim.imb_index, sim.switch_at,
                 sim.eta_pending, a.vo_max, a.vi_max, a.vo_sum, a.ratio_sum, a.cost, a.remaining, a.done_s, sim.failed,
                 sim._ratio_coef, o["pw"], o["conv"], o["j"], o["backup"], o["tapsave"], o["vsensed"], o["tmp"],
-                o["moved"], o["ones"],
+                o["moved"], o["ones"], *self._slot_tables(), o["gather"],
                 obs.window if self.device else None, obs.rejected if self.device else None,
                 None if self.device else obs.x, obs.psi, obs.s, obs.lp, bank.v_in, bank.v_hat, bank.u_p, bank.u_q,
                 bank.p, bank.q, b._u]
@@ -185,7 +190,24 @@ class RunLoop:
                  ((sim.imb_index.shape[0], 3), _I64), (ru, _I64), ((n, u, 5), _F64),
                  (r, _F64), (r, _F64), (r, _F64), (r, _F64), (r, _F64), (r, _I64), (r, _I64), (r, _B), ((2,), _F64)]
         specs += [None] * 9  # (the loop's own arrays)
+        n_slots = self._slots[2].shape[0]
+        specs += [((2 * TAP_STEPS + 1,), _I64), ((n_slots, nb), _C128), ((n_slots, nc), _C128), None]
         return specs + [self._set_specs[f] for f in _STATE]
+
+    def _slot_tables(self) -> tuple:
+        """Each tap position's slot in the backend's tables (-1: a setting not met yet, made by
+        Python at its first move) and the settings' ``U0`` and ``V0``, remade when a setting joins."""
+        b = self.sim.backend
+        if self._slots[0] != len(b._slots):
+            slot_of = torch.full((2 * TAP_STEPS + 1,), -1, dtype=_I64)
+            by_slot = sorted((slot, setting) for setting, slot in b._slots.items())
+            for slot, setting in by_slot:
+                if len(setting) == 1 and -TAP_STEPS <= setting[0] <= TAP_STEPS:  # (one ganged regulator)
+                    slot_of[setting[0] + TAP_STEPS] = slot
+            u0 = torch.stack([b._nets[s].u0 for _, s in by_slot]).to(_C128).contiguous()
+            v0 = torch.stack([b._nets[s].v0_64 for _, s in by_slot]).to(_C128).contiguous()
+            self._slots = (len(b._slots), slot_of, u0, v0)
+        return self._slots[1:]
 
     def _bind(self, tensors: list) -> None:
         """Point the block at ``tensors``, checking those that are not the ones of the last call."""

@@ -24,19 +24,20 @@ def _state(env) -> list[torch.Tensor]:
 
 
 def _episode(in_c: bool, task: str, seeds: list[int], steps: int = 12, overload_at: int | None = None,
-             events: list | None = None, **kw):
+             events: list | None = None, episodes: int = 1, **kw):
     env = make_env("ieee37", batch_size=len(seeds), seed=0, backend="compiled", scenarios="train", tolerance=1e-9,
                    task=task, **kw)
     env.sim._loop_in_c = in_c
-    td = env.reset(TensorDict({"scenario_seed": torch.tensor(seeds)}, batch_size=[len(seeds)]))
-    taps0 = env.sim.tap_control.tap.clone()
     seen = []
-    for k in range(steps):
-        if k == overload_at:
-            env.sim.load_base[1::2] *= 40.0
-        action = torch.linspace(-0.02, 0.03, 3).expand(len(seeds), 3) * (k % 3 - 1)
-        td = env.step(td.set("action", action))["next"]
-        seen.append([x.clone() for x in td.values(include_nested=True, leaves_only=True)])
+    for _ in range(episodes):  # (a second episode meets the tap settings of the first again)
+        td = env.reset(TensorDict({"scenario_seed": torch.tensor(seeds)}, batch_size=[len(seeds)]))
+        taps0 = env.sim.tap_control.tap.clone()
+        for k in range(steps):
+            if k == overload_at:
+                env.sim.load_base[1::2] *= 40.0
+            action = torch.linspace(-0.02, 0.03, 3).expand(len(seeds), 3) * (k % 3 - 1)
+            td = env.step(td.set("action", action))["next"]
+            seen.append([x.clone() for x in td.values(include_nested=True, leaves_only=True)])
     if events is not None:
         assert not torch.equal(env.sim.tap_control.tap, taps0)  # (taps moved inside the window)
         assert bool(env.sim.attack.launched.any())
@@ -47,8 +48,9 @@ def _recording(monkeypatch) -> list:
     events, run = [], RunLoop.run
 
     def spy(self, a, seconds):
+        tap = self.sim.tap_control.tap.clone()
         done, event = run(self, a, seconds)
-        events.append((done, event))
+        events.append((done, event, not torch.equal(tap, self.sim.tap_control.tap)))  # (a tap moved in C)
         return done, event
 
     monkeypatch.setattr(RunLoop, "run", spy)
@@ -69,18 +71,20 @@ def _assert_equal(a, b):
                                              ("oscillation", [3]), ("imbalance", [0, 1, 2, 3, 4])])
 def test_episodes_are_the_per_call_paths_bit_for_bit(monkeypatch, task, seeds):
     events = _recording(monkeypatch)
-    c = _episode(True, task, seeds, events=events)
-    assert sum(d for d, _ in events) > 100  # (the loop ran)
-    kinds = {e for _, e in events}
-    assert run_loop.TAP in kinds and run_loop.ATTACK in kinds
-    per_call = _episode(False, task, seeds)
+    episodes = 2 if len(seeds) == 1 else 1
+    c = _episode(True, task, seeds, events=events, episodes=episodes)
+    assert sum(d for d, _, _ in events) > 100  # (the loop ran)
+    kinds = {e for _, e, _ in events}
+    # taps moved in C (a setting met before) and in Python (a new one), an attack launched
+    assert any(m for _, _, m in events) and run_loop.TAP in kinds and run_loop.ATTACK in kinds
+    per_call = _episode(False, task, seeds, episodes=episodes)
     _assert_equal(c, per_call)
 
 
 def test_a_row_whose_power_flow_fails(monkeypatch):
     events = _recording(monkeypatch)
     c = _episode(True, "oscillation", [0, 1, 2, 3, 4], steps=6, overload_at=2)
-    assert run_loop.FAIL in {e for _, e in events}
+    assert run_loop.FAIL in {e for _, e, _ in events}
     assert c[1][1].tolist() == [False, True, False, True, False]  # (sim.failed)
     _assert_equal(c, _episode(False, "oscillation", [0, 1, 2, 3, 4], steps=6, overload_at=2))
 
@@ -88,7 +92,7 @@ def test_a_row_whose_power_flow_fails(monkeypatch):
 def test_channel_observers(monkeypatch):
     kw, events = dict(vo_observer="channel"), _recording(monkeypatch)
     _assert_equal(_episode(True, "oscillation", [0, 1], steps=8, **kw), _episode(False, "oscillation", [0, 1], steps=8, **kw))
-    assert sum(d for d, _ in events) > 100
+    assert sum(d for d, _, _ in events) > 100
 
 
 def test_a_row_alone_is_the_row_in_a_batch():

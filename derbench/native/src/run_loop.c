@@ -2,10 +2,11 @@
    FeederSimulator.run in one call, on the training configuration (tap control with the whole
    dense solve, central observers, no re-arming). It calls the kernels of the per-call path
    (their sources are compiled in here, one copy of each) in the per-call order, so each
-   second's bits are the per-call path's. It returns at what Python must handle: a second
-   where not every row is active, a row whose power flow fails, a tap move, an attack launch
-   or stop; that second is rolled back (the tables the solve refreshes in place and the tap
-   state are restored; the switch of due settings and the attack record it wrote are
+   second's bits are the per-call path's. A tap move to a setting met before is made here
+   (tap_move). It returns at what Python must handle: a second where not every row is active,
+   a row whose power flow fails, a tap move to a new setting, an attack launch or stop; that
+   second is rolled back (the tables the solve refreshes in place, the tap state and the rows'
+   settings are restored; the switch of due settings and the attack record it wrote are
    idempotent) and Python runs it on the per-call path. */
 #include "fused_second.c"
 #include "tap_control.c"
@@ -22,7 +23,7 @@ enum {
     P_SENSE, P_TAP, P_PENDING, P_ARMED, P_DUE, P_KIND, P_LAUNCHED, P_A_START, P_A_END, P_V_HIST,
     P_IMB, P_SWITCH_AT, P_ETA_PENDING, P_VO_MAX, P_VI_MAX, P_VO_SUM, P_RATIO_SUM, P_COST,
     P_REMAINING, P_DONE_S, P_FAILED, P_RATIO_COEF, P_PW, P_CONV, P_J, P_BACKUP, P_TAPSAVE,
-    P_VSENSED, P_TMP, P_MOVED, P_ONES, P_SETS
+    P_VSENSED, P_TMP, P_MOVED, P_ONES, P_SLOT_OF, P_SLOT_U0, P_SLOT_V0, P_GATHER, P_SETS
 };
 /* a set of the state a second reads and writes (the Python state, and two buffers) */
 enum {
@@ -59,6 +60,88 @@ static void field_bytes(const int64_t *I, int64_t *size) {
     size[S_VO] = n * nvo * d;
     size[S_VI_BUS] = n * I[I_NBI] * d;
     size[S_VO_WORST] = size[S_VI_WORST] = size[S_WORST_BUS] = n * d;
+}
+
+/* The per-call path's tap move at this second (FeederSimulator._regulate): the moved rows take
+   their setting's tables (TorchBackend.set_taps; slot_of: -1 for a setting not met yet, Python
+   makes it), are solved again from this second's iterate (a batch of the moved rows, or every
+   row: TorchBackend.solve_power) and sampled once more. Returns EV_END, or the event to roll
+   back for (the caller restores sel, u0, v0 from the first n (1 + 2 nb + 2 nc) doubles of g). */
+static int tap_move(void **p, const int64_t *I, const double *D, double *vmag, double *u, double *v,
+                    int64_t *iterations) {
+    const int64_t n = I[I_N], nb = I[I_NB], nc = I[I_NC], np2 = I[I_NP2], nt = I[I_NS] * 6 * nb;
+    const int64_t k = I[I_K], off = I[I_STEPS];
+    const uint8_t *moved = PB(P_MOVED);
+    int64_t *sel = PL(P_SEL), *tap = PL(P_TAP), m = 0;
+    double *u0 = PD(P_U0), *v0 = PD(P_V0), *tables = PD(P_TABLES), *lo = PD(P_LO), *hi = PD(P_HI);
+    double *g = PD(P_GATHER), *save_u0 = g + n, *save_v0 = save_u0 + 2 * n * nb;
+    memcpy(g, sel, n * sizeof(int64_t));
+    memcpy(save_u0, u0, 2 * n * nb * sizeof(double));
+    memcpy(save_v0, v0, 2 * n * nc * sizeof(double));
+    for (int64_t r = 0; r < n; r++)
+        if (moved[r]) {
+            if (tap[r] + off < 0 || tap[r] > off || PL(P_SLOT_OF)[tap[r] + off] < 0) return EV_TAP;
+            m++;
+        }
+    double *pw = save_v0 + 2 * n * nc, *gu = pw + n * np2, *gt = gu + 2 * n * nb, *glo = gt + n * nt;
+    double *ghi = glo + n * nb, *gu0 = ghi + n * nb, *gv0 = gu0 + 2 * n * nb, *uo = gv0 + 2 * n * nc;
+    double *vo = uo + 2 * n * nb, *j = vo + 2 * n * nc, *gsel_d = j + 2 * n * nb, *gconv_d = gsel_d + n;
+    int64_t *gsel = (int64_t *)gsel_d;
+    uint8_t *gconv = (uint8_t *)gconv_d;
+    for (int64_t r = 0; r < n; r++)
+        if (moved[r]) {
+            const int64_t sl = PL(P_SLOT_OF)[tap[r] + off];
+            sel[r] = sl;
+            memcpy(u0 + 2 * r * nb, PD(P_SLOT_U0) + 2 * sl * nb, 2 * nb * sizeof(double));
+            memcpy(v0 + 2 * r * nc, PD(P_SLOT_V0) + 2 * sl * nc, 2 * nc * sizeof(double));
+        }
+    int64_t ret;
+    if (m == n) {  /* every row: the whole solve, tables in place */
+        ret = solve_(n, nb, I[I_NS], I[I_NSET], nc, np2, I[I_MAXIT], D[D_TOL2], PD(P_PW), PL(P_OWNER2),
+                     PD(P_SCALE2), u, u0, v0, PD(P_ZBT), PD(P_XT), sel, PD(P_MTAB), PD(P_T_LOW), PD(P_T_MIN),
+                     PD(P_T_MAX), tables, lo, hi, gconv, uo, j, vo, PD(P_REAL), PL(P_INTS));
+        if (ret < 0) return EV_INDEX;
+        if (!(ret & 2)) return EV_TAP;
+        memcpy(u, uo, 2 * n * nb * sizeof(double));
+        memcpy(v, vo, 2 * n * nc * sizeof(double));
+    } else {  /* the moved rows' batch (index_select), its converged rows written back */
+        int64_t i = 0;
+        for (int64_t r = 0; r < n; r++)
+            if (moved[r]) {
+                memcpy(pw + i * np2, PD(P_PW) + r * np2, np2 * sizeof(double));
+                memcpy(gu + 2 * i * nb, u + 2 * r * nb, 2 * nb * sizeof(double));
+                memcpy(gt + i * nt, tables + r * nt, nt * sizeof(double));
+                memcpy(glo + i * nb, lo + r * nb, nb * sizeof(double));
+                memcpy(ghi + i * nb, hi + r * nb, nb * sizeof(double));
+                memcpy(gu0 + 2 * i * nb, u0 + 2 * r * nb, 2 * nb * sizeof(double));
+                memcpy(gv0 + 2 * i * nc, v0 + 2 * r * nc, 2 * nc * sizeof(double));
+                gsel[i++] = sel[r];
+            }
+        ret = solve_(m, nb, I[I_NS], I[I_NSET], nc, np2, I[I_MAXIT], D[D_TOL2], pw, PL(P_OWNER2), PD(P_SCALE2),
+                     gu, gu0, gv0, PD(P_ZBT), PD(P_XT), gsel, PD(P_MTAB), PD(P_T_LOW), PD(P_T_MIN), PD(P_T_MAX),
+                     gt, glo, ghi, gconv, uo, j, vo, PD(P_REAL), PL(P_INTS));
+        if (ret < 0) return EV_INDEX;
+        if (!(ret & 2)) return EV_TAP;  /* (a moved row fails: the per-call path) */
+        i = 0;
+        for (int64_t r = 0; r < n; r++)
+            if (moved[r]) {
+                memcpy(u + 2 * r * nb, uo + 2 * i * nb, 2 * nb * sizeof(double));
+                memcpy(v + 2 * r * nc, vo + 2 * i * nc, 2 * nc * sizeof(double));
+                memcpy(tables + r * nt, gt + i * nt, nt * sizeof(double));
+                memcpy(lo + r * nb, glo + i * nb, nb * sizeof(double));
+                memcpy(hi + r * nb, ghi + i * nb, nb * sizeof(double));
+                i++;
+            }
+    }
+    *iterations = ret >> 2;
+    for (int64_t r = 0; r < n; r++)
+        if (moved[r]) {
+            magnitudes(1, nc, v + 2 * r * nc, k, I[I_CW], PL(P_CH_INDEX), PD(P_CH_WEIGHT), vmag + r * k);
+            if (pick_abs(1, nc, v + 2 * r * nc, PL(P_SENSE) + r, PD(P_VSENSED) + r) < 0) return EV_INDEX;
+        }
+    tap_sample(n, PL(P_T), PD(P_VSENSED), moved, PB(P_ONES), D[D_VREG], D[D_HALF_BAND], D[D_PTRATIO],
+               D[D_BASE_V], I[I_DELAY], I[I_STEPS], tap, PL(P_PENDING), PB(P_ARMED), PL(P_DUE));
+    return EV_END;
 }
 
 /* out: seconds done, event, switch seconds left, the last solve's iterations (-1: none) */
@@ -113,9 +196,19 @@ void run_seconds(void **p, const int64_t *I, const double *D, int64_t *out) {
             memcpy(armed_save, armed, n);
             tap_sample(n, t, PD(P_VSENSED), ones, conv, D[D_VREG], D[D_HALF_BAND], D[D_PTRATIO], D[D_BASE_V],
                        I[I_DELAY], I[I_STEPS], tap, pending, armed, due);
-            if (tap_act(n, t, ones, conv, I[I_TAP_DELAY], I[I_STEPS], tap, pending, armed, due, PB(P_MOVED)))
-                roll = EV_TAP;
-            else {
+            int64_t its = ret >> 2;
+            int moves = tap_act(n, t, ones, conv, I[I_TAP_DELAY], I[I_STEPS], tap, pending, armed, due, PB(P_MOVED));
+            if (moves) {
+                roll = tap_move(p, I, D, N(S_VMAG), N(S_U), N(S_V), &its);
+                if (roll != EV_END) {  /* (set_taps undone) */
+                    const double *g = PD(P_GATHER);
+                    memcpy(PL(P_SEL), g, n * sizeof(int64_t));
+                    memcpy(PD(P_U0), g + n, 2 * n * nb * sizeof(double));
+                    memcpy(PD(P_V0), g + n + 2 * n * nb, 2 * n * nc * sizeof(double));
+                }
+            }
+            ret = (its << 2) | (ret & 3);
+            if (roll == EV_END) {
                 sparse_rows(n, N(S_VMAG), k, 1, u, I[I_AW], PL(P_AV_INDEX), PD(P_AV_WEIGHT), N(S_V_INV), u);
                 if (attack_record(n, u, I[I_WINDOW], t, N(S_V_INV), ones, PL(P_KIND), PB(P_LAUNCHED),
                                   PL(P_A_START), PL(P_A_END), PD(P_V_HIST)))
