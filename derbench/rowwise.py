@@ -24,18 +24,18 @@ class SparseRows:
 
     def __init__(self, m: torch.Tensor) -> None:
         self.n, self.k = m.shape
+        dev = m.device
         nz = (m != 0).T  # [k, n]
         cols, rows = nz.nonzero(as_tuple=True)  # (by column, then by increasing row)
         counts = nz.sum(1)
         width = max(int(counts.max()), 1) if self.k else 1
         # column j: its nonzero rows in increasing order, padded with row 0 at weight 0 (a
         # scatter of the nonzeros: IEEE 8500's [n, k] column sort took minutes)
-        pos = torch.arange(len(cols)) - (torch.cumsum(counts, 0) - counts)[cols]
-        self.index = torch.zeros(self.k, width, dtype=torch.long)
+        pos = torch.arange(len(cols), device=dev) - (torch.cumsum(counts, 0) - counts)[cols]
+        self.index = torch.zeros(self.k, width, dtype=torch.long, device=dev)
         self.index[cols, pos] = rows
-        self.weight = torch.zeros(self.k, width, dtype=m.dtype)
+        self.weight = torch.zeros(self.k, width, dtype=m.dtype, device=dev)
         self.weight[cols, pos] = m[rows, cols]
-        self.index, self.weight = self.index.to(m.device), self.weight.to(m.device)
         self.fused_check: tuple | None = None  # derbench.der.fused's check of these tables, once made
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

@@ -148,10 +148,14 @@ def _flat(obj, prefix=""):
 def _same(a, b):
     fa, fb = _flat(a), _flat(b)
     assert fa.keys() == fb.keys()
+    # the metrics rows a checkpoint carries keep their wall-time cells (time/...): not compared
+    timed = {k.rsplit("/metrics_columns/", 1)[0] + f"/metrics_rows/{{}}/{k.rsplit('/', 1)[1]}"
+             for k, v in fa.items() if "/metrics_columns/" in k and str(v).startswith("time/")}
+    skip = {t.format(i) for t in timed for i in range(len(fa))}
     for k in fa:
         if isinstance(fa[k], torch.Tensor):
             assert torch.equal(fa[k], fb[k]), k
-        elif "time" not in k and "wall" not in k and "digest" not in k:
+        elif k not in skip and not any(w in k for w in ("time", "wall", "digest", "sha256")):
             assert fa[k] == fb[k] or (fa[k] != fa[k] and fb[k] != fb[k]), k
 
 

@@ -45,8 +45,11 @@ def test_leaderboard_command_writes_the_tables_and_reuses_finished_runs(tmp_path
 
 @pytest.mark.parametrize("args, match", [(["--seeds", "0"], "--seeds"), (["--epochs", "0"], "--epochs")])
 def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
-    assert main(["leaderboard", *args, "--out", str(tmp_path)]) == 2
+    with pytest.raises(SystemExit) as stop:  # (refused by the parser: derbench.limits' ranges)
+        main(["leaderboard", *args, "--out", str(tmp_path)])
+    assert stop.value.code == 2
     assert match in capsys.readouterr().err
+    assert not (tmp_path / "leaderboard.md").exists()
 
 
 @pytest.mark.slow  # ~60 s quiet; the command itself: test_leaderboard_command_writes_the_tables_and_reuses_finished_runs
