@@ -47,6 +47,7 @@ from derbench.algos.trainconfig import TrainConfig
 from derbench.algos.trainer import EpochTrainer
 from derbench.devices import env_device
 from derbench.errors import DerbenchError
+from derbench.limits import HIDDEN_MAX, MINIBATCH_MAX, ROWS_MAX
 
 __all__ = ["SAC", "SACConfig", "build", "default_target_entropy"]
 
@@ -64,13 +65,13 @@ class SACConfig(TrainConfig):
     algo: ClassVar[str] = "sac"
     RANGES: ClassVar[dict[str, str]] = {
         **TrainConfig.RANGES,
-        "hidden": "(0, 4096]",  # bounds: derbench.limits' values (HIDDEN_MAX, ROWS_MAX, MINIBATCH_MAX)
+        "hidden": f"(0, {HIDDEN_MAX}]",
         "lr": "(0, inf)",
         "gamma": "[0, 1)",
         "tau": "(0, 1]",
-        "episodes_per_epoch": "(0, 100000]",
-        "updates_per_epoch": "(0, 1000000]",
-        "batch_size": "(0, 1000000]",
+        "episodes_per_epoch": f"(0, {ROWS_MAX}]",
+        "updates_per_epoch": f"(0, {MINIBATCH_MAX}]",
+        "batch_size": f"(0, {MINIBATCH_MAX}]",
         "buffer_size": "(0, 10000000]",  # the storage is allocated whole: ~1 GB at most
         "reward_scale": "(0, inf)",
         "alpha_init": "(0, inf)",
