@@ -24,12 +24,17 @@ SHORT = dict(episode_s=240, attack_start_s=60, warmup_s=20)
 V_TOL = 1e-6  # pu, max over monitored nodes and seconds
 
 
-def _episodes(engine: str, policy, n: int, task="imbalance", **overrides):
+def _episodes(engine: str, policy, n: int, task="imbalance", decisions: int | None = None,
+              solves: dict | None = None, **overrides):
+    """``n`` evaluation episodes (the first ``decisions`` of them) and their recorded seconds;
+    ``solves``: filled with every power-flow solve, :func:`_keep_solves`."""
     env = make_env(feeder="ieee37", task=task, batch_size=(n,), seed=0, backend=engine,
                    record_seconds=True, tolerance=1e-9, scenarios="eval", **{**SHORT, **overrides})
+    if solves is not None:
+        _keep_solves(env, solves)
     td = env.reset(TensorDict({"scenario_seed": torch.arange(n)}, batch_size=[n]))
     seconds = []
-    for _ in range(env.cfg.n_steps):
+    for _ in range(decisions or env.cfg.n_steps):
         act = torch.zeros(n, 3) if policy is None else policy(td["observation"])
         td = env.step(td.set("action", act))["next"]
         seconds.append(td["seconds"])
@@ -131,36 +136,29 @@ def _saturating(obs: torch.Tensor) -> torch.Tensor:
     return (-0.5 * obs[..., 6:9].to(torch.float32)).clamp(-0.1, 0.1)
 
 
-def _kept_episodes(engine: str, policy, n: int, decisions: int | None = None):
-    """:func:`_episodes`, also keeping every power-flow solve: ``{(row, second): (kW, kvar,
-    node voltages)}``, the powers in feeder order (loads, then inverters), the last solve of a
+def _keep_solves(env, solves: dict) -> None:
+    """Keep every power-flow solve of ``env`` in ``solves``: ``{(row, second): (kW, kvar, node
+    voltages)}``, the powers in feeder order (loads, then inverters), the last solve of a
     second (after a tap move) kept."""
-    env = make_env(feeder="ieee37", task="imbalance", batch_size=(n,), seed=0, backend=engine,
-                   record_seconds=True, tolerance=1e-9, scenarios="eval", **SHORT)
-    solves, nl, nu = {}, len(env.sim.feeder.load_names), env.sim.feeder.n_inverters
-    be = env.sim.backend
-    if engine == "opendss":
+    n, be = env.sim.n, env.sim.backend
+    nl, nu = len(env.sim.feeder.load_names), env.sim.feeder.n_inverters
+    if env.backend_name == "opendss":
         for r, ctx in enumerate(be._contexts):
             def kept(kw, kvar, _r=r, _solve=ctx.solve):
                 out = _solve(kw, kvar)
                 solves[(_r, int(env.sim.t[_r]))] = (kw.copy(), kvar.copy(), out[0].copy())
                 return out
             ctx.solve = kept
-    else:
-        def kept_power(power, rows=None, _solve=be.solve_power):
-            out = _solve(power, rows)
-            for i, r in enumerate(range(n) if rows is None else rows.tolist()):
-                p = power[i if rows is not None else r].double()
-                kw, kvar = torch.cat([p[:nl], p[nl:nl + nu]]), torch.cat([p[nl + nu:2 * nl + nu], p[2 * nl + nu:]])
-                solves[(r, int(env.sim.t[r]))] = (kw.numpy().copy(), kvar.numpy().copy(), out[0][r].numpy().copy())
-            return out
-        be.solve_power = kept_power
-    td, seconds = env.reset(TensorDict({"scenario_seed": torch.arange(n)}, batch_size=[n])), []
-    for _ in range(decisions or env.cfg.n_steps):
-        act = torch.zeros(n, 3) if policy is None else policy(td["observation"])
-        td = env.step(td.set("action", act))["next"]
-        seconds.append(td["seconds"])
-    return env, torch.cat(seconds, dim=1), solves
+        return
+
+    def kept_power(power, rows=None, _solve=be.solve_power):
+        out = _solve(power, rows)
+        for i, r in enumerate(range(n) if rows is None else rows.tolist()):
+            p = power[i if rows is not None else r].double()
+            kw, kvar = torch.cat([p[:nl], p[nl:nl + nu]]), torch.cat([p[nl + nu:2 * nl + nu], p[2 * nl + nu:]])
+            solves[(r, int(env.sim.t[r]))] = (kw.numpy().copy(), kvar.numpy().copy(), out[0][r].numpy().copy())
+        return out
+    be.solve_power = kept_power
 
 
 def _opendss_from(feeder, taps, parts, start: torch.Tensor) -> torch.Tensor:
@@ -237,8 +235,9 @@ def test_where_the_engines_part_the_power_flow_has_two_solutions():
     (constant power above, a line to ``vlowpu`` below: the load current peaks there), where the
     power flow has two solutions 1e-3 pu apart. OpenDSS, iterating from its last second,
     reaches one, the torch engine the other, and the episodes part there."""
-    dss_env, ref, solves = _kept_episodes("opendss", _saturating, 1, decisions=2)  # (0-60 s)
-    _, got, other = _kept_episodes("torch", _saturating, 1, decisions=2)
+    solves, other = {}, {}
+    dss_env, ref = _episodes("opendss", _saturating, 1, decisions=2, solves=solves)  # (0-60 s)
+    _, got = _episodes("torch", _saturating, 1, decisions=2, solves=other)
     assert float((got["v"] - ref["v"]).abs().max()) > 1e-4, "the episode no longer reaches the kink"
     assert _assert_agree_until_two_solutions(dss_env.sim.feeder, solves, other, ref, got) == 1
 
@@ -266,8 +265,9 @@ def trained(tmp_path_factory):
 def test_imbalance_voltages_under_a_trained_policy(engine, trained):
     """A trained policy's episodes: within V_TOL of OpenDSS up to any second where the power
     flow has two solutions (asserted as such), with the same tap events until then."""
-    dss_env, ref, solves = _kept_episodes("opendss", trained, 3)
-    _, got, other = _kept_episodes(engine, trained, 3)
+    solves, other = {}, {}
+    dss_env, ref = _episodes("opendss", trained, 3, solves=solves)
+    _, got = _episodes(engine, trained, 3, solves=other)
     assert float(ref["offsets"].abs().max()) > 1e-3  # (the policy acts)
     parted = _assert_agree_until_two_solutions(dss_env.sim.feeder, solves, other, ref, got)
     err = float((got["v"] - ref["v"]).abs().max())
