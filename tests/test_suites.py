@@ -115,6 +115,7 @@ def test_the_suite_scenarios_are_deterministic_per_seed(part_envs):
             assert {s.seed for s in a}.isdisjoint({s.seed for s in c})
 
 
+@pytest.mark.slow  # ~25 s of suite episodes; the suites' scenarios: the tests above
 def test_the_suite_metrics_are_deterministic_and_a_zero_policy_cuts_nothing(runs):
     assert summaries(runs["nudge"]) == summaries(runs["nudge again"])
     assert summaries(runs["nudge"]) != summaries(runs["nudge seed 4"])  # its delays differ

@@ -11,7 +11,7 @@ from derbench.cli.common import OneLineParser, error_line, interrupted_line, set
 from derbench.errors import DerbenchError
 
 # Each module defines ``register(subparsers)`` adding its parser with ``set_defaults(func=...)``.
-COMMANDS = ("evaluate", "train", "leaderboard", "score", "view", "plot", "demo", "info", "verify")
+COMMANDS = ("evaluate", "train", "leaderboard", "score", "board", "view", "plot", "demo", "info", "verify")
 
 
 def build_parser() -> argparse.ArgumentParser:

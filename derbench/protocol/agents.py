@@ -115,8 +115,8 @@ class Agent:
 def as_agent(obj, *, task: str, action_max: float = 0.1) -> Agent | None:
     """An :class:`Agent` of a SPEC string (:func:`load_agent`), an Agent, or a Python callable
     (kinds as for ``module:function``); None (or ``"none"``) is no defence."""
-    if obj is None or isinstance(obj, Agent):
-        return obj
+    if obj is None or isinstance(obj, Agent) or hasattr(obj, "for_entries"):
+        return obj  # for_entries: an actor bound per env group (the reference rows)
     if isinstance(obj, str | Path):
         return load_agent(str(obj), task=task, action_max=action_max)
     if not callable(obj):

@@ -20,7 +20,7 @@ from datetime import UTC, datetime
 
 from derbench.errors import DerbenchError
 from derbench.protocol.agents import Agent, as_agent
-from derbench.protocol.runner import run_split
+from derbench.protocol.runner import run_split, run_splits
 from derbench.protocol.scorecard import (
     FORMAT,
     SCHEMA_VERSION,
@@ -45,6 +45,18 @@ METRIC = {
     "imbalance": "1 - sum_e int max(vi_worst - 0.01, 0) dt (policy) / the same for no defence, over the "
                  "scoring window, floor -1",
 }
+
+
+_BASELINES: dict[str, dict] = {}
+"""No defence's episodes per (split, engine, device, overrides) in this process: scoring
+several agents on one split simulates no defence once (it is deterministic)."""
+
+
+def _baseline(sp, *, backend, device, overrides, log) -> dict:
+    key = json.dumps([sp.sha256, len(sp.entries), backend, str(device), overrides or {}], sort_keys=True)
+    if key not in _BASELINES:
+        _BASELINES[key] = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
+    return _BASELINES[key]
 
 
 def score(
@@ -87,12 +99,14 @@ def score(
     t0 = time.perf_counter()
     say = log or (lambda _m: None)
     say(f"{t.id} {sp.name}: {len(sp.entries)} episodes, no defence")
-    base = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
+    base = _baseline(sp, backend=backend, device=device, overrides=overrides, log=log)
+    say(f"{len(agents)} run(s): {', '.join(a.name if a else 'none' for a in agents)}")
+    live = [a for a in agents if a is not None]  # no defence's runs reuse its baseline
+    ran_live = iter(run_splits(live, sp, backend=backend, device=device, overrides=overrides, log=log)
+                    if live else [])
     results, values = [], []
-    for k, agent in enumerate(agents):
-        say(f"run {k}: {agent.name if agent else 'none'}")
-        ran = run_split(agent, sp, backend=backend, device=device, overrides=overrides, log=log) \
-            if agent is not None else base
+    for agent in agents:
+        ran = next(ran_live) if agent is not None else base
         results.append(score_from_values(ran["episodes"], base["episodes"]))
         values.append(ran["episodes"])
     run_scores = [r["score"] for r in results]

@@ -22,9 +22,10 @@ from derbench.errors import DerbenchError
 from derbench.evaluation import episode_metrics
 from derbench.protocol.splits import Split, SplitEntry
 from derbench.protocol.window import scoring_window, window_terms
-from derbench.rollout import TRACE_KEYS, rollout
+from derbench.rollout import TRACE_KEYS, rollout, zero_policy
 
-__all__ = ["ANSI_RANGE_A", "IMBALANCE_LIMIT", "ListSampler", "episode_values", "run_split"]
+__all__ = ["ANSI_RANGE_A", "IMBALANCE_LIMIT", "ListSampler", "episode_values", "run_split", "run_splits",
+           "scored_quantity"]
 
 IMBALANCE_LIMIT = 0.01
 """The imbalance target (VI 1 %): the paper's policy brings the largest imbalance 'from 3 %
@@ -69,30 +70,80 @@ def run_split(
     ``{"episodes": one dict per entry in the split's order (:func:`episode_values`),
     "engine": the engine's name, "windows": one per env group}``. ``overrides``: env fields
     on top of every entry's (tests shorten episodes with them; a score never uses them)."""
-    out: list[dict | None] = [None] * len(split.entries)
+    return run_splits([policy], split, backend=backend, device=device, overrides=overrides, log=log)[0]
+
+
+ROWS_PER_ENV = 160
+"""Rows of one batched env when several agents run a split together: per-second Python and
+torch work is shared by the rows, while the memory of the reference engine grows with them."""
+
+
+def run_splits(
+    policies: Sequence[Callable | None],
+    split: Split,
+    *,
+    backend: str = "opendss",
+    device: str | torch.device = "cpu",
+    overrides: dict | None = None,
+    log: Callable[[str], None] | None = None,
+    rows: int = ROWS_PER_ENV,
+) -> list[dict]:
+    """:func:`run_split` of each policy, with several policies' copies of an env group's
+    entries stepped as one batch (up to ``rows`` rows): policy ``k`` acts on its own block of
+    rows. A row's numbers do not depend on its batch (:mod:`derbench.rowwise`), so each result
+    is the one :func:`run_split` gives alone."""
+    outs: list[list[dict | None]] = [[None] * len(split.entries) for _ in policies]
     engine, windows = None, []
     for fields, idx in groups(split):
         fields = {**fields, **(overrides or {})}
         t0 = time.perf_counter()
-        env = make_env(feeder=split.task.feeder, task=split.task.task, batch_size=(len(idx),), seed=0,
-                       backend=backend, record_seconds=True, device=device, **fields)
+        n = len(idx)
         entries = [split.entries[i] for i in idx]
-        env.sampler = ListSampler([e.scenario for e in entries])
-        ro = rollout(env, policy, torch.arange(len(idx), dtype=torch.int64), trace_keys=_KEYS)
-        for i, values in zip(idx, episode_values(ro, env.cfg, split.task.task, entries), strict=True):
-            out[i] = values
+        per_env = max(1, rows // n)
+        env = None
+        for first in range(0, len(policies), per_env):
+            block = list(range(first, min(first + per_env, len(policies))))
+            if env is None or env.batch_size[0] != n * len(block):
+                env = make_env(feeder=split.task.feeder, task=split.task.task, batch_size=(n * len(block),),
+                               seed=0, backend=backend, record_seconds=True, device=device, **fields)
+            env.sampler = ListSampler([e.scenario for e in entries] * len(block))
+            acts = [_bound(policies[k], entries) for k in block]
+            ro = rollout(env, _blocks(acts, n), torch.arange(n * len(block), dtype=torch.int64), trace_keys=_KEYS)
+            values = episode_values(ro, env.cfg, split.task.task, entries * len(block))
+            for j, k in enumerate(block):
+                for i, v in zip(idx, values[j * n:(j + 1) * n], strict=True):
+                    outs[k][i] = v
         engine = env.backend_name
         start, end = scoring_window(env.cfg, split.task.task)
-        windows.append({"env": fields, "episodes": len(idx), "start_s": start, "end_s": end,
+        windows.append({"env": fields, "episodes": n, "start_s": start, "end_s": end,
                         "terms": window_terms(env.cfg, split.task.task)})
         if log is not None:
-            log(f"{len(idx)} episode(s) with env {fields or '{}'}: {time.perf_counter() - t0:.1f} s")
-    return {"episodes": out, "engine": engine, "windows": windows}
+            log(f"{n} episode(s) x {len(policies)} agent(s) with env {fields or '{}'}: "
+                f"{time.perf_counter() - t0:.1f} s")
+    return [{"episodes": out, "engine": engine, "windows": windows} for out in outs]
 
 
-def episode_values(ro, cfg, task: str, entries: Sequence[SplitEntry]) -> list[dict]:
-    """Per episode: the scored ``quantity`` and the KPIs' raw values (docs/protocol.md)."""
-    tr = ro.trace
+def _bound(policy, entries) -> Callable:
+    if policy is None:
+        return zero_policy
+    return policy.for_entries(entries) if hasattr(policy, "for_entries") else policy
+
+
+def _blocks(acts: Sequence[Callable], n: int) -> Callable:
+    """One policy over ``len(acts)`` blocks of ``n`` rows: block ``k``'s rows act by ``acts[k]``."""
+    if len(acts) == 1:
+        return acts[0]
+
+    def act(td):
+        parts = [acts[k](td[k * n:(k + 1) * n].clone(False)).get("action") for k in range(len(acts))]
+        return td.set("action", torch.cat(parts, 0))
+
+    return act
+
+
+def scored_quantity(tr, cfg, task: str) -> torch.Tensor:
+    """``[B]``: each episode's scored quantity, the integral over the scoring window of the
+    worst VO (oscillation) or of the worst VI above the 1 % target (imbalance)."""
     t, active = tr["sim_time"], tr["active"]
     start, end = scoring_window(cfg, task)
     scored = active & (t >= start) & (t < end)
@@ -100,7 +151,15 @@ def episode_values(ro, cfg, task: str, entries: Sequence[SplitEntry]) -> list[di
         per_s = tr["vo_worst"]
     else:
         per_s = (tr["vi_worst"] - IMBALANCE_LIMIT).clamp_min(0.0)
-    quantity = (per_s * scored).sum(-1)  # 1 s per sample: an integral in (VO or pu) x s
+    return (per_s * scored).sum(-1)  # 1 s per sample: an integral in (VO or pu) x s
+
+
+def episode_values(ro, cfg, task: str, entries: Sequence[SplitEntry]) -> list[dict]:
+    """Per episode: the scored ``quantity`` and the KPIs' raw values (docs/protocol.md)."""
+    tr = ro.trace
+    active = tr["active"]
+    start, end = scoring_window(cfg, task)
+    quantity = scored_quantity(tr, cfg, task)
     v = tr["v"]
     lo, hi = ANSI_RANGE_A
     outside = (((v < lo) | (v > hi)) & active.unsqueeze(-1)).sum((-1, -2))

@@ -72,6 +72,7 @@ def test_adaptive_noise_on_ray_gives_the_single_process_run(ray_local, tmp_path)
     assert same(results(tmp_path / "k2"), local)
 
 
+@pytest.mark.slow  # ~22 s; worker-count independence stays in the default run
 def test_a_worker_killed_mid_epoch_is_replaced_and_the_epoch_is_unchanged(ray_local):
     import ray
 

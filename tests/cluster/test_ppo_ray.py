@@ -127,6 +127,7 @@ class TestSplit:
             next(iter(collector))
 
 
+@pytest.mark.slow  # ~50 s with its workers; the split of rows over workers: TestSplit
 class TestRayEpisodeCollector:
     def test_an_epoch_is_E_whole_episodes_in_the_in_process_layout(self, scenario):
         batch = scenario["batch0"]

@@ -79,6 +79,7 @@ def test_a_killed_head_resumes_from_its_checkpoint_to_the_same_run(tmp_path):
     assert all(torch.equal(want[k], got[k]) for k in want)
 
 
+@pytest.mark.slow  # ~13 s: a node of its own
 def test_a_node_without_derbench_is_refused_before_any_work(tmp_path):
     fake = tmp_path / "site"
     (fake / "derbench").mkdir(parents=True)

@@ -12,6 +12,7 @@ TINY = ["--tasks", "oscillation", "--algos", "adam-ars", "--seeds", "1", "--epoc
         "--set", "eval_episodes=2"]
 
 
+@pytest.mark.slow  # ~100 s: 94 s of it the suites on OpenDSS; the protocol board: tests/protocol/test_board.py
 def test_leaderboard_command_writes_the_tables_and_reuses_finished_runs(tmp_path, capsys):
     out = tmp_path / "lb"
     assert main(["leaderboard", *TINY, "--out", str(out)]) == 0
@@ -52,7 +53,7 @@ def test_leaderboard_command_rejects_bad_options(tmp_path, capsys, args, match):
     assert not (tmp_path / "leaderboard.md").exists()
 
 
-@pytest.mark.slow  # ~60 s quiet; the command itself: test_leaderboard_command_writes_the_tables_and_reuses_finished_runs
+@pytest.mark.slow  # ~60 s quiet
 def test_leaderboard_trains_the_named_derbench_configuration(tmp_path):
     """``--preset derbench`` applies derbench/configs/derbench.toml on top of the paper's values
     (imbalance, Adam-ARS: two scenarios shared by all directions, tanh squash)."""

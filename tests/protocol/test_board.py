@@ -1,0 +1,133 @@
+"""The protocol leaderboard: reference rows, the tables and figures, the page in Chromium."""
+
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import derbench.protocol as protocol
+from derbench.errors import DerbenchError
+from derbench.protocol.agents import as_agent
+from derbench.protocol.boardview import load_board, markdown, render
+from derbench.protocol.references import PerEpisodeConstant, pattern_search
+from derbench.protocol.runner import run_split, run_splits
+from derbench.protocol.splits import load_split
+
+SHORT = {"episode_s": 120, "attack_start_s": 30, "warmup_s": 10}  # tests only: 2-minute episodes
+TASK = "ieee37-imbalance-v1"
+CHROMIUM = os.environ.get("DERBENCH_CHROMIUM", "/usr/bin/chromium")
+
+
+def constant(c):
+    return lambda obs: np.tile(c, (obs.shape[0], 1))
+
+
+def test_a_per_episode_constant_gives_each_entry_its_own_offset():
+    split = load_split(TASK).head(2)
+    ids = [e.id for e in split.entries]
+    offsets = {ids[0]: [0.05, -0.05, 0.05], ids[1]: [-0.03, 0.0, 0.03]}
+    agents = [PerEpisodeConstant(offsets, "ref"), *(as_agent(constant(offsets[i]), task="imbalance") for i in ids)]
+    mixed, first, second = run_splits(agents, split, backend="torch", overrides=SHORT)
+    # entry k under its own offset = entry k when every row holds that offset
+    assert mixed["episodes"][0] == first["episodes"][0] and mixed["episodes"][1] == second["episodes"][1]
+    assert mixed["episodes"][0]["quantity"] != mixed["episodes"][1]["quantity"]
+    with pytest.raises(DerbenchError, match="no offset for episode"):
+        run_split(PerEpisodeConstant({ids[0]: [0, 0, 0]}, "ref"), split, backend="torch", overrides=SHORT)
+
+
+def test_agents_scored_in_one_batch_get_the_results_they_get_alone():
+    """On the reference engine: several agents' rows in one env, in blocks of 2 agents."""
+    split = load_split(TASK).head(1)
+    agents = [as_agent(constant([0.05, -0.05, 0.05]), task="imbalance"), None,
+              PerEpisodeConstant({split.entries[0].id: [-0.02, 0.02, 0.0]}, "ref")]
+    together = run_splits(agents, split, backend="opendss", overrides=SHORT, rows=2)
+    for agent, got in zip(agents, together, strict=True):
+        assert got["episodes"] == run_split(agent, split, backend="opendss", overrides=SHORT)["episodes"]
+
+
+def test_the_hindsight_search_is_never_worse_than_no_defence_on_its_engine():
+    split = load_split(TASK).head(1)
+    found = pattern_search(split, per_episode=True, steps=(0.05,), backend="torch", overrides=SHORT)
+    assert found["evaluated"] == 27
+    (e,), (none,) = split.entries, run_split(None, split, backend="torch", overrides=SHORT)["episodes"]
+    assert max(abs(x) for x in found["offsets"][e.id]) <= 0.1
+    assert found["quantity"][e.id] < none["quantity"]  # zero is a candidate, and it is beaten here
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("board")
+    cards = folder / "cards"
+    cards.mkdir()
+    rows = {"none": "none", "constant-tuned": constant([0.05, -0.05, 0.05]),
+            "alpha": [constant([0.05, -0.05, 0.05]), constant([0.03, -0.03, 0.03])],
+            "beta": [constant([-0.05, 0.05, 0.0]), constant([-0.02, 0.02, 0.0])]}
+    for row, policy in rows.items():
+        protocol.score(TASK, policy, episodes=3, backend="torch", overrides=SHORT, reps=200,
+                       out=cards / f"{row}_{TASK}.json")
+    return folder
+
+
+def test_a_card_that_is_no_protocol_score_is_refused_by_the_board(board):
+    with pytest.raises(DerbenchError, match="not a protocol score"):
+        load_board(board)
+
+
+def test_the_board_tabulates_every_card_with_its_interval_and_kpis(board):
+    b = load_board(board, protocol_only=False)
+    assert b.rows == ["none", "constant-tuned", "alpha", "beta"]  # fixed rows first
+    md = markdown(b)
+    first = md.split("\n\n")[0].splitlines()
+    assert first[0] == f"| row | {TASK} | all tasks |"
+    card = json.loads((board / "cards" / f"alpha_{TASK}.json").read_text())
+    lo, hi = card["score"]["ci"]
+    assert f"{card['score']['iqm']:.3f} [{lo:.3f}, {hi:.3f}] (2 runs)" in first[4]
+    assert "no defence | 0 (the scale's zero)" in first[2]
+    assert "| alpha | beta |" in md and "| beta | alpha |" in md  # both directions of P(X > Y)
+    pairs = md.strip().split("\n\n")[-1].splitlines()[2:]  # the last table: P(X > Y)
+    p = {(ln.split("|")[1].strip(), ln.split("|")[2].strip()): float(ln.split("|")[3]) for ln in pairs}
+    assert p[("alpha", "beta")] + p[("beta", "alpha")] == pytest.approx(1.0)
+
+
+def test_the_board_command_refuses_cards_of_short_episodes_in_one_line(board, capsys):
+    from derbench.cli import main
+
+    assert main(["board", "--out", str(board), "--render-only"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a protocol score" in err[0]
+
+
+@pytest.fixture(scope="module")
+def rendered(board):
+    return render(board, protocol_only=False)
+
+
+def test_render_writes_the_page_the_figures_and_the_csv(rendered):
+    paths = rendered
+    for name in ("intervals.png", "profiles.png"):
+        assert paths[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page = paths["leaderboard.html"].read_text()
+    assert page.count("data:image/png;base64,") == 2  # self-contained: the figures inline
+    assert f"href='cards/alpha_{TASK}.json'" in page and "derbench score --task" in page
+    rows = paths["leaderboard.csv"].read_text().splitlines()
+    assert rows[0].startswith("row,task,runs,iqm,ci_low,ci_high") and len(rows) == 5
+    board_json = json.loads(paths["board.json"].read_text())
+    assert [r["row"] for r in board_json["rows"]] == ["none", "constant-tuned", "alpha", "beta"]
+
+
+@pytest.mark.browser
+def test_the_page_opens_in_headless_chromium(rendered, tmp_path):
+    if not shutil.which(CHROMIUM) and not os.path.exists(CHROMIUM):
+        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)")
+    page = rendered["leaderboard.html"]
+    shot = tmp_path / "board.png"
+    dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom",
+                          page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert "<table id=\"scores\">" in dom.stdout and dom.stdout.count("<img") == 2
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
+                    "--window-size=1200,900", page.as_uri()], capture_output=True, timeout=120, check=True)
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
