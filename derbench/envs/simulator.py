@@ -177,7 +177,8 @@ class FeederSimulator(EpisodeStart, Readout):
         if self._fused is None:
             load_kw, load_kvar, p_avail = self._inputs(t)
             v_nodes, ok = self.backend.solve(load_kw, load_kvar, self.bank.total_p, self.bank.total_q, rows)
-            all_ok = bool(ok.all())
+            all_ok = getattr(self.backend, "all_converged", None)  # the torch engine has read it: no 2nd sync
+            all_ok = bool(ok.all()) if all_ok is None else all_ok
             v_nodes = v_nodes.to(self.device)
             parts = torch.view_as_real(v_nodes).transpose(1, 2).reshape(2 * self.n, -1)
             re_im = self.channels(parts).view(self.n, 2, -1)  # real and imaginary parts

@@ -85,7 +85,10 @@ class FixedPoint:
                 nxt = new if damp.beta is None else damp.mix(u, step, new)
                 vm2 = (nxt * nxt.conj()).real
                 stale_at = (vm2 <= st["lo2"]) | (vm2 > st["hi2"])  # [b, Nb]
-                any_done, any_grow, any_stale = torch.stack([done.any(), grow.any(), stale_at.any()]).tolist()
+                # the rows finished if this iteration accepts: counted in the same host read
+                fin = done | ~torch.isfinite(err2) if acc is None else acc[0] | done | ~torch.isfinite(err2)
+                any_done, any_grow, any_stale, n_fin_read = torch.stack(
+                    [done.any(), grow.any(), stale_at.any(), fin.sum()]).tolist()
             prev = err2
             st["u"] = nxt
             stale = None
@@ -109,7 +112,8 @@ class FixedPoint:
                 first = (done & ~acc[0])[:, None]
                 acc = [acc[0] | done, torch.where(first, new, acc[1]), torch.where(first, j, acc[2])]
             finished = acc[0] | ~torch.isfinite(err2)
-            n_fin, n_rows = int(finished.sum()), finished.numel()
+            n_fin = int(finished.sum()) if kern is not None else int(n_fin_read)
+            n_rows = finished.numel()
             if n_fin == n_rows:
                 break
             if n_rows < 64 or n_fin < n_rows // 2:

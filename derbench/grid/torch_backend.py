@@ -255,7 +255,9 @@ class TorchBackend(FixedPoint, PowerFlowBackend):
 
     # -- the solve -------------------------------------------------------------------------
     def solve(self, load_kw, load_kvar, inv_kw, inv_kvar, rows=None):
-        return self.solve_power(torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1), rows)[:2]
+        """``(V, converged)``; ``all_converged`` keeps whether every solved row converged."""
+        v, ok, self.all_converged = self.solve_power(torch.cat([load_kw, inv_kw, load_kvar, inv_kvar], dim=-1), rows)
+        return v, ok
 
     def solve_power(self, power, rows=None):
         """:meth:`solve` from the loads' and the inverters' powers in one matrix: ``[n, 2 (L +
