@@ -45,10 +45,13 @@ def _episode_digest(device="cpu", steps=None, **kw) -> str:
     return h.hexdigest()[:16]
 
 
+SLOW = pytest.mark.slow  # ~10 s each: the default run keeps one case of each test
+
+
 @pytest.mark.parametrize("kw", [
     dict(backend="torch"),  # IEEE 37's regulator under tap control
-    dict(backend="torch", regulator="fixed", task="imbalance"),
-    dict(backend="opendss"),
+    pytest.param(dict(backend="torch", regulator="fixed", task="imbalance"), marks=SLOW),
+    pytest.param(dict(backend="opendss"), marks=SLOW),
     dict(backend="torch", deploy="local"),
 ], ids=["torch", "torch-fixed-imbalance", "opendss", "deployed"])
 def test_env_names_the_device_of_every_tensor(kw):
@@ -70,8 +73,9 @@ def _train(tmp_path, **kw):
     return last, state
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(algo="ars", noise_adapt="snes"),
-                                dict(env={"deploy": "local"})], ids=["adam-ars", "ars-snes", "deployed"])
+@pytest.mark.parametrize("kw", [dict(), pytest.param(dict(algo="ars", noise_adapt="snes"), marks=SLOW),
+                                pytest.param(dict(env={"deploy": "local"}), marks=SLOW)],
+                         ids=["adam-ars", "ars-snes", "deployed"])
 def test_ars_training_names_the_device_of_every_tensor(tmp_path, kw):
     """Two Adam-ARS / ARS epochs with the evaluation and the checkpoints, no stray tensor,
     the same policy bit for bit."""
