@@ -127,10 +127,11 @@ def kpi_means(card: dict) -> dict[str, float | None]:
     return out
 
 
-def training_cost(card: dict) -> tuple[float, float, str] | None:
+def training_cost(card: dict) -> tuple[float, float, str, int, int] | None:
     """Median over a card's runs of the env steps (and training wall seconds) to 95 % of the
-    run's improvement over its first evaluation, with the engine that trained it; None for
-    agents that are not derbench run folders."""
+    run's improvement over its first evaluation, the engine that trained them, and how many of
+    the runs improved at all (the median is over those); None for agents that are not
+    derbench run folders."""
     import tomllib
 
     from derbench.leaderboard.records import convergence
@@ -144,17 +145,15 @@ def training_cost(card: dict) -> tuple[float, float, str] | None:
             return None
         with open(metrics, newline="") as f:
             rows = list(csv.DictReader(f))
-        wall = np.cumsum([float(r["time/epoch_s"]) for r in rows])
-        evals = [(int(r["epoch"]), float(r["eval/reward"])) for r in rows if r.get("eval/reward")]
-        if len(evals) < 2:
-            return None
-        epoch, _ = convergence([e for e, _ in evals], [v for _, v in evals])
-        if epoch is None:
-            return None
-        steps.append(float(rows[epoch - 1]["time/env_steps"]))
-        walls.append(float(wall[epoch - 1]))
         engines.add(str(tomllib.loads(config.read_text()).get("backend", "?")))
-    return float(np.median(steps)), float(np.median(walls)), "/".join(sorted(engines))
+        evals = [(int(r["epoch"]), float(r["eval/reward"])) for r in rows if r.get("eval/reward")]
+        epoch = convergence([e for e, _ in evals], [v for _, v in evals])[0] if len(evals) >= 2 else None
+        if epoch is not None:
+            steps.append(float(rows[epoch - 1]["time/env_steps"]))
+            walls.append(float(np.cumsum([float(r["time/epoch_s"]) for r in rows])[epoch - 1]))
+    if not steps:
+        return None
+    return float(np.median(steps)), float(np.median(walls)), "/".join(sorted(engines)), len(steps), len(card["agents"])
 
 
 def improvement(board: Board) -> list[tuple[str, str, float, list[str]]]:
@@ -206,7 +205,8 @@ def markdown(board: Board) -> str:
             m = kpi_means(card)
             vals = ["—" if m[k] is None else fmt.format(m[k] * scale) for k, _, scale, fmt in KPIS]
             cost = training_cost(card)
-            to95 = "—" if cost is None else f"{cost[0]:,.0f} ({cost[1]:.0f} s, {cost[2]})"
+            to95 = "—" if cost is None else (f"{cost[0]:,.0f} ({cost[1]:.0f} s, {cost[2]})"
+                                             + ("" if cost[3] == cost[4] else f", {cost[3]}/{cost[4]} runs improved"))
             lines.append(f"| {LABELS.get(row, row)} | {t} | " + " | ".join(vals)
                          + f" | {sum(card['score']['failed'])} | {to95} |")
     pairs = improvement(board)

@@ -131,3 +131,20 @@ def test_the_page_opens_in_headless_chromium(rendered, tmp_path):
     subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
                     "--window-size=1200,900", page.as_uri()], capture_output=True, timeout=120, check=True)
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+
+
+def test_training_cost_is_the_median_env_steps_to_95_percent_over_the_runs_that_improved(tmp_path):
+    from derbench.protocol.boardview import training_cost
+
+    agents = []
+    for k, curve in enumerate([(-300, -200, -120, -100), (-300, -120, -101, -100), (-100, -150, -200, -300)]):
+        run = tmp_path / f"r{k}"
+        run.mkdir()
+        (run / "config.toml").write_text('backend = "compiled"\n')
+        lines = ["epoch,eval/reward,time/epoch_s,time/env_steps"]
+        lines += [f"{e + 1},{r},2.0,{100 * (e + 1)}" for e, r in enumerate(curve)]
+        (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+        agents.append({"spec": str(run), "format": "derbench.policy"})
+    # 95 % of the improvement (-110): run 0 at epoch 4, run 1 at epoch 3; run 2 got worse
+    assert training_cost({"agents": agents}) == (350.0, 7.0, "compiled", 2, 3)
+    assert training_cost({"agents": [{"spec": "x.zip", "format": "sb3"}]}) is None
