@@ -148,3 +148,15 @@ def test_training_cost_is_the_median_env_steps_to_95_percent_over_the_runs_that_
     # 95 % of the improvement (-110): run 0 at epoch 4, run 1 at epoch 3; run 2 got worse
     assert training_cost({"agents": agents}) == (350.0, 7.0, "compiled", 2, 3)
     assert training_cost({"agents": [{"spec": "x.zip", "format": "sb3"}]}) is None
+
+
+@pytest.mark.parametrize("args, match", [(["--algo", "nope"], "unknown algorithm 'nope'"),
+                                         (["--task", "ieee99-imbalance-v1"], "unknown task"),
+                                         (["--seeds", "0"], "--seeds must be >= 1")])
+def test_board_bad_input_is_one_line_before_any_work(tmp_path, capsys, args, match):
+    from derbench.cli import main
+
+    assert main(["board", "--out", str(tmp_path / "b"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0]
+    assert not (tmp_path / "b").exists()
