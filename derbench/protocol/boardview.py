@@ -104,6 +104,15 @@ def _interval(value: float, ci, n: int) -> str:
     return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] ({n} runs)"
 
 
+def label(board: Board, row: str) -> str:
+    """A row's name in the tables: a submitted agent's says what was submitted."""
+    if row in LABELS:
+        return LABELS[row]
+    agent = next(iter(board.cards[row].values()))["agents"][0]
+    fmt = agent.get("format", "")
+    return row if fmt == "derbench.policy" else f"{row} (submitted: {fmt or agent.get('kind', '?')})"
+
+
 def score_rows(board: Board) -> list[dict]:
     """One dict per row: label, per-task ``(iqm, ci, n)`` and the aggregate."""
     out = []
@@ -114,7 +123,7 @@ def score_rows(board: Board) -> list[dict]:
             if card is not None:
                 s = card["score"]
                 cells[t] = (s["iqm"], s["ci"], len(s["runs"]))
-        out.append({"row": row, "label": LABELS.get(row, row), "cells": cells, "all": board.aggregate(row)})
+        out.append({"row": row, "label": label(board, row), "cells": cells, "all": board.aggregate(row)})
     return out
 
 
@@ -207,7 +216,7 @@ def markdown(board: Board) -> str:
             cost = training_cost(card)
             to95 = "—" if cost is None else (f"{cost[0]:,.0f} ({cost[1]:.0f} s, {cost[2]})"
                                              + ("" if cost[3] == cost[4] else f", {cost[3]}/{cost[4]} runs improved"))
-            lines.append(f"| {LABELS.get(row, row)} | {t} | " + " | ".join(vals)
+            lines.append(f"| {label(board, row)} | {t} | " + " | ".join(vals)
                          + f" | {sum(card['score']['failed'])} | {to95} |")
     pairs = improvement(board)
     if pairs:
