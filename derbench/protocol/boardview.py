@@ -222,6 +222,9 @@ def markdown(board: Board) -> str:
     if pairs:
         lines += ["", "| P(X > Y) | Y | P | tasks |", "|---|---|---|---|"]
         lines += [f"| {x} | {y} | {p:.2f} | {len(ts)} |" for x, y, p, ts in pairs]
+    lines += ["", "| row | task | reproduce |", "|---|---|---|"]
+    lines += [f"| {row} | {t} | `{reproduce(row, t, card)}` |" for row in board.rows
+              for t, card in sorted(board.cards[row].items())]
     return "\n".join(lines) + "\n"
 
 
@@ -288,6 +291,12 @@ def _png(fig, plt) -> bytes:
     return buf.getvalue()
 
 
+def _cell(text: str) -> str:
+    if len(text) > 1 and text[0] == text[-1] == "`":
+        return f"<code>{html.escape(text[1:-1])}</code>"
+    return html.escape(text)
+
+
 def page(board: Board, figs: dict[str, bytes], title: str = "derbench leaderboard") -> str:
     """One self-contained HTML page: the score table (each cell linked to its card), the
     figures inline, the KPI and improvement tables, each row's reproducing command."""
@@ -321,13 +330,9 @@ def page(board: Board, figs: dict[str, bytes], title: str = "derbench leaderboar
         out.append("<table>")
         for k, ln in enumerate(lines):
             tag = "th" if k == 0 else "td"
-            out.append("<tr>" + "".join(f"<{tag}>{esc(c.strip())}</{tag}>" for c in ln.strip("|").split("|")) + "</tr>")
+            out.append("<tr>" + "".join(f"<{tag}>{_cell(c.strip())}</{tag}>" for c in ln.strip("|").split("|")) + "</tr>")
         out.append("</table>")
-    out.append("<h2>Reproduce</h2><table><tr><th>row</th><th>task</th><th>command</th></tr>")
-    for row in board.rows:
-        for t, card in sorted(board.cards[row].items()):
-            out.append(f"<tr><td>{esc(row)}</td><td>{esc(t)}</td><td><code>{esc(reproduce(row, t, card))}</code></td></tr>")
-    out.append("</table></body></html>")
+    out.append("</body></html>")
     return "\n".join(out)
 
 

@@ -87,7 +87,8 @@ def test_the_board_tabulates_every_card_with_its_interval_and_kpis(board):
     assert f"{card['score']['iqm']:.3f} [{lo:.3f}, {hi:.3f}] (2 runs)" in first[4]
     assert "no defence | 0 (the scale's zero)" in first[2]
     assert "| alpha | beta |" in md and "| beta | alpha |" in md  # both directions of P(X > Y)
-    pairs = md.strip().split("\n\n")[-1].splitlines()[2:]  # the last table: P(X > Y)
+    pairs = next(b for b in md.split("\n\n") if b.startswith("| P(X > Y)")).strip().splitlines()[2:]
+    assert f"| alpha | {TASK} | `derbench score --task {TASK} --policy" in md  # each row's command
     p = {(ln.split("|")[1].strip(), ln.split("|")[2].strip()): float(ln.split("|")[3]) for ln in pairs}
     assert p[("alpha", "beta")] + p[("beta", "alpha")] == pytest.approx(1.0)
 
@@ -111,7 +112,7 @@ def test_render_writes_the_page_the_figures_and_the_csv(rendered):
         assert paths[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     page = paths["leaderboard.html"].read_text()
     assert page.count("data:image/png;base64,") == 2  # self-contained: the figures inline
-    assert f"href='cards/alpha_{TASK}.json'" in page and "derbench score --task" in page
+    assert f"href='cards/alpha_{TASK}.json'" in page and "<code>derbench score --task" in page
     rows = paths["leaderboard.csv"].read_text().splitlines()
     assert rows[0].startswith("row,task,runs,iqm,ci_low,ci_high") and len(rows) == 5
     board_json = json.loads(paths["board.json"].read_text())
