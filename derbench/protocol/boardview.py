@@ -305,7 +305,7 @@ def page(board: Board, figs: dict[str, bytes], title: str = "derbench leaderboar
     out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{esc(title)}</title>",
            "<style>body{font-family:sans-serif;margin:2em;max-width:80em}table{border-collapse:collapse;"
            "margin:1em 0}td,th{border:1px solid #bbb;padding:.3em .6em;font-size:.9em}th{background:#eee}"
-           "code{font-size:.85em}</style></head><body>",
+           "code{font-size:.85em}img{max-width:100%}</style></head><body>",
            f"<h1>{esc(title)}</h1><p>Primary score per task: 1 - policy / no defence over the test split's "
            "scoring window (0 = no defence, 1 = nothing above the limit, floor -1), IQM over runs with its "
            "95 % stratified bootstrap CI. Scored on the reference engine.</p>",

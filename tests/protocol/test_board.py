@@ -161,3 +161,13 @@ def test_board_bad_input_is_one_line_before_any_work(tmp_path, capsys, args, mat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0]
     assert not (tmp_path / "b").exists()
+
+
+def test_the_published_board_is_its_cards():
+    """docs/board holds sealed protocol cards; its score table is what they give."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "docs" / "board"
+    published = (folder / "leaderboard.md").read_text().split("\n\n")[0]
+    assert markdown(load_board(folder)).split("\n\n")[0] == published
+    assert "| ppo | " in published and "| sac | " in published and "(10 runs)" in published
