@@ -7,14 +7,32 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="the board's folder")
+    p.add_argument("--task", action="append", default=None, metavar="ID",
+                   help="a protocol task id (repeatable; default: both IEEE 37 tasks)")
+    p.add_argument("--algo", action="append", default=None,
+                   help="an algorithm of the registry (repeatable; default: all)")
+    p.add_argument("--seeds", type=int, default=10, help="runs per algorithm: seeds 0..N-1 (default 10)")
+    p.add_argument("--budget", default="small", choices=("small", "paper"),
+                   help="the leaderboard budget the runs train for (default small)")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--train-only", action="store_true", help="train the runs, score nothing")
+    what.add_argument("--render-only", action="store_true",
+                      help="only tabulate the cards already in DIR/cards (yours included)")
+    what.add_argument("--references-only", action="store_true",
+                      help="only no defence and the reference rows")
+    p.add_argument("--no-references", action="store_true", help="skip the reference rows")
 
 
 def register(sub) -> None:
-    from derbench.protocol.board import add_arguments
-
     p = sub.add_parser(
-        "board", help="train, score and tabulate the protocol leaderboard (IQM [95 % CI] per task)",
+        "board", help="train, score and tabulate the protocol leaderboard (IQM [95 %% CI] per task)",
         description="Train every algorithm's runs (seeds 0..N-1) on the default engine, score each "
                     "algorithm's runs, no defence and the reference rows on each task's test split on "
                     "the reference engine, and write leaderboard.md / .csv / .html and the figures. "

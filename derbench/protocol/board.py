@@ -2,7 +2,7 @@
 runs on a task's test split as one scorecard, beside no defence and the reference rows.
 
     derbench board --out runs/board --budget small --seeds 10
-    python -m derbench.protocol.board --out runs/board --task ieee37-imbalance-v1 --algo ppo
+    derbench board --out runs/board --task ieee37-imbalance-v1 --algo ppo --seeds 10
 
 Layout of ``OUT``: ``runs/<algo>_<task>_s<seed>/`` (ordinary run folders: trained on the
 default engine, resumed when interrupted, reused when finished) and ``cards/<row>_<task id>.json``
@@ -13,14 +13,13 @@ loads is reused). :mod:`derbench.protocol.boardhtml` turns the cards into the ta
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from derbench.errors import DerbenchError
 
-__all__ = ["ROWS", "add_arguments", "card_path", "run", "run_board", "run_folder", "train_runs"]
+__all__ = ["ROWS", "card_path", "run", "run_board", "run_folder", "train_runs"]
 
 ROWS = ("none", "constant-hindsight", "constant-tuned")
 """The rows that are not trained: no defence and the two reference rows
@@ -100,24 +99,6 @@ def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], se
     return cards
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="the board's folder")
-    p.add_argument("--task", action="append", default=None, metavar="ID",
-                   help="a protocol task id (repeatable; default: both IEEE 37 tasks)")
-    p.add_argument("--algo", action="append", default=None,
-                   help="an algorithm of the registry (repeatable; default: all)")
-    p.add_argument("--seeds", type=int, default=10, help="runs per algorithm: seeds 0..N-1 (default 10)")
-    p.add_argument("--budget", default="small", choices=("small", "paper"),
-                   help="the leaderboard budget the runs train for (default small)")
-    what = p.add_mutually_exclusive_group()
-    what.add_argument("--train-only", action="store_true", help="train the runs, score nothing")
-    what.add_argument("--render-only", action="store_true",
-                      help="only tabulate the cards already in DIR/cards (yours included)")
-    what.add_argument("--references-only", action="store_true",
-                      help="only no defence and the reference rows")
-    p.add_argument("--no-references", action="store_true", help="skip the reference rows")
-
-
 def run(a: argparse.Namespace, log: Callable[[str], None] = print) -> int:
     from derbench.algos import registry
     from derbench.protocol.boardview import render
@@ -140,20 +121,3 @@ def run(a: argparse.Namespace, log: Callable[[str], None] = print) -> int:
     for path in render(a.out).values():
         log(f"wrote {path}")
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="derbench board", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    a = p.parse_args(argv)
-    from derbench import interrupts
-    from derbench.cli.common import set_torch_threads
-
-    interrupts.install()  # SIGTERM / Ctrl-C: the run's checkpoint stays, its lock goes
-    set_torch_threads()  # one intra-op thread: extra ones only spin on these small tensors
-    return run(a, log=lambda m: print(m, flush=True))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
