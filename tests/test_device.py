@@ -52,7 +52,7 @@ SLOW = pytest.mark.slow  # ~10 s each: the default run keeps one case of each te
     dict(backend="torch"),  # IEEE 37's regulator under tap control
     pytest.param(dict(backend="torch", regulator="fixed", task="imbalance"), marks=SLOW),
     pytest.param(dict(backend="opendss"), marks=SLOW),
-    dict(backend="torch", deploy="local"),
+    pytest.param(dict(backend="torch", deploy="local"), marks=SLOW),
 ], ids=["torch", "torch-fixed-imbalance", "opendss", "deployed"])
 def test_env_names_the_device_of_every_tensor(kw):
     """A whole episode (reset with its unsettled rows, the attack, tap moves) with no stray
@@ -88,6 +88,7 @@ def test_ars_training_names_the_device_of_every_tensor(tmp_path, kw):
     assert all(torch.equal(plain[k], checked[k]) for k in plain)
 
 
+@SLOW
 def test_evaluate_names_the_device_of_every_tensor():
     from derbench.algos.policies import make_policy, policy_arch, to_module
 

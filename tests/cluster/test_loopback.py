@@ -37,6 +37,7 @@ def node_ips_of_pinned_tasks() -> dict[str, str]:
     return dict(zip([n["NodeManagerAddress"] for n in nodes], ray.get(refs, timeout=60)))
 
 
+@pytest.mark.slow  # the two-node cluster costs ~15 s to start; Ray on one node: test_ars_ray
 def test_two_nodes_alive_on_loopback(ray_two_nodes):
     assert ray_two_nodes.node_ips == ["127.0.0.2", "127.0.0.3"]
     assert ray_two_nodes.address.startswith("127.0.0.2:")
@@ -46,10 +47,12 @@ def test_two_nodes_alive_on_loopback(ray_two_nodes):
     assert ray.util.get_node_ip_address() == "127.0.0.2"  # the driver, too, stays on loopback
 
 
+@pytest.mark.slow  # the two-node cluster costs ~15 s to start; Ray on one node: test_ars_ray
 def test_a_task_runs_on_each_node(ray_two_nodes):
     assert node_ips_of_pinned_tasks() == {"127.0.0.2": "127.0.0.2", "127.0.0.3": "127.0.0.3"}
 
 
+@pytest.mark.slow  # the two-node cluster costs ~15 s to start; Ray on one node: test_ars_ray
 def test_a_driver_without_the_clusters_token_is_refused(ray_two_nodes):
     env = {**os.environ, **ray_two_nodes.env, "RAY_AUTH_TOKEN": "0" * 64}
     run = subprocess.run([sys.executable, "-c", "import ray, sys; ray.init(address=sys.argv[1])",
@@ -58,6 +61,7 @@ def test_a_driver_without_the_clusters_token_is_refused(ray_two_nodes):
     assert "AuthenticationError" in run.stderr
 
 
+@pytest.mark.slow  # the two-node cluster costs ~15 s to start; Ray on one node: test_ars_ray
 def test_stop_ends_all_of_its_cluster_and_nothing_else(ray_two_nodes):
     other = LoopbackCluster(nodes=2)
     try:
