@@ -59,7 +59,8 @@ def train_runs(algo: str, task_id: str, seeds: Sequence[int], *, out: Path, budg
     return folders
 
 
-def _reusable(path: Path) -> bool:
+def reusable_card(path: Path) -> bool:
+    """Whether a card exists at ``path`` and loads (its seal and schema hold)."""
     from derbench.protocol.scorecard import load_scorecard
 
     if not path.is_file():
@@ -81,7 +82,7 @@ def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], se
     cards = []
     for task_id in tasks:
         path = card_path(out, "none", task_id)
-        if not _reusable(path):
+        if not reusable_card(path):
             score(task_id, "none", out=path, log=log)
         cards.append(path)
         if references:
@@ -91,7 +92,7 @@ def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], se
         for algo in algos:
             path = card_path(out, algo, task_id)
             folders = train_runs(algo, task_id, seeds, out=out, budget=budget, log=log)
-            if not _reusable(path):
+            if not reusable_card(path):
                 t0 = time.perf_counter()
                 score(task_id, [str(f) for f in folders], out=path, log=log)
                 log(f"scored {path.name}: {len(folders)} runs, {time.perf_counter() - t0:.0f} s")

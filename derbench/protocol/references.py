@@ -132,7 +132,7 @@ def reference_cards(task_id: str, *, out: str | Path, log: Callable[[str], None]
     ``out/cards/constant-{hindsight,tuned}_<task id>.json``; the searched offsets are kept in
     ``out/references/`` so an interrupted board does not search again."""
     from derbench.protocol.api import score
-    from derbench.protocol.board import _reusable, card_path
+    from derbench.protocol.board import card_path, reusable_card
     from derbench.protocol.splits import load_split
     from derbench.protocol.tasks import get_task
 
@@ -142,7 +142,7 @@ def reference_cards(task_id: str, *, out: str | Path, log: Callable[[str], None]
     for row, split_name, per_episode in (("constant-hindsight", "test", True), ("constant-tuned", "validation", False)):
         path = card_path(out, row, task_id)
         paths.append(path)
-        if _reusable(path):
+        if reusable_card(path):
             continue
         found = out / "references" / f"{row}_{task_id}.json"
         if found.is_file():
