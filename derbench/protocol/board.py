@@ -7,7 +7,7 @@ runs on a task's test split as one scorecard, beside no defence and the referenc
 Layout of ``OUT``: ``runs/<algo>_<task>_s<seed>/`` (ordinary run folders: trained on the
 default engine, resumed when interrupted, reused when finished) and ``cards/<row>_<task id>.json``
 (one sealed scorecard per row and task, scored on the reference engine; a card that exists and
-loads is reused). :mod:`derbench.protocol.boardhtml` turns the cards into the tables and pages.
+loads is reused). :mod:`derbench.protocol.boardview` turns the cards into the tables and the page.
 """
 
 from __future__ import annotations
@@ -19,11 +19,7 @@ from pathlib import Path
 
 from derbench.errors import DerbenchError
 
-__all__ = ["ROWS", "card_path", "run", "run_board", "run_folder", "train_runs"]
-
-ROWS = ("none", "constant-hindsight", "constant-tuned")
-"""The rows that are not trained: no defence and the two reference rows
-(:mod:`derbench.protocol.references`)."""
+__all__ = ["card_path", "reusable_card", "run", "run_board", "run_folder", "train_runs"]
 
 
 def run_folder(out: Path, algo: str, task: str, seed: int) -> Path:
