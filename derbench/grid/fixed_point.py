@@ -111,8 +111,11 @@ class FixedPoint:
             else:
                 first = (done & ~acc[0])[:, None]
                 acc = [acc[0] | done, torch.where(first, new, acc[1]), torch.where(first, j, acc[2])]
-            finished = acc[0] | ~torch.isfinite(err2)
-            n_fin = int(finished.sum()) if kern is not None else int(n_fin_read)
+            if kern is None:  # the eager branch counted these rows already, in its flag read
+                finished, n_fin = fin, int(n_fin_read)
+            else:
+                finished = acc[0] | ~torch.isfinite(err2)
+                n_fin = int(finished.sum())
             n_rows = finished.numel()
             if n_fin == n_rows:
                 break
