@@ -13,6 +13,8 @@ import weakref
 
 import opendssdirect
 
+from derbench.grid import dssenv
+
 __all__ = ["forget", "owned_context"]
 
 
@@ -50,5 +52,6 @@ def _nothing() -> None:
 def owned_context(owner) -> tuple[opendssdirect.OpenDSSDirect, weakref.finalize]:
     """A fresh OpenDSSDirect context, forgotten when ``owner`` is collected, and the finalizer
     (call it to forget the context now, e.g. in a ``close``; it runs once)."""
+    dssenv.refresh()  # ctx_New reads the environment through a copy that may dangle
     ctx = opendssdirect.NewContext()
     return ctx, weakref.finalize(owner, forget, ctx._api_util.ctx)
