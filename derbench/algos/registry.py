@@ -39,7 +39,7 @@ class Algorithm:
     """``"module:function"``: ``build(cfg, env_factory, ray) -> EpochTrainer`` (``ray`` is None
     unless :attr:`ray_units` is set)"""
     budgets: Mapping[str, int] = field(default_factory=dict)
-    """epochs per leaderboard budget (``{"small": 30, "paper": 100}``)"""
+    """epochs per leaderboard budget (``{"tiny": 5, "small": 30, "paper": 100}``)"""
     ray_units: str | None = None
     """``"module:function"``: ``units(cfg) -> (n, what)``, the rollout's units Ray splits over
     workers; None: it trains in-process only (``--ray`` is refused)"""
@@ -70,22 +70,22 @@ BUILTIN = (
     Algorithm(
         "adam-ars", "Adam-ARS", "ARS's gradient estimate fed to Adam (the paper's Algorithm 2)",
         config="derbench.algos.trainconfig:AdamARSConfig", build="derbench.algos.builders:ars_trainer",
-        budgets={"small": 30, "paper": 100}, ray_units="derbench.algos.builders:ars_units",
+        budgets={"tiny": 5, "small": 30, "paper": 100}, ray_units="derbench.algos.builders:ars_units",
     ),
     Algorithm(
         "ars", "ARS", "Augmented Random Search V2-t (Mania et al. 2018)",
         config="derbench.algos.trainconfig:ARSConfig", build="derbench.algos.builders:ars_trainer",
-        budgets={"small": 30, "paper": 100}, ray_units="derbench.algos.builders:ars_units",
+        budgets={"tiny": 5, "small": 30, "paper": 100}, ray_units="derbench.algos.builders:ars_units",
     ),
     Algorithm(
         "ppo", "PPO", "clipped PPO on TorchRL's ClipPPOLoss and GAE",
         config="derbench.algos.trainconfig:PPOConfig", build="derbench.algos.builders:ppo_trainer",
-        budgets={"small": 60, "paper": 300}, ray_units="derbench.algos.builders:ppo_units",
+        budgets={"tiny": 10, "small": 60, "paper": 300}, ray_units="derbench.algos.builders:ppo_units",
     ),
     Algorithm(
         "sac", "SAC", "soft actor-critic on TorchRL's SACLoss, a replay buffer and SoftUpdate",
         config="derbench.algos.sac:SACConfig", build="derbench.algos.sac:build",
-        budgets={"small": 60, "paper": 300},
+        budgets={"tiny": 10, "small": 60, "paper": 300},
     ),
 )
 """derbench's own algorithms, in the order tables list them."""

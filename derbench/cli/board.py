@@ -19,8 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", action="append", default=None,
                    help="an algorithm of the registry (repeatable; default: all)")
     p.add_argument("--seeds", type=int, default=10, help="runs per algorithm: seeds 0..N-1 (default 10)")
-    p.add_argument("--budget", default="small", choices=("small", "paper"),
-                   help="the leaderboard budget the runs train for (default small)")
+    p.add_argument("--budget", default="small", choices=("tiny", "small", "paper"),
+                   help="the leaderboard budget the runs train for (default small; tiny: IEEE 8500's)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--train-only", action="store_true", help="train the runs, score nothing")
     what.add_argument("--render-only", action="store_true",

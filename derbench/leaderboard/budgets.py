@@ -30,6 +30,12 @@ class Budget:
 
 
 BUDGETS: dict[str, Budget] = {
+    "tiny": Budget(
+        "tiny",
+        eval_every=5,
+        description="IEEE 8500's: 5 epochs of ARS / Adam-ARS, 10 of PPO and SAC, evaluated every "
+        "5 epochs (one IEEE 8500 epoch costs ~30 IEEE 37 ones: ~100-200 s on one core)",
+    ),
     "small": Budget(
         "small",
         eval_every=3,

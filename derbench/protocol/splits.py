@@ -19,6 +19,11 @@ phase cycles over a, b, c; load and PV scaling are drawn once from the training 
 late one), the training grid's shares, 2 attack-free episodes and another onset (155 s); no
 re-arming or reshaped attack, so those stay unseen by model selection too.
 
+A task of ``size="reduced"`` (IEEE 8500) has the same windows and groups, fewer episodes:
+``test`` (16) 8 core episodes (one per window, shares 10..40 % in turn), 2 off-grid, 2
+attack-free, 2 onsets (125 s, 335 s), 1 re-arming, 1 reshaped; ``validation`` (4) one core
+episode per window and 1 attack-free.
+
 A split entry is one episode: a :class:`Scenario` and the env fields it sets on top of its
 task's (the variants); the scorer runs entries with equal fields as one batched env. Every
 file is listed with its sha256 in ``SHA256SUMS`` (``sha256sum -c`` reads it, run in the
@@ -39,7 +44,7 @@ import numpy as np
 from derbench.envs.config import EnvConfig
 from derbench.envs.scenario import Scenario, ScenarioSampler
 from derbench.errors import DerbenchError
-from derbench.protocol.tasks import SPLITS, SPLITS_DIR, TASKS, ProtocolTask, get_task
+from derbench.protocol.tasks import SIZES, SPLITS, SPLITS_DIR, TASKS, ProtocolTask, get_task
 
 __all__ = [
     "FORMAT",
@@ -176,7 +181,9 @@ def generate_split(task: ProtocolTask | str, split: str) -> list[SplitEntry]:
         )
         entries.append(SplitEntry(f"{split}-{n:03d}", group, sc, dict(env or {})))
 
-    if split == "test":
+    if task.size == "reduced":
+        _reduced(split, test_w, val_w, task, add)
+    elif split == "test":
         for w, window in enumerate(test_w):
             for s, share in enumerate(TEST_SHARES):
                 add("core", window, share, k=w + s)
@@ -205,7 +212,28 @@ def generate_split(task: ProtocolTask | str, split: str) -> list[SplitEntry]:
             add("attack-free", val_w[w], 0.0, attack="none")
         for w in (0, 1):
             add("onset", val_w[w], 0.3, env={"attack_start_s": VALIDATION_ONSET})
+    expected = dict(zip(("test", "validation"), SIZES[task.size], strict=True))[split]
+    assert len(entries) == expected, (task.id, split, len(entries))
     return entries
+
+
+def _reduced(split: str, test_w: list[int], val_w: list[int], task: ProtocolTask, add) -> None:
+    """The entries of a reduced split (see the module docstring), through ``add``."""
+    if split == "test":
+        for w, window in enumerate(test_w):
+            add("core", window, TEST_SHARES[w % len(TEST_SHARES)], k=w)
+        add("off-grid", test_w[0], OFF_GRID_SHARES[1])
+        add("off-grid", test_w[4], OFF_GRID_SHARES[2])
+        for w in (1, 5):
+            add("attack-free", test_w[w], 0.0, attack="none")
+        for onset, w, share in zip(TEST_ONSETS, (1, 5), (0.2, 0.4), strict=True):
+            add("onset", test_w[w], share, env={"attack_start_s": onset})
+        add("rearm", test_w[2], 0.3, env={"rearm": True})
+        add("shape", test_w[3], 0.3, env=SHAPES[task.task])
+    else:
+        for w, share in enumerate(VALIDATION_SHARES[1:]):
+            add("core", val_w[w], share)
+        add("attack-free", val_w[0], 0.0, attack="none")
 
 
 def _file_bytes(task: ProtocolTask, split: str, entries: list[SplitEntry]) -> bytes:

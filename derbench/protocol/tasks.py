@@ -7,9 +7,9 @@ and the split files their scores are computed on.
 
 A task id is ``<feeder>-<task>-v<version>``. The version changes whenever the physics a score
 depends on (the model, its defaults, the task's env fields) or the split files change, so two
-scores of one id are comparable; ``docs/protocol.md`` keeps the changelog. IEEE 8500 has no
-task yet: its base case is well posed since its PV was sized to 35 % of its loads (docs/model.md
-section 2), but no rows have been computed on it at the protocol's budget.
+scores of one id are comparable; ``docs/protocol.md`` keeps the changelog. IEEE 8500's tasks
+have *reduced* splits (16 test, 4 validation episodes): one of its episodes costs ~30 of IEEE
+37's, and its rows train at the ``tiny`` budget.
 """
 
 from __future__ import annotations
@@ -20,12 +20,14 @@ from pathlib import Path
 from derbench.errors import DerbenchError
 from derbench.typed import did_you_mean
 
-__all__ = ["SPLITS", "SPLITS_DIR", "TASKS", "ProtocolTask", "get_task", "task_ids"]
+__all__ = ["SIZES", "SPLITS", "SPLITS_DIR", "TASKS", "ProtocolTask", "get_task", "task_ids"]
 
 SPLITS = ("validation", "test")
 """The splits every task has: 'test' scores a submission, 'validation' is for model selection."""
 SPLITS_DIR = Path(__file__).resolve().parent / "splits"
 """The split files (``<task id>/<split>.json``) and their digests (``SHA256SUMS``)."""
+SIZES = {"full": (72, 16), "reduced": (16, 4)}
+"""Episodes of the test and validation splits by a task's split size (derbench.protocol.splits)."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,8 @@ class ProtocolTask:
     """EnvConfig fields the task fixes, on top of the defaults (every split entry starts from
     these; an entry's own ``env`` adds the attack variants)."""
     description: str = ""
+    size: str = "full"
+    """its splits' size, a key of :data:`SIZES`"""
 
     @property
     def id(self) -> str:
@@ -57,17 +61,20 @@ class ProtocolTask:
 
 
 def _tasks() -> dict[str, ProtocolTask]:
-    regulator = {"ieee13": "fixed", "ieee37": "control", "ieee123": "fixed"}
+    regulator = {"ieee13": "fixed", "ieee37": "control", "ieee123": "fixed", "ieee8500": "fixed"}
     what = {
         "ieee13": "IEEE 13, taps fixed at the solved base case",
         "ieee37": "IEEE 37 (PyCIGAR's), its regulator under time-mode tap control",
         "ieee123": "IEEE 123, taps at the published positions",
+        "ieee8500": "IEEE 8500, PV at 35 % of each load, taps and capacitors frozen at OpenDSS's "
+                    "controlled solve",
     }
     out = {}
-    for feeder in ("ieee13", "ieee37", "ieee123"):
+    for feeder in regulator:
         for task in ("oscillation", "imbalance"):
             t = ProtocolTask(feeder, task, 1, env={"regulator": regulator[feeder]},
-                             description=f"{what[feeder]}; the {task} attack")
+                             description=f"{what[feeder]}; the {task} attack",
+                             size="reduced" if feeder == "ieee8500" else "full")
             out[t.id] = t
     return out
 

@@ -127,6 +127,10 @@ def test_budget_configs_keep_the_paper_hyperparameters():
     assert (cfg.policy, cfg.step_size, cfg.noise, cfg.directions) == ("mlp", 5e-2, 3e-2, 16)
     ppo = budget_config("ppo", "oscillation", "paper", overrides=["update_epochs=4"])
     assert (ppo.epochs, ppo.update_epochs, ppo.gamma) == (300, 4, 0.5)
+    # IEEE 8500's budget: fewer epochs, the same hyperparameters
+    tiny = budget_config("ars", "imbalance", "tiny", feeder="ieee8500", overrides=["env.regulator=fixed"])
+    assert (tiny.epochs, tiny.eval_every, tiny.directions, tiny.feeder) == (5, 5, 16, "ieee8500")
+    assert budget_config("sac", "oscillation", "tiny").epochs == 10
 
 
 def test_a_record_before_the_suite_is_never_reused_as_a_finished_cell(tmp_path):

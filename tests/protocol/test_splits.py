@@ -8,7 +8,7 @@ from derbench.errors import DerbenchError
 from derbench.protocol import splits as splits_mod
 from derbench.protocol import tasks as tasks_mod
 from derbench.protocol.splits import generate_split, load_split, recorded_digests, task_sampler
-from derbench.protocol.tasks import SPLITS, TASKS, get_task
+from derbench.protocol.tasks import SIZES, SPLITS, TASKS, get_task
 
 VARIANTS = {"attack-free", "onset", "rearm", "shape", "off-grid"}
 
@@ -55,7 +55,10 @@ def test_test_split_is_held_out_and_covers_the_variants(task_id, samplers):
     sampler = samplers[task.feeder]
     train = {int(s) for s in sampler.train_starts}
     test, val = load_split(task, "test"), load_split(task, "validation")
-    assert len(test.entries) >= 64 and len(val.entries) == 16
+    if task.size == "full":
+        assert len(test.entries) >= 64 and len(val.entries) == 16
+    else:  # IEEE 8500
+        assert (len(test.entries), len(val.entries)) == SIZES["reduced"] and task.feeder == "ieee8500"
     for split in (test, val):
         starts = {e.scenario.profile_start for e in split.entries}
         assert not starts & train, f"{split.file}: training windows {starts & train}"
@@ -81,7 +84,7 @@ def test_test_split_is_held_out_and_covers_the_variants(task_id, samplers):
             assert (list(default) if isinstance(default, tuple) else default) != value
 
 
-@pytest.mark.parametrize("task_id", ["ieee37-imbalance-v1", "ieee13-oscillation-v1"])
+@pytest.mark.parametrize("task_id", ["ieee37-imbalance-v1", "ieee13-oscillation-v1", "ieee8500-oscillation-v1"])
 def test_the_generator_reproduces_the_files(task_id):
     for split in SPLITS:
         assert tuple(generate_split(task_id, split)) == load_split(task_id, split).entries
