@@ -94,6 +94,7 @@ def run_splits(
     is the one :func:`run_split` gives alone."""
     outs: list[list[dict | None]] = [[None] * len(split.entries) for _ in policies]
     engine, windows = None, []
+    rows = rows_that_fit(split.task.feeder, backend, rows)
     for fields, idx in groups(split):
         fields = {**fields, **(overrides or {})}
         t0 = time.perf_counter()
@@ -121,6 +122,17 @@ def run_splits(
             log(f"{n} episode(s) x {len(policies)} agent(s) with env {fields or '{}'}: "
                 f"{time.perf_counter() - t0:.1f} s")
     return [{"episodes": out, "engine": engine, "windows": windows} for out in outs]
+
+
+def rows_that_fit(feeder: str, backend: str, rows: int) -> int:
+    """``rows``, or fewer where that many would take more than half the memory available
+    (:mod:`derbench.limits`' estimate; IEEE 8500 on OpenDSS holds ~500 MiB a row)."""
+    from derbench.limits import available_bytes, row_bytes
+
+    have = available_bytes()
+    if have is None:
+        return rows
+    return max(1, min(rows, int(0.5 * have) // row_bytes(feeder, backend)))
 
 
 def _bound(policy, entries) -> Callable:

@@ -171,3 +171,16 @@ def test_the_published_board_is_its_cards():
     published = (folder / "leaderboard.md").read_text().split("\n\n")[0]
     assert markdown(load_board(folder)).split("\n\n")[0] == published
     assert "| ppo | " in published and "| sac | " in published and "(10 runs)" in published
+
+
+def test_a_batched_scoring_env_holds_no_more_rows_than_half_the_memory(monkeypatch):
+    from derbench import limits
+    from derbench.protocol import runner
+
+    monkeypatch.setattr(limits, "available_bytes", lambda: 10 * 2**30)
+    assert runner.rows_that_fit("ieee8500", "opendss", runner.ROWS_PER_ENV) == 10  # 500 MiB a row
+    assert runner.rows_that_fit("ieee37", "opendss", runner.ROWS_PER_ENV) == runner.ROWS_PER_ENV
+    monkeypatch.setattr(limits, "available_bytes", lambda: 2**20)
+    assert runner.rows_that_fit("ieee8500", "opendss", 160) == 1  # never none
+    monkeypatch.setattr(limits, "available_bytes", lambda: None)  # unknown: as asked
+    assert runner.rows_that_fit("ieee8500", "opendss", 160) == 160
