@@ -191,9 +191,24 @@ def reproduce(row: str, task: str, card: dict) -> str:
         return f"derbench board --out runs/board --task {task} --references-only"
     algo = (card["agents"][0].get("algo") or "") if card["agents"] else ""
     if card["agents"][0].get("format") == "derbench.policy" and algo:
-        return f"derbench board --out runs/board --task {task} --algo {algo} --seeds {len(card['agents'])}"
+        return (f"derbench board --out runs/board --task {task} --algo {algo} --seeds {len(card['agents'])}"
+                + _budget_flag(algo, card["agents"][0].get("epoch")))
     specs = " ".join(f"--policy {a['spec']}" for a in card["agents"])
     return f"derbench score --task {task} {specs} --out runs/board/cards/{name}"
+
+
+def _budget_flag(algo: str, epochs) -> str:
+    """``--budget NAME`` for runs trained ``epochs`` epochs at a budget other than the default's
+    (``small``); nothing where no budget gives that many (or the algorithm is unknown here)."""
+    from derbench.leaderboard.budgets import BUDGETS
+
+    for name, budget in BUDGETS.items():
+        try:
+            if epochs is not None and budget.epochs_of(algo) == int(epochs):
+                return "" if name == "small" else f" --budget {name}"
+        except DerbenchError:
+            continue
+    return ""
 
 
 def markdown(board: Board) -> str:

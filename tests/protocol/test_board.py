@@ -173,6 +173,16 @@ def test_the_published_board_is_its_cards():
     assert "| ppo | " in published and "| sac | " in published and "(10 runs)" in published
 
 
+def test_the_published_ieee8500_board_is_its_cards():
+    """docs/board-ieee8500 (in progress at the tiny budget): its score table is its cards'."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "docs" / "board-ieee8500"
+    published = (folder / "leaderboard.md").read_text().split("\n\n")[0]
+    assert markdown(load_board(folder)).split("\n\n")[0] == published
+    assert "ieee8500-oscillation-v1" in published and "(3 runs)" in published
+
+
 def test_a_batched_scoring_env_holds_no_more_rows_than_half_the_memory(monkeypatch):
     from derbench import limits
     from derbench.protocol import runner
@@ -184,3 +194,16 @@ def test_a_batched_scoring_env_holds_no_more_rows_than_half_the_memory(monkeypat
     assert runner.rows_that_fit("ieee8500", "opendss", 160) == 1  # never none
     monkeypatch.setattr(limits, "available_bytes", lambda: None)  # unknown: as asked
     assert runner.rows_that_fit("ieee8500", "opendss", 160) == 160
+
+
+def test_each_trained_row_names_its_budget_in_its_command():
+    from derbench.protocol.boardview import reproduce
+
+    def card(epochs):
+        return {"agents": [{"format": "derbench.policy", "algo": "adam-ars", "epoch": epochs}] * 3}
+
+    base = "derbench board --out runs/board --task ieee8500-oscillation-v1 --algo adam-ars --seeds 3"
+    assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(5)) == base + " --budget tiny"
+    assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(30)) == base  # small, the default
+    assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(100)) == base + " --budget paper"
+    assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(7)) == base  # no budget gives 7
