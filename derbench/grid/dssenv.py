@@ -70,7 +70,10 @@ def envp_address() -> int | None:
     mapped = _mapped_library()
     if mapped is None:
         return None
-    offset = _symbol_offset(mapped[0], _SYMBOL)
+    try:
+        offset = _symbol_offset(mapped[0], _SYMBOL)
+    except (OSError, struct.error, IndexError):  # unreadable or not the ELF expected: leave it
+        return None
     return None if offset is None else mapped[1] + offset
 
 
