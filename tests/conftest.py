@@ -1,5 +1,6 @@
 """Test-suite settings shared by every package's tests."""
 
+import pytest
 import torch
 
 # Small per-second tensors: one intra-op thread is faster and keeps the 2-core CI machine
@@ -11,8 +12,6 @@ def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's ``--dist loadgroup`` (the slow set in .ci/run): a file's tests run in
     one worker, so its module fixtures (trained runs) are built once, and every test of
     tests/cluster shares one worker, so no two private Ray clusters start at once."""
-    import pytest
-
     for item in items:
         path = item.path.as_posix()
         group = "ray" if "/tests/cluster/" in path else path.rsplit("/tests/", 1)[-1]

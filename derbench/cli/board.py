@@ -13,13 +13,15 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from derbench.leaderboard.budgets import BUDGETS  # torch-free: --help stays light
+
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="the board's folder")
     p.add_argument("--task", action="append", default=None, metavar="ID",
                    help="a protocol task id (repeatable; default: both IEEE 37 tasks)")
     p.add_argument("--algo", action="append", default=None,
                    help="an algorithm of the registry (repeatable; default: all)")
     p.add_argument("--seeds", type=int, default=10, help="runs per algorithm: seeds 0..N-1 (default 10)")
-    p.add_argument("--budget", default="small", choices=("tiny", "small", "paper"),
+    p.add_argument("--budget", default="small", choices=tuple(BUDGETS),
                    help="the leaderboard budget the runs train for (default small; tiny: IEEE 8500's)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--train-only", action="store_true", help="train the runs, score nothing")

@@ -212,8 +212,7 @@ def generate_split(task: ProtocolTask | str, split: str) -> list[SplitEntry]:
             add("attack-free", val_w[w], 0.0, attack="none")
         for w in (0, 1):
             add("onset", val_w[w], 0.3, env={"attack_start_s": VALIDATION_ONSET})
-    expected = dict(zip(("test", "validation"), SIZES[task.size], strict=True))[split]
-    assert len(entries) == expected, (task.id, split, len(entries))
+    assert len(entries) == SIZES[task.size][split], (task.id, split, len(entries))
     return entries
 
 

@@ -26,7 +26,7 @@ SPLITS = ("validation", "test")
 """The splits every task has: 'test' scores a submission, 'validation' is for model selection."""
 SPLITS_DIR = Path(__file__).resolve().parent / "splits"
 """The split files (``<task id>/<split>.json``) and their digests (``SHA256SUMS``)."""
-SIZES = {"full": (72, 16), "reduced": (16, 4)}
+SIZES = {"full": {"test": 72, "validation": 16}, "reduced": {"test": 16, "validation": 4}}
 """Episodes of the test and validation splits by a task's split size (derbench.protocol.splits)."""
 
 

@@ -58,7 +58,8 @@ def test_test_split_is_held_out_and_covers_the_variants(task_id, samplers):
     if task.size == "full":
         assert len(test.entries) >= 64 and len(val.entries) == 16
     else:  # IEEE 8500
-        assert (len(test.entries), len(val.entries)) == SIZES["reduced"] and task.feeder == "ieee8500"
+        assert (len(test.entries), len(val.entries)) == (SIZES["reduced"]["test"], SIZES["reduced"]["validation"])
+        assert task.feeder == "ieee8500"
     for split in (test, val):
         starts = {e.scenario.profile_start for e in split.entries}
         assert not starts & train, f"{split.file}: training windows {starts & train}"
