@@ -17,6 +17,7 @@ import os
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
+from pathlib import Path
 
 from derbench.errors import DerbenchError
 from derbench.protocol.agents import Agent, as_agent
@@ -52,11 +53,37 @@ _BASELINES: dict[str, dict] = {}
 several agents on one split simulates no defence once (it is deterministic)."""
 
 
-def _baseline(sp, *, backend, device, overrides, log) -> dict:
-    key = json.dumps([sp.sha256, len(sp.entries), backend, str(device), overrides or {}], sort_keys=True)
-    if key not in _BASELINES:
-        _BASELINES[key] = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
-    return _BASELINES[key]
+def _baseline(sp, *, backend, device, overrides, log, folder=None, task=None) -> dict:
+    key = {"split": sp.sha256, "entries": len(sp.entries), "engine": backend, "device": str(device),
+           "overrides": overrides or {}}
+    memo = json.dumps(key, sort_keys=True)
+    if memo in _BASELINES:
+        return _BASELINES[memo]
+    path = None
+    if folder is not None:  # kept between processes: also keyed by the code and the feeder data
+        from derbench.envs.engine import resolve
+
+        key = {**key, "engine": resolve(backend, device), "derbench_version": package_version(),
+               "feeder_files": feeder_files(task.feeder, task.env.get("regulator"))}
+        name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+        path = Path(folder) / f"none_{task.id}_{name}.json"
+        try:
+            saved = json.loads(path.read_text())
+            if saved["key"] == key:
+                _BASELINES[memo] = saved["result"]
+                if log is not None:
+                    log(f"no defence's episodes from {path}")
+                return saved["result"]
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # none yet, or unreadable: simulate it again
+    result = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
+    _BASELINES[memo] = result
+    if path is not None:
+        from derbench.files import atomic_write
+
+        # NaN kept as NaN (an attack-free episode's attack-window KPIs): a cache, not a record
+        atomic_write(path, lambda f: json.dump({"key": key, "result": result}, f))
+    return result
 
 
 def score(
@@ -71,6 +98,7 @@ def score(
     bootstrap_seed: int = 0,
     reps: int = 2000,
     overrides: dict | None = None,
+    baselines: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """Score ``policy`` (a SPEC string, an :class:`Agent` or a callable; a list of them: one
@@ -78,7 +106,9 @@ def score(
 
     ``episodes``: only the split's first N entries (a smoke run; the card says so).
     ``overrides``: env fields on every entry (tests only; the card records them and marks the
-    score as not a protocol score)."""
+    score as not a protocol score). ``baselines``: a folder (a board's) where no defence's
+    episodes are kept for the next process, keyed by split, engine, package version and the
+    feeder's data files: no defence is deterministic, and on IEEE 8500 it costs minutes."""
     t = get_task(task)
     full = load_split(t, split)
     sp = full.head(episodes)
@@ -99,7 +129,7 @@ def score(
     t0 = time.perf_counter()
     say = log or (lambda _m: None)
     say(f"{t.id} {sp.name}: {len(sp.entries)} episodes, no defence")
-    base = _baseline(sp, backend=backend, device=device, overrides=overrides, log=log)
+    base = _baseline(sp, backend=backend, device=device, overrides=overrides, log=log, folder=baselines, task=t)
     say(f"{len(agents)} run(s): {', '.join(a.name if a else 'none' for a in agents)}")
     live = [a for a in agents if a is not None]  # no defence's runs reuse its baseline
     ran_live = iter(run_splits(live, sp, backend=backend, device=device, overrides=overrides, log=log)

@@ -7,7 +7,9 @@ runs on a task's test split as one scorecard, beside no defence and the referenc
 Layout of ``OUT``: ``runs/<algo>_<task>_s<seed>/`` (ordinary run folders: trained on the
 default engine, resumed when interrupted, reused when finished) and ``cards/<row>_<task id>.json``
 (one sealed scorecard per row and task, scored on the reference engine; a card that exists and
-loads is reused). :mod:`derbench.protocol.boardview` turns the cards into the tables and the page.
+loads is reused). ``baselines/`` keeps no defence's episodes per task for the next process, and
+``references/`` the reference rows' searches (resumed where a killed one stopped).
+:mod:`derbench.protocol.boardview` turns the cards into the tables and the page.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], se
     for task_id in tasks:
         path = card_path(out, "none", task_id)
         if not reusable_card(path):
-            score(task_id, "none", out=path, log=log)
+            score(task_id, "none", out=path, baselines=out / "baselines", log=log)
         cards.append(path)
         if references:
             from derbench.protocol.references import reference_cards
@@ -90,7 +92,7 @@ def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], se
             folders = train_runs(algo, task_id, seeds, out=out, budget=budget, log=log)
             if not reusable_card(path):
                 t0 = time.perf_counter()
-                score(task_id, [str(f) for f in folders], out=path, log=log)
+                score(task_id, [str(f) for f in folders], out=path, baselines=out / "baselines", log=log)
                 log(f"scored {path.name}: {len(folders)} runs, {time.perf_counter() - t0:.0f} s")
             cards.append(path)
     return cards

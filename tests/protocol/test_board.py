@@ -57,6 +57,25 @@ def test_the_hindsight_search_is_never_worse_than_no_defence_on_its_engine():
     assert found["quantity"][e.id] < none["quantity"]  # zero is a candidate, and it is beaten here
 
 
+def test_a_search_started_again_simulates_only_the_rest_and_ends_where_it_would_have(tmp_path):
+    split, path = load_split(TASK).head(1), tmp_path / "search.progress.json"
+    kw = {"per_episode": True, "steps": (0.05, 0.025), "backend": "torch", "overrides": SHORT, "progress": path}
+    whole = pattern_search(split, **kw)
+    saved = json.loads(path.read_text())
+    total = len(saved["seen"][0])
+    saved["seen"][0] = saved["seen"][0][:30]  # killed during the second step (27 in the first)
+    path.write_text(json.dumps(saved))
+    lines = []
+    again = pattern_search(split, **kw, log=lines.append)
+    assert again == whole
+    assert "30 episodes reused" in lines[0]
+    simulated = [int(line.split("(")[1].split()[0]) for line in lines if "simulated" in line]
+    assert simulated == [0, total - 30]
+    lines.clear()  # another search's progress (here: other steps) is not reused
+    pattern_search(split, **{**kw, "steps": (0.05,)}, log=lines.append)
+    assert "not reused" in lines[0] and "(27 simulated)" in lines[1]
+
+
 @pytest.fixture(scope="module")
 def board(tmp_path_factory):
     folder = tmp_path_factory.mktemp("board")

@@ -93,3 +93,22 @@ def test_cli_wrong_action_shape_is_one_line(tmp_path, capsys):
                "--backend", "torch", "--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "expected [2, 3]" in err
+
+
+def test_no_defence_kept_in_a_folder_is_reused_by_the_next_process_and_gives_the_same_card(
+        card, tmp_path, monkeypatch):
+    import derbench.protocol.api as api
+
+    kw = {"episodes": 3, "backend": "torch", "overrides": SHORT, "reps": 200, "baselines": tmp_path}
+    monkeypatch.setattr(api, "_BASELINES", {})
+    first = protocol.score("ieee37-imbalance-v1", [halve, "none"], **kw)
+    (kept,) = tmp_path.glob("none_ieee37-imbalance-v1_*.json")
+    monkeypatch.setattr(api, "_BASELINES", {})  # as in a new process: only the file is left
+    lines = []
+    again = protocol.score("ieee37-imbalance-v1", [halve, "none"], **kw, log=lines.append)
+    assert any(str(kept) in line for line in lines)
+    for c in (first, again, card[0]):
+        assert c["score"]["runs"] == card[0]["score"]["runs"] and c["kpis"] == card[0]["kpis"]
+    monkeypatch.setattr(api, "_BASELINES", {})  # another split's (here: fewer episodes) is its own
+    protocol.score("ieee37-imbalance-v1", "none", **{**kw, "episodes": 2})
+    assert len(list(tmp_path.glob("none_*.json"))) == 2
