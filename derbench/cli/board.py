@@ -13,7 +13,8 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from derbench.leaderboard.budgets import BUDGETS  # torch-free: --help stays light
+    # torch-free: --help stays light
+    from derbench.leaderboard.budgets import BUDGETS, DEFAULT_BUDGET
 
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="the board's folder")
     p.add_argument("--task", action="append", default=None, metavar="ID",
@@ -21,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", action="append", default=None,
                    help="an algorithm of the registry (repeatable; default: all)")
     p.add_argument("--seeds", type=int, default=10, help="runs per algorithm: seeds 0..N-1 (default 10)")
-    p.add_argument("--budget", default="small", choices=tuple(BUDGETS),
-                   help="the leaderboard budget the runs train for (default small; tiny: IEEE 8500's)")
+    p.add_argument("--budget", default=DEFAULT_BUDGET, choices=tuple(BUDGETS),
+                   help=f"the leaderboard budget the runs train for (default {DEFAULT_BUDGET}; tiny: IEEE 8500's)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--train-only", action="store_true", help="train the runs, score nothing")
     what.add_argument("--render-only", action="store_true",

@@ -43,6 +43,7 @@ from derbench.envs.engine import CHOICES
 def register(subparsers: argparse._SubParsersAction) -> None:
     from derbench.algos.config import ALGOS, PRESETS, TASKS
     from derbench.leaderboard import BUDGETS, EVAL_SEED
+    from derbench.leaderboard.budgets import DEFAULT_BUDGET
 
     p = subparsers.add_parser(
         "leaderboard",
@@ -50,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
     )
     p.add_argument("--feeder", type=feeder_arg, default="ieee37", help="feeder name, any case")
-    p.add_argument("--budget", choices=sorted(BUDGETS), default="small",
+    p.add_argument("--budget", choices=sorted(BUDGETS), default=DEFAULT_BUDGET,
                    help="training budget: " + "; ".join(f"{b.name}: {b.description}" for b in BUDGETS.values()))
     p.add_argument("--seeds", type=seeds_arg, default=3, metavar="K", help="seeds 0..K-1 per algorithm and task (default 3)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")

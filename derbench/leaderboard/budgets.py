@@ -9,7 +9,7 @@ from typing import Any
 from derbench.algos import registry
 from derbench.algos.config import TrainConfig, apply_overrides, preset_config
 
-__all__ = ["BUDGETS", "Budget", "budget_config"]
+__all__ = ["BUDGETS", "DEFAULT_BUDGET", "Budget", "budget_config"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,8 @@ BUDGETS: dict[str, Budget] = {
 }
 """The leaderboard's budgets; each algorithm's epochs in them are its registry entry's
 (:mod:`derbench.algos.registry`)."""
+DEFAULT_BUDGET = "small"
+"""The budget a board or leaderboard trains at unless told (the published IEEE 37 board's)."""
 
 
 def budget_config(

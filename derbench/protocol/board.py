@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from derbench.errors import DerbenchError
+from derbench.leaderboard.budgets import DEFAULT_BUDGET
 
 __all__ = ["card_path", "reusable_card", "run", "run_board", "run_folder", "train_runs"]
 
@@ -32,7 +33,7 @@ def card_path(out: Path, row: str, task_id: str) -> Path:
     return Path(out) / "cards" / f"{row}_{task_id}.json"
 
 
-def train_runs(algo: str, task_id: str, seeds: Sequence[int], *, out: Path, budget: str = "small",
+def train_runs(algo: str, task_id: str, seeds: Sequence[int], *, out: Path, budget: str = DEFAULT_BUDGET,
                log: Callable[[str], None] = print) -> list[Path]:
     """Train (or resume, or reuse) one run per seed of ``algo`` on the task's attack and feeder;
     returns their folders."""
@@ -71,7 +72,7 @@ def reusable_card(path: Path) -> bool:
 
 
 def run_board(out: str | Path, *, tasks: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
-              budget: str = "small", references: bool = True,
+              budget: str = DEFAULT_BUDGET, references: bool = True,
               log: Callable[[str], None] = print) -> list[Path]:
     """Every row's card on every task (reusing finished runs and cards); returns the cards."""
     from derbench.protocol.api import score

@@ -198,14 +198,14 @@ def reproduce(row: str, task: str, card: dict) -> str:
 
 
 def _budget_flag(algo: str, epochs) -> str:
-    """``--budget NAME`` for runs trained ``epochs`` epochs at a budget other than the default's
-    (``small``); nothing where no budget gives that many (or the algorithm is unknown here)."""
-    from derbench.leaderboard.budgets import BUDGETS
+    """``--budget NAME`` for runs trained ``epochs`` epochs at a budget other than the default
+    one; nothing where no budget gives that many (or the algorithm is unknown here)."""
+    from derbench.leaderboard.budgets import BUDGETS, DEFAULT_BUDGET
 
     for name, budget in BUDGETS.items():
         try:
             if epochs is not None and budget.epochs_of(algo) == int(epochs):
-                return "" if name == "small" else f" --budget {name}"
+                return "" if name == DEFAULT_BUDGET else f" --budget {name}"
         except DerbenchError:
             continue
     return ""
