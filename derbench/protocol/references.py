@@ -153,6 +153,8 @@ def pattern_search(split: Split, *, per_episode: bool, box: float = 0.1, backend
             known[i][_key(todo[i][k])] = q
         if progress is not None:
             write_json_atomic(progress, {**header, "seen": [[[*c, q] for c, q in s.items()] for s in known]})
+        if log is not None:
+            log(f"search batch of {len(done)} episodes done, {sum(map(len, known))} simulated in all")
 
     best = [np.zeros(3) for _ in range(n)] if per_episode else np.zeros(3)
     evaluated = 0

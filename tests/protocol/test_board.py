@@ -69,11 +69,12 @@ def test_a_search_started_again_simulates_only_the_rest_and_ends_where_it_would_
     again = pattern_search(split, **kw, log=lines.append)
     assert again == whole
     assert "30 episodes reused" in lines[0]
-    simulated = [int(line.split("(")[1].split()[0]) for line in lines if "simulated" in line]
-    assert simulated == [0, total - 30]
+    steps = [line for line in lines if line.startswith("search step")]
+    assert [int(line.split("(")[1].split()[0]) for line in steps] == [0, total - 30]
+    assert f"{total} simulated in all" in lines[-2]  # each batch says so when it is saved
     lines.clear()  # another search's progress (here: other steps) is not reused
     pattern_search(split, **{**kw, "steps": (0.05,)}, log=lines.append)
-    assert "not reused" in lines[0] and "(27 simulated)" in lines[1]
+    assert "not reused" in lines[0] and "(27 simulated)" in lines[-1]
 
 
 @pytest.fixture(scope="module")
