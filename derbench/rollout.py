@@ -97,16 +97,18 @@ def step_episodes(
     max_steps: int,
     break_when_all_done: bool = True,
     on_step: Callable[[TensorDictBase], None] | None = None,
+    keep: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> TensorDictBase:
     """Step ``env`` from ``tensordict`` (a reset's output) with ``policy`` for up to
     ``max_steps`` steps, like ``env.rollout`` but never resetting a row: a done row keeps its
     scenario and is stepped on (the env simulates nothing for it). Stops early once every
     row is done when ``break_when_all_done``. ``on_step`` sees each step's TensorDict as it
-    comes (live streaming). Returns the stacked steps, ``[*B, T]``."""
+    comes (live streaming); ``keep`` picks what of it is held (default: all). Returns the
+    stacked steps, ``[*B, T]``."""
     steps, td = [], tensordict
     for _ in range(max_steps):
         td = env.step(td.update(policy(td)))
-        steps.append(td)
+        steps.append(td if keep is None else keep(td))
         if on_step is not None:
             on_step(td)
         if break_when_all_done and bool(td["next", "done"].all()):
@@ -193,6 +195,19 @@ def seconds_trace(steps: TensorDictBase, keys: tuple[str, ...] = TRACE_KEYS) -> 
     return seconds[:, seconds["solved"].any(0)].select(*keys)
 
 
+def _seconds_only(keys: tuple[str, ...]) -> Callable[[TensorDictBase], TensorDictBase]:
+    """A step without the per-second entries the trace does not keep: on IEEE 8500 every
+    second's node voltages of a whole episode are ~100 MiB a row."""
+    kept = {*keys, "solved"}
+
+    def keep(td: TensorDictBase) -> TensorDictBase:
+        drop = [k for k in td.get(("next", "seconds")).keys() if k not in kept]
+        here = [("seconds", k) for k in drop if ("seconds", k) in td.keys(include_nested=True)]
+        return td.exclude(*(("next", "seconds", k) for k in drop), *here)
+
+    return keep
+
+
 def rollout(
     env,
     policy: Callable[[TensorDictBase], TensorDictBase] | None,
@@ -203,14 +218,15 @@ def rollout(
 ) -> Rollout:
     """Run one full episode per row of ``env`` (a ``FeederEnv`` built with
     ``record_seconds=True``) from ``scenario_seeds`` (int64 ``[n]``); keep the per-second
-    quantities ``trace_keys``. ``policy`` None: no defence. ``on_step``: see
-    :func:`step_episodes`."""
+    quantities ``trace_keys`` (only those are held while it runs). ``policy`` None: no
+    defence. ``on_step``: see :func:`step_episodes`."""
     if not getattr(env, "record_seconds", False):
         raise DerbenchError("rollout needs an env that records its seconds: make_env(..., record_seconds=True)")
     t0 = time.perf_counter()
     td = _reset(env, scenario_seeds)
     with torch.no_grad():
-        steps = step_episodes(env, policy or zero_policy, td, max_steps=env.cfg.n_steps, on_step=on_step)
+        steps = step_episodes(env, policy or zero_policy, td, max_steps=env.cfg.n_steps, on_step=on_step,
+                              keep=_seconds_only(trace_keys))
     wall = time.perf_counter() - t0
     return Rollout(steps=steps, trace=seconds_trace(steps, trace_keys), scenarios=list(env.sim.scenarios),
                    wall_s=wall)

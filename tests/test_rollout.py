@@ -91,3 +91,18 @@ def test_max_steps_caps_the_rollout():
 def test_the_per_second_rollout_needs_an_env_that_records_its_seconds():
     with pytest.raises(DerbenchError, match="record_seconds=True"):
         rollout(StaggeredEnv(rows=2), None, torch.zeros(2, dtype=torch.int64))
+
+
+def test_a_rollout_holds_only_the_seconds_its_trace_keeps_and_the_trace_is_unchanged():
+    from derbench.envs.feeder_env import make_env
+
+    def run(keys):
+        env = make_env(feeder="ieee13", task="oscillation", batch_size=(2,), seed=0, backend="torch",
+                       record_seconds=True, episode_s=60, attack_start_s=20, warmup_s=5)
+        return rollout(env, None, torch.arange(2), trace_keys=keys)
+
+    full, few = run(("sim_time", "v", "vo_worst")), run(("vo_worst",))
+    assert set(few.steps["next", "seconds"].keys()) == {"vo_worst", "solved"}
+    assert "v" in full.steps["next", "seconds"].keys()
+    assert torch.equal(few.trace["vo_worst"], full.trace["vo_worst"])
+    assert torch.equal(few.batch.returns, full.batch.returns)
