@@ -54,14 +54,15 @@ THREADS_MAX = 1_024
 
 # Resident memory one env row adds (MiB): measured on ieee13/37/123 (32 rows after a reset and
 # a step; opendss 2.2 / 2.7 / 4.6, torch 0.04 / 0.43 / 1.9, compiled 0.14 / 0.21 / 0.03) and
-# rounded up. ieee8500's measured whole episodes: opendss in a 36-row scoring env (18.8 GB RSS,
-# ~500 MiB a row), compiled in a 216-row search batch (20.4 GB RSS, ~90 MiB a row); torch's
-# there is not measured and taken as compiled's (the env's own state dominates). A manifest
-# not listed here is estimated from its inverter count at ieee8500's per-inverter rate.
+# rounded up. ieee8500's in whole episodes: opendss measured in a 36-row scoring env (18.8 GB
+# RSS, ~500 MiB a row), compiled in a 108-row search batch (5.85 GB RSS, ~36 MiB a row; before
+# the rollout stopped holding every second's node voltages, ~100); torch's there is not
+# measured and taken as compiled's. A manifest not listed here is estimated from its inverter
+# count at ieee8500's per-inverter rate.
 _ROW_MIB = {
     "opendss": {"ieee13": 2.5, "ieee37": 3.0, "ieee123": 5.0, "ieee8500": 500.0},
-    "torch": {"ieee13": 0.5, "ieee37": 0.5, "ieee123": 2.0, "ieee8500": 90.0},
-    "compiled": {"ieee13": 0.5, "ieee37": 0.5, "ieee123": 0.5, "ieee8500": 90.0},
+    "torch": {"ieee13": 0.5, "ieee37": 0.5, "ieee123": 2.0, "ieee8500": 40.0},
+    "compiled": {"ieee13": 0.5, "ieee37": 0.5, "ieee123": 0.5, "ieee8500": 40.0},
 }
 _IEEE8500_INVERTERS = 1177
 _BASE_MIB = 1024  # the interpreter, torch, the compiled feeder and its kernels
