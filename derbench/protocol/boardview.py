@@ -183,18 +183,25 @@ def improvement(board: Board) -> list[tuple[str, str, float, list[str]]]:
 
 
 def reproduce(row: str, task: str, card: dict) -> str:
-    """The one command that reproduces a row's card."""
-    name = f"{row}_{task}.json"
+    """The one command that reproduces a row's card, into the board folder of its feeder (a
+    board's "all tasks" column must not mix feeders' boards of other sizes)."""
+    name, out = f"{row}_{task}.json", board_folder(card.get("task", {}).get("feeder", "ieee37"))
     if row == "none":
-        return f"derbench score --task {task} --policy none --out runs/board/cards/{name}"
+        return f"derbench score --task {task} --policy none --out {out}/cards/{name}"
     if row in FIXED_ROWS:
-        return f"derbench board --out runs/board --task {task} --references-only"
+        return f"derbench board --out {out} --task {task} --references-only"
     algo = (card["agents"][0].get("algo") or "") if card["agents"] else ""
     if card["agents"][0].get("format") == "derbench.policy" and algo:
-        return (f"derbench board --out runs/board --task {task} --algo {algo} --seeds {len(card['agents'])}"
+        return (f"derbench board --out {out} --task {task} --algo {algo} --seeds {len(card['agents'])}"
                 + _budget_flag(algo, card["agents"][0].get("epoch")))
     specs = " ".join(f"--policy {a['spec']}" for a in card["agents"])
-    return f"derbench score --task {task} {specs} --out runs/board/cards/{name}"
+    return f"derbench score --task {task} {specs} --out {out}/cards/{name}"
+
+
+def board_folder(feeder: str) -> str:
+    """Where the documented commands put a feeder's board: ``runs/board`` (IEEE 37, the
+    default tasks), ``runs/board8500`` and so on for the others."""
+    return "runs/board" if feeder == "ieee37" else f"runs/board{feeder.removeprefix('ieee')}"
 
 
 def _budget_flag(algo: str, epochs) -> str:

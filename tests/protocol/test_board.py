@@ -220,10 +220,13 @@ def test_each_trained_row_names_its_budget_in_its_command():
     from derbench.protocol.boardview import reproduce
 
     def card(epochs):
-        return {"agents": [{"format": "derbench.policy", "algo": "adam-ars", "epoch": epochs}] * 3}
+        return {"task": {"feeder": "ieee8500"},
+                "agents": [{"format": "derbench.policy", "algo": "adam-ars", "epoch": epochs}] * 3}
 
-    base = "derbench board --out runs/board --task ieee8500-oscillation-v1 --algo adam-ars --seeds 3"
+    base = "derbench board --out runs/board8500 --task ieee8500-oscillation-v1 --algo adam-ars --seeds 3"
     assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(5)) == base + " --budget tiny"
     assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(30)) == base  # small, the default
     assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(100)) == base + " --budget paper"
     assert reproduce("adam-ars", "ieee8500-oscillation-v1", card(7)) == base  # no budget gives 7
+    ieee37 = {"task": {"feeder": "ieee37"}, "agents": [{"spec": "none", "kind": "none"}]}
+    assert reproduce("none", "ieee37-imbalance-v1", ieee37).endswith("--out runs/board/cards/none_ieee37-imbalance-v1.json")
