@@ -57,9 +57,7 @@ def _baseline(sp, *, backend, device, overrides, log, folder=None, task=None) ->
     key = {"split": sp.sha256, "entries": len(sp.entries), "engine": backend, "device": str(device),
            "overrides": overrides or {}}
     memo = json.dumps(key, sort_keys=True)
-    if memo in _BASELINES:
-        return _BASELINES[memo]
-    path = None
+    result, path, kept = _BASELINES.get(memo), None, False
     if folder is not None:  # kept between processes: also keyed by the code and the feeder data
         from derbench.envs.engine import resolve
 
@@ -67,18 +65,21 @@ def _baseline(sp, *, backend, device, overrides, log, folder=None, task=None) ->
                "feeder_files": feeder_files(task.feeder, task.env.get("regulator"))}
         name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
         path = Path(folder) / f"none_{task.id}_{name}.json"
-        try:
-            saved = json.loads(path.read_text())
-            if saved["key"] == key:
-                _BASELINES[memo] = saved["result"]
-                if log is not None:
-                    log(f"no defence's episodes from {path}")
-                return saved["result"]
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # none yet, or unreadable: simulate it again
-    result = run_split(None, sp, backend=backend, device=device, overrides=overrides, log=log)
-    _BASELINES[memo] = result
-    if path is not None:
+        if result is None:
+            try:
+                saved = json.loads(path.read_text())
+                if saved["key"] == key:
+                    result, kept = saved["result"], True
+                    _BASELINES[memo] = result
+                    if log is not None:
+                        log(f"no defence's episodes from {path}")
+            except (OSError, ValueError, KeyError, TypeError):
+                pass  # none yet, or unreadable: simulated again and written over
+    simulated = result is None
+    if simulated:
+        result = _BASELINES[memo] = run_split(None, sp, backend=backend, device=device, overrides=overrides,
+                                              log=log)
+    if path is not None and not kept and (simulated or not path.is_file()):
         from derbench.files import atomic_write
 
         # NaN kept as NaN (an attack-free episode's attack-window KPIs): a cache, not a record
