@@ -57,34 +57,44 @@ def _baseline(sp, *, backend, device, overrides, log, folder=None, task=None) ->
     key = {"split": sp.sha256, "entries": len(sp.entries), "engine": backend, "device": str(device),
            "overrides": overrides or {}}
     memo = json.dumps(key, sort_keys=True)
-    result, path, kept = _BASELINES.get(memo), None, False
-    if folder is not None:  # kept between processes: also keyed by the code and the feeder data
-        from derbench.envs.engine import resolve
-
-        key = {**key, "engine": resolve(backend, device), "derbench_version": package_version(),
-               "feeder_files": feeder_files(task.feeder, task.env.get("regulator"))}
-        name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-        path = Path(folder) / f"none_{task.id}_{name}.json"
+    result = _BASELINES.get(memo)
+    if folder is None:
         if result is None:
-            try:
-                saved = json.loads(path.read_text())
-                if saved["key"] == key:
-                    result, kept = saved["result"], True
-                    _BASELINES[memo] = result
-                    if log is not None:
-                        log(f"no defence's episodes from {path}")
-            except (OSError, ValueError, KeyError, TypeError):
-                pass  # none yet, or unreadable: simulated again and written over
-    simulated = result is None
-    if simulated:
-        result = _BASELINES[memo] = run_split(None, sp, backend=backend, device=device, overrides=overrides,
-                                              log=log)
-    if path is not None and not kept and (simulated or not path.is_file()):
-        from derbench.files import atomic_write
+            result = _BASELINES[memo] = run_split(None, sp, backend=backend, device=device,
+                                                  overrides=overrides, log=log)
+        return result
+    from derbench.envs.engine import resolve
+    from derbench.files import atomic_write
 
+    # kept between processes: also keyed by the code and the feeder data
+    key = {**key, "engine": resolve(backend, device), "derbench_version": package_version(),
+           "feeder_files": feeder_files(task.feeder, task.env.get("regulator"))}
+    name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = Path(folder) / f"none_{task.id}_{name}.json"
+    simulated = False
+    if result is None:
+        result = _kept_baseline(path, key, log)
+        if result is None:  # none yet, or unreadable: simulated, and the file written over
+            result, simulated = run_split(None, sp, backend=backend, device=device, overrides=overrides,
+                                          log=log), True
+    _BASELINES[memo] = result
+    if simulated or not path.is_file():
         # NaN kept as NaN (an attack-free episode's attack-window KPIs): a cache, not a record
         atomic_write(path, lambda f: json.dump({"key": key, "result": result}, f))
     return result
+
+
+def _kept_baseline(path: Path, key: dict, log) -> dict | None:
+    """No defence's episodes in ``path`` when it holds ``key``'s; None when it holds none."""
+    try:
+        saved = json.loads(path.read_text())
+        if saved["key"] != key:
+            return None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if log is not None:
+        log(f"no defence's episodes from {path}")
+    return saved["result"]
 
 
 def score(

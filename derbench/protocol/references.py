@@ -136,12 +136,11 @@ def pattern_search(split: Split, *, per_episode: bool, box: float = 0.1, backend
     engine), "evaluated": episodes simulated}``. ``overrides``: env fields (tests only).
     ``progress``: a JSON file that holds every simulated quantity, rewritten after each batch;
     a search of the same split, engine, steps and box started again simulates only the rest."""
+    from derbench.envs.engine import resolve
     from derbench.files import write_json_atomic
 
     n = len(split.entries)
     progress = Path(progress) if progress is not None else None
-    from derbench.envs.engine import resolve
-
     header = {"split": split.sha256, "entries": [e.id for e in split.entries], "engine": resolve(backend),
               "steps": [float(x) for x in steps], "box": float(box), "per_episode": per_episode,
               "overrides": overrides or {}}
