@@ -194,13 +194,17 @@ def test_the_published_board_is_its_cards():
 
 
 def test_the_published_ieee8500_board_is_its_cards():
-    """docs/board-ieee8500 (in progress at the tiny budget): its score table is its cards'."""
+    """docs/board-ieee8500 (the tiny budget, 3 runs): its score table is its cards', every row on both tasks."""
     from pathlib import Path
 
     folder = Path(__file__).resolve().parents[2] / "docs" / "board-ieee8500"
     published = (folder / "leaderboard.md").read_text().split("\n\n")[0]
     assert markdown(load_board(folder)).split("\n\n")[0] == published
-    assert "ieee8500-oscillation-v1" in published and "(3 runs)" in published
+    header, _, *lines = published.splitlines()
+    assert "ieee8500-oscillation-v1" in header and "ieee8500-imbalance-v1" in header
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in lines}
+    assert all("—" not in line for line in lines), "a row misses a task"
+    assert all("(3 runs)" in rows[algo] for algo in ("adam-ars", "ars", "ppo", "sac"))
 
 
 def test_a_batched_scoring_env_holds_no_more_rows_than_half_the_memory(monkeypatch):
